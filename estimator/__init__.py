@@ -1,0 +1,1 @@
+"""Optimal-slip estimation: friction models, dataset, training, ONNX export, RLS baseline."""
