@@ -60,6 +60,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         fmi_version=args.fmi,
         out_dir=args.out,
         log=None if args.json else print,
+        coupling=args.coupling,
     )
     if args.json:
         print(json.dumps(result.metrics, indent=2, sort_keys=True))
@@ -126,6 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fmi", type=_fmi_version, default=2)
     p.add_argument("--out", default=None, help="folder for the time series (CSV) and a plot")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    p.add_argument("--coupling", choices=["gauss-seidel", "jacobi"], default=None,
+                   help="master coupling scheme (default gauss-seidel, or the SSP package's)")
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("campaign", help="run the paper's experiments (Tables II and III)")

@@ -1,0 +1,48 @@
+"""Wall time of the paper campaign (15 scenarios × open loop MLP, RLS + PI and SMC × MLP, RLS, oracle)
+with 1 and 2 local worker processes, measured in the same run. Goal: ≤ 60 s on 2 cores.
+
+Usage: ``PYTHONPATH=. python3 benchmarks/bench_campaign.py [--scenarios paper] [--workers 1,2] [--fmi 2]``.
+The FMUs are built (cached) before timing. Prints wall times, steps and the speed-up; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import tempfile
+import time
+
+import cosim
+from cosim.build import ensure_fmus
+from cosim.metrics import json_safe
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenarios", default="paper")
+    ap.add_argument("--workers", default="1,2")
+    ap.add_argument("--fmi", type=int, default=2)
+    args = ap.parse_args()
+    ensure_fmus(["quarter_car", "runway", "slip_controller", "slip_estimator", "rls_estimator"], args.fmi, log=print)
+    print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs visible, Python {platform.python_version()}")
+    walls = {}
+    reference = None
+    for w in [int(x) for x in args.workers.split(",")]:
+        with tempfile.TemporaryDirectory() as out:
+            t0 = time.perf_counter()
+            res = cosim.run_campaign(args.scenarios, workers=w, out_dir=out, fmi_version=args.fmi, progress=True)
+            walls[w] = time.perf_counter() - t0
+        steps = sum(r["steps"] for r in res.runs)
+        runs = [json_safe({k: v for k, v in r.items() if k != "wall_s"}) for r in res.runs]
+        same = "" if reference is None else f", identical to {min(walls)} worker(s): {runs == reference}"
+        reference = reference or runs
+        print(f"workers {w}: {len(res.runs)} runs, {steps} steps, wall {walls[w]:.1f} s "
+              f"({steps / walls[w]:.0f} steps/s){same}")
+    base = walls[min(walls)]
+    for w, t in sorted(walls.items()):
+        print(f"speed-up {w} worker(s) vs {min(walls)}: {base / t:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,208 @@
+"""Per-inference cost of the estimator FMU against onnxruntime and torch, measured in one run.
+
+- FMU: one ``fmi2DoStep`` that takes a sample, completes a window and runs the generated C network
+  (called through ctypes directly, and through fmpy's wrapper);
+- the same FMU call when no sample is due (what the call itself costs, without the inference);
+- onnxruntime: ``InferenceSession.run`` on one window (batch 1) from Python, one thread (the baseline);
+- torch: the same network rebuilt from the ONNX weights, ``forward`` on one window, one thread.
+
+Goal of issue 4: the FMU at most half of onnxruntime's batch-1 latency.
+
+Usage: ``PYTHONPATH=. python3 benchmarks/bench_estimator.py [--model PATH.onnx] [--n 20000] [--repeat 5]``
+(default model: the shipped ``models/slip_mlp.onnx``, else a random paper-shaped MLP). Asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def best_per_call(fn, n: int, repeat: int) -> float:
+    """Best (over ``repeat`` rounds) mean seconds per call of ``fn(i)`` over ``n`` calls."""
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for i in range(n):
+            fn(i)
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best
+
+
+def random_model(path: Path) -> Path:
+    from estimator.onnx_model import mlp_to_onnx
+    import onnx
+
+    rng = np.random.default_rng(0)
+    shapes = [(250, 100), (250, 250), (1, 250)]
+    ws = [rng.normal(scale=1 / np.sqrt(s[1]), size=s).astype(np.float32) for s in shapes]
+    bs = [rng.normal(scale=0.1, size=s[0]).astype(np.float32) for s in shapes]
+    onnx.save(mlp_to_onnx(ws, bs, "relu", 50), str(path))
+    return path
+
+
+def torch_network(program):
+    """The lowered program (estimator.codegen) as a torch module: an independent implementation."""
+    import torch
+
+    layers = []
+    for s in program.steps:
+        if s.kind == "dense":
+            lin = torch.nn.Linear(s.n_in, s.n_out, bias=s.bias is not None)
+            with torch.no_grad():
+                lin.weight.copy_(torch.from_numpy(np.ascontiguousarray(s.weight.T)))
+                if s.bias is not None:
+                    lin.bias.copy_(torch.from_numpy(s.bias))
+            layers.append(lin)
+        elif s.kind == "relu":
+            layers.append(torch.nn.ReLU())
+        elif s.kind == "tanh":
+            layers.append(torch.nn.Tanh())
+        elif s.kind == "sigmoid":
+            layers.append(torch.nn.Sigmoid())
+        elif s.kind == "leaky_relu":
+            layers.append(torch.nn.LeakyReLU(s.alpha))
+        else:
+            c = torch.from_numpy(s.const)
+            op = s.op
+
+            class Binary(torch.nn.Module):
+                def forward(self, x, c=c, op=op):
+                    return {"add": lambda: x + c, "sub": lambda: x - c, "rsub": lambda: c - x,
+                            "mul": lambda: x * c, "div": lambda: x / c, "rdiv": lambda: c / x}[op]()
+
+            layers.append(Binary())
+    return torch.nn.Sequential(*layers).eval()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", default=None, help="ONNX model (default: the shipped one, else a random MLP)")
+    p.add_argument("--n", type=int, default=20000, help="calls per round")
+    p.add_argument("--repeat", type=int, default=5, help="rounds (the best is reported)")
+    args = p.parse_args(argv)
+
+    import onnxruntime as ort
+    import torch
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave
+
+    from cosim.export import export_estimator_fmu
+    from estimator import codegen
+    from models import DEFAULT_MODEL
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-estimator-"))
+    if args.model:
+        model, label = Path(args.model), Path(args.model).name
+    elif Path(DEFAULT_MODEL).is_file():
+        model, label = Path(DEFAULT_MODEL), "shipped models/slip_mlp.onnx"
+    else:
+        model, label = random_model(tmp / "random_mlp.onnx"), "random paper-shaped MLP (no shipped model yet)"
+    program = codegen.lower_model(model)
+    width = program.n_inputs
+    print(f"machine: {cpu_name()}, {os.cpu_count()} logical CPUs, {platform.platform()}")
+    print(f"model: {label}: {'; '.join(program.summary())} ({program.n_parameters} parameters)")
+
+    print("building the FMU ...", flush=True)
+    fmu = export_estimator_fmu(model, tmp / "slip_estimator.fmu", 2, log=None)
+    md = read_model_description(str(fmu))
+    unz = extract(str(fmu), str(tmp / "unz"))
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+
+    def instance(sample_period: float) -> FMU2Slave:
+        s = FMU2Slave(guid=md.guid, unzipDirectory=unz, modelIdentifier=md.coSimulation.modelIdentifier,
+                      instanceName=f"bench{sample_period}")
+        s.instantiate()
+        s.setupExperiment(startTime=0.0)
+        s.enterInitializationMode()
+        s.setReal([vr["sample_period"]], [sample_period])
+        s.exitInitializationMode()
+        s.setReal([vr["v_meas"], vr["omega_meas"], vr["brake_torque"]], [50.0, 50.0 * 0.9 / 0.3, 3000.0])
+        return s
+
+    h = 1e-3
+    raw_step = None
+    results: dict[str, float] = {}
+    for name, period in (("sample", h), ("idle", 1e6)):
+        s = instance(period)
+        f = s.dll.fmi2DoStep
+        f.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
+        f.restype = ctypes.c_int
+        comp = s.component
+        k = [0]
+        for _ in range(program.n_inputs // 2 + 2):  # fill the window: from now on every step infers
+            f(comp, k[0] * h, h, 1)
+            k[0] += 1
+        fill = s.getInteger([vr["window_fill"]])[0]
+        if name == "sample":
+            assert fill == width // 2 and s.getBoolean([vr["valid"]])[0], (fill, "window must be full")
+
+        def raw(_i, f=f, comp=comp, k=k):
+            f(comp, k[0] * h, h, 1)
+            k[0] += 1
+
+        def wrapped(_i, s=s, k=k):
+            s.doStep(k[0] * h, h)
+            k[0] += 1
+
+        results[f"fmu_{name}_ctypes"] = best_per_call(raw, args.n, args.repeat)
+        results[f"fmu_{name}_fmpy"] = best_per_call(wrapped, args.n, args.repeat)
+        if name == "sample":
+            raw_step = raw
+        s.terminate()
+        s.freeInstance()
+    del raw_step
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    sess = ort.InferenceSession(str(model), opts, providers=["CPUExecutionProvider"])
+    in_name = sess.get_inputs()[0].name
+    x = np.random.default_rng(1).uniform(0, 1, (1, width)).astype(np.float32)
+    feed = {in_name: x}
+    results["onnxruntime"] = best_per_call(lambda _i: sess.run(None, feed), args.n, args.repeat)
+
+    torch.set_num_threads(1)
+    net = torch_network(program)
+    xt = torch.from_numpy(x)
+    with torch.inference_mode():
+        ref = sess.run(None, feed)[0].reshape(-1)
+        assert np.allclose(net(xt).numpy().reshape(-1), ref, atol=1e-5), "torch rebuild differs from onnxruntime"
+        results["torch"] = best_per_call(lambda _i: net(xt), max(args.n // 4, 1000), args.repeat)
+
+    base = results["onnxruntime"]
+    print(f"\nper call, best of {args.repeat} rounds (lower is better); ratio = time / onnxruntime batch-1 time")
+    rows = [("FMU doStep completing a window (ctypes)", "fmu_sample_ctypes"),
+            ("FMU doStep completing a window (fmpy doStep)", "fmu_sample_fmpy"),
+            ("FMU doStep, no sample due (ctypes): call overhead", "fmu_idle_ctypes"),
+            ("onnxruntime InferenceSession.run, batch 1", "onnxruntime"),
+            ("torch forward, batch 1", "torch")]
+    for text, key in rows:
+        print(f"  {text:<52} {results[key] * 1e6:9.2f} us   ratio {results[key] / base:6.3f}")
+    net_only = results["fmu_sample_ctypes"] - results["fmu_idle_ctypes"]
+    print(f"  {'inversion + window + C network (difference)':<52} {net_only * 1e6:9.2f} us   ratio "
+          f"{net_only / base:6.3f}")
+    goal = results["fmu_sample_ctypes"] / base
+    print(f"\ngoal (FMU <= 0.5 x onnxruntime): {goal:.3f} -> {'met' if goal <= 0.5 else 'NOT met'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

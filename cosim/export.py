@@ -1,0 +1,419 @@
+"""ONNX → co-simulation FMU: the trained slip MLP as a self-contained estimator FMU (no Python, no runtime).
+
+:func:`export_estimator_fmu` reads the ONNX graph (``estimator.codegen``), generates ``network.h`` (the
+network as C with its weights) and ``estimator_config.h`` (window length P and training envelope), and
+builds ``fmu_sources/slip_estimator`` around them with :func:`cosim.build.build_fmu`. The FMU carries the
+ONNX file itself and a manifest (ONNX SHA-256, P and input layout, training input ranges, training
+summary, optislip version) in ``resources/``, the SHA-256 also in the model description, and an
+integrator's guide in ``documentation/index.html``.
+
+:func:`build_project_estimators` is what ``optislip build`` (``cosim.build.build_all``) calls: it exports the
+shipped model (``models.DEFAULT_MODEL``) as ``slip_estimator.fmu``. :func:`ensure_estimator_fmu` gives a
+cached build for any ONNX file (``cosim.build.ensure_fmus`` uses the same route for the shipped model).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import html
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
+
+from estimator import codegen
+
+Log = Callable[[str], None] | None
+
+ESTIMATOR_DIR_NAME = "slip_estimator"
+MANIFEST_NAME = "estimator_manifest.json"
+MANIFEST_FORMAT = "optislip-estimator-fmu/1"
+ONNX_RESOURCE = "model.onnx"
+LAYOUT = "interleaved: x = (lambda_1, mu_1, lambda_2, mu_2, ..., lambda_P, mu_P), oldest first"
+
+__all__ = [
+    "export_estimator_fmu",
+    "build_project_estimators",
+    "ensure_estimator_fmu",
+    "read_estimator_metadata",
+    "estimator_config_h",
+    "MANIFEST_NAME",
+]
+
+
+def _log(log: Log, msg: str) -> None:
+    if log is not None:
+        log(msg)
+
+
+def optislip_version() -> str:
+    """The installed optislip version, or the one in the source tree's pyproject.toml."""
+    try:
+        from importlib.metadata import PackageNotFoundError, version
+
+        return version("optislip")
+    except (ImportError, PackageNotFoundError):  # running from the source tree
+        import tomllib
+
+        pyproject = Path(__file__).resolve().parent.parent / "pyproject.toml"
+        try:
+            return str(tomllib.loads(pyproject.read_text())["project"]["version"])
+        except (OSError, KeyError, tomllib.TOMLDecodeError):
+            return "unknown"
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+# ------------------------------------------------------------------------------------------- metadata
+
+
+def read_estimator_metadata(onnx_path: str | os.PathLike, metadata_path: str | os.PathLike | None = None
+                            ) -> dict[str, Any] | None:
+    """The training metadata JSON of an ONNX model (``<name>.json`` beside it unless given), or None.
+
+    Raises ValueError when the JSON exists but contradicts the ONNX file (SHA-256, window length, layout).
+    """
+    onnx_path = Path(onnx_path)
+    mpath = Path(metadata_path) if metadata_path is not None else onnx_path.with_suffix(".json")
+    if not mpath.is_file():
+        if metadata_path is not None:
+            raise FileNotFoundError(f"metadata file {str(mpath)!r} does not exist")
+        return None
+    try:
+        meta = json.loads(mpath.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"metadata {str(mpath)!r} is not readable JSON: {exc}") from exc
+    if not isinstance(meta, dict):
+        raise ValueError(f"metadata {str(mpath)!r}: expected a JSON object, got {type(meta).__name__}")
+    sha = meta.get("onnx_sha256")
+    if sha is not None and sha != _sha256(onnx_path):
+        raise ValueError(f"metadata {str(mpath)!r} describes an ONNX file with SHA-256 {sha}, but "
+                         f"{str(onnx_path)!r} has {_sha256(onnx_path)}: the model and its metadata do not match")
+    return meta
+
+
+def _window_and_envelope(program: codegen.NetworkProgram, meta: dict | None, onnx_path: Path
+                         ) -> tuple[int, dict[str, list[float]] | None]:
+    """P from the ONNX input width (checked against the metadata) and the training envelope (or None)."""
+    width = program.n_inputs
+    if width % 2 or width < 2:
+        raise ValueError(f"ONNX model {str(onnx_path)!r} takes {width} inputs; an estimator takes 2P inputs "
+                         "(lambda_1, mu_1, ..., lambda_P, mu_P), an even number >= 2")
+    if program.n_outputs != 1:
+        raise ValueError(f"ONNX model {str(onnx_path)!r} gives {program.n_outputs} outputs; an estimator gives "
+                         "exactly one (the optimal slip)")
+    window = width // 2
+    if window > 512:
+        raise ValueError(f"ONNX model {str(onnx_path)!r} needs a window of P = {window} pairs; the estimator FMU "
+                         "holds at most 512 (fmu_sources/slip_estimator/model.toml, window_lam size)")
+    envelope = None
+    if meta is not None:
+        inp = meta.get("input", {})
+        pairs = inp.get("window_pairs")
+        if pairs is not None and pairs != window:
+            raise ValueError(f"metadata says P = {pairs} pairs but ONNX model {str(onnx_path)!r} takes {width} "
+                             f"inputs (P = {window}); expected 2P inputs")
+        layout = inp.get("layout")
+        if layout is not None and not ("interleaved" in layout and "oldest first" in layout):
+            raise ValueError(f"metadata input layout {layout!r} is not supported; the FMU feeds {LAYOUT!r}")
+        order = inp.get("order")
+        if order is not None and list(order) != ["lambda", "mu"]:
+            raise ValueError(f"metadata input order {order!r} is not supported; expected ['lambda', 'mu']")
+        ranges = meta.get("training_input_ranges")
+        if ranges is not None:
+            try:
+                envelope = {k: [float(ranges[k][0]), float(ranges[k][1])] for k in ("lambda", "mu")}
+            except (KeyError, TypeError, IndexError, ValueError) as exc:
+                raise ValueError(f"metadata training_input_ranges = {ranges!r}: expected "
+                                 "{'lambda': [min, max], 'mu': [min, max]}") from exc
+            for k, (lo, hi) in envelope.items():
+                if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+                    raise ValueError(f"metadata training_input_ranges[{k!r}] = {[lo, hi]}: expected finite "
+                                     "min <= max")
+    return window, envelope
+
+
+def estimator_config_h(window: int, envelope: Mapping[str, list[float]] | None) -> str:
+    """``estimator_config.h``: P and the training envelope the FMU checks (``EST_HAS_ENVELOPE`` 0: none)."""
+    lines = ["/* estimator_config.h: generated by optislip cosim/export.py; do not edit. */",
+             "#ifndef OPTISLIP_ESTIMATOR_CONFIG_H", "#define OPTISLIP_ESTIMATOR_CONFIG_H", "",
+             f"#define EST_WINDOW_PAIRS {int(window)}"]
+    if envelope is None:
+        lines.append("#define EST_HAS_ENVELOPE 0 /* no training ranges given: physical checks only */")
+    else:
+        lines.append("#define EST_HAS_ENVELOPE 1 /* training input ranges of the metadata JSON */")
+        lines.append(f"#define EST_LAMBDA_MIN {float(envelope['lambda'][0])!r}")
+        lines.append(f"#define EST_LAMBDA_MAX {float(envelope['lambda'][1])!r}")
+        lines.append(f"#define EST_MU_MIN {float(envelope['mu'][0])!r}")
+        lines.append(f"#define EST_MU_MAX {float(envelope['mu'][1])!r}")
+    lines += ["", "#endif", ""]
+    return "\n".join(lines)
+
+
+def _training_summary(meta: dict | None) -> dict[str, Any] | None:
+    if meta is None:
+        return None
+    cfg = meta.get("config", {}) or {}
+    ds, mdl, tr = cfg.get("dataset", {}), cfg.get("model", {}), cfg.get("training", {})
+    summary = {
+        "config_file": meta.get("config_file"),
+        "architecture": {"hidden": mdl.get("hidden"), "activation": mdl.get("activation")},
+        "dataset": {k: ds.get(k) for k in ("seed", "points", "window", "noise_std", "n_diag", "n_hyp", "split")
+                    if k in ds},
+        "training": {k: tr.get(k) for k in ("optimizer", "lr", "momentum", "loss", "batch_size", "epochs",
+                                            "patience", "seed") if k in tr},
+        "rmse": (meta.get("metrics") or {}).get("rmse"),
+        "onnx_parity": meta.get("onnx_parity"),
+        "versions": meta.get("versions"),
+    }
+    return summary
+
+
+# ------------------------------------------------------------------------------------------- documentation
+
+
+def _documentation(identifier: str, fmi_version: int, manifest: dict, model: Any, program: codegen.NetworkProgram
+                   ) -> str:
+    esc = html.escape
+    rows = []
+    for v in model.variables:
+        rng = ""
+        if "min" in v or "max" in v:
+            rng = f"[{v.get('min', '-inf')}, {v.get('max', 'inf')}]"
+        rows.append("<tr>" + "".join(f"<td>{esc(str(c))}</td>" for c in (
+            v["name"], v["vr"], v["type"], v["causality"], v["variability"], v.get("start", ""), v.get("unit", ""),
+            rng, v.get("description", ""))) + "</tr>")
+    env = manifest["envelope"]
+    if env is None:
+        env_text = ("No training ranges were given with the model, so only physical checks apply: "
+                    "every pair of the window must have 0 &le; &lambda; &le; 1 and &mu; &ge; 0.")
+    else:
+        env_text = (f"Every pair of the window must lie inside the training input ranges: "
+                    f"{env['lambda'][0]:.6g} &le; &lambda; &le; {env['lambda'][1]:.6g} and "
+                    f"{env['mu'][0]:.6g} &le; &mu; &le; {env['mu'][1]:.6g}.")
+    ts = manifest.get("training_summary") or {}
+    prov_rows = [("ONNX file", f"resources/{ONNX_RESOURCE} (original name {manifest['onnx_source_name']})"),
+                 ("ONNX SHA-256", manifest["onnx_sha256"]),
+                 ("network", "; ".join(program.summary())),
+                 ("precision", f"{program.c_type} ({manifest['network']['parameters']} parameters)"),
+                 ("optislip version", manifest["optislip_version"]),
+                 ("manifest", f"resources/{MANIFEST_NAME}")]
+    if ts:
+        prov_rows += [("training config", str(ts.get("config_file"))),
+                      ("architecture", json.dumps(ts.get("architecture"))),
+                      ("dataset", json.dumps(ts.get("dataset"))),
+                      ("training", json.dumps(ts.get("training"))),
+                      ("RMSE (from the training run)", json.dumps(ts.get("rmse")))]
+    else:
+        prov_rows.append(("training", "no metadata JSON was found beside the ONNX file"))
+    prov = "\n".join(f"<tr><th>{esc(k)}</th><td><code>{esc(str(v))}</code></td></tr>" for k, v in prov_rows)
+    P = manifest["window_pairs"]
+    return f"""<!DOCTYPE html>
+<html><head><meta charset="utf-8"><title>{esc(identifier)}: optimal-slip estimator FMU</title>
+<style>body{{font-family:sans-serif;margin:2em;max-width:75em}}table{{border-collapse:collapse}}
+td,th{{border:1px solid #999;padding:2px 6px;text-align:left;vertical-align:top}}code{{word-break:break-all}}</style>
+</head><body>
+<h1>{esc(identifier)}: optimal-slip estimator (FMI {fmi_version}.0 co-simulation)</h1>
+<p>{esc(model.description)}</p>
+<p>The neural network runs as C code generated from the ONNX file (its weights compiled in, {program.c_type}
+precision): the FMU needs no Python, no ONNX Runtime and no other library; it allocates no memory and does
+no I/O while stepping. The C sources are in <code>sources/</code>; the ONNX file itself and a manifest are in
+<code>resources/</code>.</p>
+
+<h2>Signals and conventions</h2>
+<ul>
+<li>SI units throughout; slip and friction are dimensionless (unit "1").</li>
+<li><code>v_meas</code>: vehicle (ground) speed &ge; 0, m/s (aircraft: INS/GPS or an unbraked wheel).</li>
+<li><code>omega_meas</code>: angular speed of the braked wheel &ge; 0, rad/s.</li>
+<li><code>brake_torque</code>: the brake torque T<sub>w</sub> &ge; 0 actually applied to the wheel, N.m,
+positive when braking, set at each communication point and held over the following step.</li>
+<li>Slip &lambda; = (v &minus; r&omega;)/v (0 = free rolling, 1 = locked wheel).</li>
+<li>Friction from the wheel equation: &mu; = (J d&omega;/dt + T&#772;<sub>w</sub>) / (r M g), with
+d&omega;/dt the backward difference of &omega; between samples (low-passed with time constant
+<code>derivative_tau</code> if &gt; 0) and T&#772;<sub>w</sub> the mean applied torque since the previous sample.
+<code>mass</code>, <code>inertia</code>, <code>radius</code> and <code>g</code> must describe the braked wheel.</li>
+<li>Network input: the last P = {P} pairs, {esc(LAYOUT)}; output: the optimal slip &lambda;*.</li>
+</ul>
+
+<h2>Sampling (<code>sample_period</code>)</h2>
+<p>Samples are due at the instants n&middot;T<sub>s</sub> (n = 0, 1, 2, &hellip;; T<sub>s</sub> =
+<code>sample_period</code>). A sample is taken at the first communication point t &ge; n&middot;T<sub>s</sub>
+(within 10<sup>&minus;9</sup> T<sub>s</sub>), at most one per communication point; the schedule stays anchored to
+n&middot;T<sub>s</sub>, so it never drifts. At that point the sample uses the inputs set there: it is taken when the
+outputs are first read after the inputs were set, or at the start of <code>doStep</code>, whichever comes
+first. Between samples all outputs hold their values.</p>
+<ul>
+<li>Communication step smaller than T<sub>s</sub> (e.g. 0.1 ms with T<sub>s</sub> = 1 ms): one sample every
+T<sub>s</sub>, outputs held in between.</li>
+<li>Step equal to T<sub>s</sub>: one sample per communication point.</li>
+<li>Step larger than T<sub>s</sub> (e.g. 5 ms): one sample per communication point (the instants in between
+are skipped; the derivative and the mean torque use the actual time between samples). The window then spans
+P communication steps, not P&middot;T<sub>s</sub>, which is not what the network was trained on: prefer a step
+&le; T<sub>s</sub>.</li>
+<li>Step not dividing T<sub>s</sub> (e.g. 0.7 ms): the sample is taken at the first point after each instant;
+the time between samples varies (0.7 or 1.4 ms here) and is used exactly.</li>
+</ul>
+<p>No sample is taken while <code>v_meas</code> &lt; <code>min_speed</code> (the outputs hold). The first sample
+(and the first after unusable inputs) only initialises the derivative: P + 1 samples fill the window.</p>
+
+<h2>Validity and fallback</h2>
+<p><code>valid</code> is true when <code>slip_opt_hat</code> is the network's estimate, i.e. all of:</p>
+<ol><li>the window holds P pairs (<code>window_fill</code> = P);</li>
+<li>the latest sample had usable inputs (finite, v &ge; 0, &omega; &ge; 0, mean T<sub>w</sub> &ge; 0);</li>
+<li>the window lies inside the training envelope. {env_text}</li></ol>
+<p>Otherwise <code>slip_opt_hat</code> = <code>fallback_slip_opt</code>. A valid estimate is clamped to
+[<code>slip_opt_min</code>, <code>slip_opt_max</code>]. Unusable inputs (NaN, Inf, negative) never enter the
+window: the sample is dropped, a warning is logged (category logStatusWarning), the call returns Warning, and
+the inversion restarts from the next usable sample; the window itself is kept. The FMU never crashes on such
+inputs.</p>
+
+<h2>State</h2>
+<p>The whole state, the window included, is one pointer-free block: get/set FMU state and serialization work,
+also across processes.</p>
+
+<h2>Variables</h2>
+<table><tr><th>name</th><th>vr</th><th>type</th><th>causality</th><th>variability</th><th>start</th>
+<th>unit</th><th>range</th><th>description</th></tr>
+{chr(10).join(rows)}
+</table>
+
+<h2>Provenance</h2>
+<table>
+{prov}
+</table>
+</body></html>
+"""
+
+
+# ------------------------------------------------------------------------------------------- export
+
+
+def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLike | None = None,
+                         fmi_version: int = 2, identifier: str | None = "slip_estimator", log: Log = print,
+                         *, metadata_path: str | os.PathLike | None = None) -> Path:
+    """Export an MLP-shaped ONNX model as a self-contained estimator FMU; return the FMU path.
+
+    Parameters:
+        onnx_path: the model; input ``[N, 2P]`` (interleaved lambda/mu pairs, oldest first), one output.
+        out_path: the ``.fmu`` to write (default ``./<identifier>.fmu``).
+        fmi_version: 2 or 3.
+        identifier: the FMU's model identifier (a C identifier; default ``slip_estimator``).
+        log: progress lines (None: silent).
+        metadata_path: the training metadata JSON (default: ``<onnx name>.json`` beside the model, if any);
+            it gives the training input ranges (the validity envelope) and the provenance.
+
+    Raises ``codegen.UnsupportedModelError`` (naming node and operator) for graphs other than MLPs,
+    ``ValueError`` for a wrong input width or metadata that contradicts the model.
+    """
+    from cosim import build
+
+    if fmi_version not in (2, 3):
+        raise ValueError(f"fmi_version = {fmi_version!r}: expected 2 or 3")
+    identifier = identifier or "slip_estimator"
+    if not identifier.isidentifier() or not identifier.isascii():
+        raise ValueError(f"identifier = {identifier!r}: expected a C identifier (letters, digits, underscores)")
+    onnx_path = Path(onnx_path)
+    if not onnx_path.is_file():
+        raise FileNotFoundError(f"ONNX model {str(onnx_path)!r} does not exist")
+    out_path = Path(out_path) if out_path is not None else Path.cwd() / f"{identifier}.fmu"
+    if out_path.suffix != ".fmu":
+        raise ValueError(f"out_path = {str(out_path)!r}: expected a file name ending in .fmu")
+
+    _log(log, f"export: reading {onnx_path}")
+    program = codegen.lower_model(onnx_path)
+    meta = read_estimator_metadata(onnx_path, metadata_path)
+    window, envelope = _window_and_envelope(program, meta, onnx_path)
+    sha = _sha256(onnx_path)
+    network_h = codegen.generate_c(onnx_path, prefix="network")
+    _log(log, f"export: {'; '.join(program.summary())}; P = {window}, {program.c_type}, "
+              f"{program.n_parameters} parameters, envelope {'from metadata' if envelope else 'physical only'}")
+
+    model_dir = Path(__file__).resolve().parent.parent / "fmu_sources" / ESTIMATOR_DIR_NAME
+    model = build.load_model(model_dir)
+    manifest = {
+        "format": MANIFEST_FORMAT,
+        "identifier": identifier,
+        "fmi_version": f"{fmi_version}.0",
+        "onnx_file": f"resources/{ONNX_RESOURCE}",
+        "onnx_source_name": onnx_path.name,
+        "onnx_sha256": sha,
+        "window_pairs": window,
+        "input_width": program.n_inputs,
+        "input_layout": LAYOUT,
+        "input_order": ["lambda", "mu"],
+        "training_input_ranges": (meta or {}).get("training_input_ranges"),
+        "envelope": envelope,
+        "training_summary": _training_summary(meta),
+        "network": {"steps": program.summary(), "precision": program.c_type, "parameters": program.n_parameters,
+                    "opset": program.opset, "producer": program.producer, "generator": "optislip estimator.codegen"},
+        "optislip_version": optislip_version(),
+    }
+    docs = {"index.html": _documentation(identifier, fmi_version, manifest, model, program)}
+    resources: dict[str, Any] = {ONNX_RESOURCE: onnx_path,
+                                 MANIFEST_NAME: json.dumps(manifest, indent=2, allow_nan=False) + "\n"}
+    if meta is not None:
+        resources["model_metadata.json"] = json.dumps(meta, indent=2) + "\n"
+    annotation = (f'<Estimator onnxSha256="{sha}" windowPairs="{window}" inputWidth="{program.n_inputs}" '
+                  f'layout="lambda_1,mu_1,...,lambda_P,mu_P oldest first" precision="{program.c_type}" '
+                  f'manifest="resources/{MANIFEST_NAME}" optislipVersion="{html.escape(optislip_version())}"/>')
+    description = f"{model.description}. ONNX model {onnx_path.name}, SHA-256 {sha}, P = {window}."
+    path = build.build_fmu(model_dir, out_path, fmi_version, identifier=identifier,
+                           generated_sources={"network.h": network_h,
+                                              "estimator_config.h": estimator_config_h(window, envelope)},
+                           resources=resources, documentation=docs, annotations={"optislip": annotation},
+                           description=description, log=log)
+    return path
+
+
+def build_project_estimators(out_dir: str | os.PathLike, fmi_versions: Iterable[int] = (2, 3), log: Log = print
+                             ) -> dict[tuple[str, int], Path]:
+    """Export the shipped model (``models.DEFAULT_MODEL``) as ``<out_dir>/fmi<v>/slip_estimator.fmu``."""
+    from models import DEFAULT_MODEL
+
+    if not Path(DEFAULT_MODEL).is_file():
+        raise FileNotFoundError(f"the shipped estimator model {str(DEFAULT_MODEL)!r} does not exist; train it with "
+                                "`optislip train` (see README)")
+    out: dict[tuple[str, int], Path] = {}
+    for v in fmi_versions:
+        out[(ESTIMATOR_DIR_NAME, v)] = export_estimator_fmu(
+            DEFAULT_MODEL, Path(out_dir) / f"fmi{v}" / f"{ESTIMATOR_DIR_NAME}.fmu", v, ESTIMATOR_DIR_NAME, log)
+    return out
+
+
+def ensure_estimator_fmu(onnx_path: str | os.PathLike | None = None, fmi_version: int = 2,
+                         cache_dir: str | os.PathLike | None = None, *, identifier: str = "slip_estimator",
+                         log: Log = None) -> Path:
+    """A cached export of ``onnx_path`` (default: the shipped model), rebuilt when anything it depends on
+    changes (ONNX file, its metadata, the estimator sources, framework, generator, compiler)."""
+    from cosim import build
+
+    if onnx_path is None:
+        from models import DEFAULT_MODEL
+
+        onnx_path = DEFAULT_MODEL
+    onnx_path = Path(onnx_path)
+    if not onnx_path.is_file():
+        raise FileNotFoundError(f"ONNX model {str(onnx_path)!r} does not exist")
+    h = hashlib.sha256()
+    h.update(build.source_hash(ESTIMATOR_DIR_NAME, fmi_version).encode())
+    h.update(identifier.encode() + b"\0" + _sha256(onnx_path).encode())
+    meta = onnx_path.with_suffix(".json")
+    if meta.is_file():
+        h.update(meta.read_bytes())
+    cache = Path(cache_dir) if cache_dir is not None else build.default_cache_dir()
+    target = cache / f"fmi{fmi_version}" / f"{identifier}-{h.hexdigest()[:20]}.fmu"
+    if not target.is_file():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        # build beside the target and rename: concurrent callers never see a partial file
+        with tempfile.TemporaryDirectory(prefix="optislip-export-", dir=target.parent) as tmp:
+            built = export_estimator_fmu(onnx_path, Path(tmp) / f"{identifier}.fmu", fmi_version, identifier, log)
+            os.replace(built, target)
+    return target

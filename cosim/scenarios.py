@@ -1,0 +1,458 @@
+"""Braking scenarios: TOML files and the paper's 15 built-in scenarios.
+
+A scenario is a surface schedule (up to 8 segments, one friction family), the initial speed, the pilot's
+brake request, the communication step, the vehicle and the sensor noise. A file looks like::
+
+    name = "D-W-S"
+    v0 = 80.0                    # m/s (default 80)
+    brake_request = 11000.0      # N m, the pilot's Tb (optional, defaults below)
+    step = 0.001                 # s, communication step (optional, default 1 ms)
+    stop_speed = 1.0             # m/s, the run ends below it (optional, default 1)
+    t_max = 300.0                # s, a run that has not stopped by then is an error (optional)
+    [vehicle]                    # optional: mass (kg), inertia (kg m2), radius (m), g (m/s2)
+    mass = 1600.0
+    [sensors]                    # optional: speed_noise_std (m/s), wheel_speed_noise_std (rad/s), seed
+    [[segments]]
+    surface = "dry_asphalt"      # a named surface, or burckhardt = [c1, c2, c3],
+    until_time = 2.0             #   or magic_formula = { B = 10.0, C = 1.9, D = 1.0, E = 0.97 }
+    [[segments]]                 # each segment but the last ends at until_time (s) or until_distance (m)
+    burckhardt = [0.857, 33.822, 0.347]
+    until_distance = 300.0
+    [[segments]]
+    surface = "snow"
+
+Validation is strict: every problem in a file is collected and reported in one ``ScenarioError`` that
+names each key; nothing runs on a broken file.
+
+Built-in scenarios (the paper's Section IV): ``D``, ``W``, ``S`` and the twelve three-surface sequences
+such as ``D-S-D`` (D dry asphalt, W wet asphalt, S snow). A sequence switches surface at t = 2 s and at
+t = 4 s after brake onset (brake onset is t = 0, the start of the run), as time-ended runway segments.
+
+Default brake request Tb (when the scenario gives none), with the steady torque that holds slip λ on a
+surface of peak (λ*, μ*): Tw = μ* g (r M + J (1 − λ*)/r) (from J ω̇ = r μ M g − Tw with
+ω = v (1 − λ)/r and v̇ = −μ g):
+- open loop (controller ``none``): the steady torque that holds the initial surface's λ* — the paper's
+  "best performance for the initial surface";
+- closed loop (``pi``, ``smc``): twice the steady torque at the dry-asphalt peak for the scenario's
+  vehicle (≈ 11 kN m for the paper's), so that the controller has authority on every surface.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Union
+
+from estimator.friction import SURFACES, Burckhardt, MagicFormula, get_surface
+from estimator.reference import Vehicle
+
+FrictionCurve = Union[Burckhardt, MagicFormula]
+
+#: The largest number of segments the runway FMU holds.
+MAX_SEGMENTS = 8
+#: Letters of the paper's scenario names.
+PAPER_SURFACES: dict[str, str] = {"D": "dry_asphalt", "W": "wet_asphalt", "S": "snow"}
+#: Switching instants of the built-in three-surface scenarios, s after brake onset.
+PAPER_SWITCH_TIMES: tuple[float, float] = (2.0, 4.0)
+#: The paper's 15 scenarios in the order of its Tables II and III.
+PAPER_SCENARIOS: tuple[str, ...] = (
+    "D", "W", "S", "D-S-D", "S-D-S", "W-D-W", "D-W-D", "W-S-W",
+    "S-W-S", "S-W-D", "W-D-S", "D-S-W", "S-D-W", "W-S-D", "D-W-S",
+)
+
+CONTROLLERS: tuple[str, ...] = ("none", "pi", "smc")
+
+_TOP_KEYS = {"name", "v0", "brake_request", "step", "stop_speed", "t_max", "vehicle", "sensors", "segments"}
+_VEHICLE_KEYS = {"mass", "inertia", "radius", "g"}
+_SENSOR_KEYS = {"speed_noise_std", "wheel_speed_noise_std", "seed"}
+_SEGMENT_KEYS = {"surface", "burckhardt", "magic_formula", "until_time", "until_distance"}
+_MF_KEYS = ("B", "C", "D", "E")
+
+
+class ScenarioError(ValueError):
+    """A scenario file or definition with problems; ``problems`` lists each one with its key."""
+
+    def __init__(self, source: str, problems: list[str]) -> None:
+        self.source = source
+        self.problems = list(problems)
+        lines = "\n".join(f"  - {p}" for p in self.problems)
+        super().__init__(f"invalid scenario {source}: {len(self.problems)} problem(s):\n{lines}")
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One runway segment: a friction curve in force until a time (s) or a distance (m), or to the end."""
+
+    friction: FrictionCurve
+    until_time: float | None = None
+    until_distance: float | None = None
+    surface: str | None = None  # the surface name when the segment was given by name
+
+    @property
+    def end_kind(self) -> int:
+        """The runway's ``seg{i}_end_kind`` code: 0 none (last), 1 time, 2 distance."""
+        if self.until_time is not None:
+            return 1
+        if self.until_distance is not None:
+            return 2
+        return 0
+
+    @property
+    def end(self) -> float:
+        """The runway's ``seg{i}_end`` value (s or m; 0 for the last segment)."""
+        if self.until_time is not None:
+            return float(self.until_time)
+        if self.until_distance is not None:
+            return float(self.until_distance)
+        return 0.0
+
+
+@dataclass(frozen=True)
+class Sensors:
+    """Sensor noise of the plant's measured outputs (standard deviations; seed of the deterministic noise)."""
+
+    speed_noise_std: float = 0.0  # m/s
+    wheel_speed_noise_std: float = 0.0  # rad/s
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A braking scenario (see the module docstring)."""
+
+    name: str
+    segments: tuple[Segment, ...]
+    v0: float = 80.0
+    brake_request: float | None = None  # N m; None → ``default_brake_request(controller)``
+    step: float = 1e-3
+    stop_speed: float = 1.0
+    t_max: float = 300.0
+    vehicle: Vehicle = field(default_factory=Vehicle)
+    sensors: Sensors = field(default_factory=Sensors)
+    source: str | None = None  # the file it came from, if any
+
+    def __post_init__(self) -> None:
+        problems = _check_values(self)
+        if problems:
+            raise ScenarioError(self.source or repr(self.name), problems)
+
+    @property
+    def friction_model(self) -> int:
+        """The plant's ``friction_model`` (0 Burckhardt, 1 Magic Formula); one family per scenario."""
+        return self.segments[0].friction.model
+
+    def brake_torque_request(self, controller: str) -> float:
+        """The pilot's Tb for ``controller`` (``none``, ``pi``, ``smc``): the file's value or the default."""
+        if self.brake_request is not None:
+            return float(self.brake_request)
+        return default_brake_request(self, controller)
+
+    def surface_at(self, t: float, x: float) -> FrictionCurve:
+        """The friction curve in force at time ``t`` (s) and position ``x`` (m) for a forward-moving run.
+
+        Mirrors the runway FMU for a monotone run: segment i ends once t ≥ its end time or x ≥ its end
+        distance (the index only moves forward; for a run t and x only grow, so this stateless form agrees).
+        """
+        for seg in self.segments:
+            if seg.until_time is not None and t >= seg.until_time:
+                continue
+            if seg.until_distance is not None and x >= seg.until_distance:
+                continue
+            return seg.friction
+        return self.segments[-1].friction
+
+    def with_(self, **changes: Any) -> "Scenario":
+        """A copy with fields replaced (validated again)."""
+        return replace(self, **changes)
+
+
+def steady_torque(friction: FrictionCurve, vehicle: Vehicle) -> float:
+    """The wheel torque (N m) that holds the slip at the curve's peak: μ* g (r M + J (1 − λ*)/r)."""
+    lam, mu = friction.peak()
+    return float(mu * vehicle.g * (vehicle.radius * vehicle.mass + vehicle.inertia * (1.0 - lam) / vehicle.radius))
+
+
+def default_brake_request(scenario: Scenario, controller: str) -> float:
+    """Default Tb (N m): open loop, the initial surface's steady peak torque; closed loop, twice dry asphalt's."""
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
+    if controller == "none":
+        return steady_torque(scenario.segments[0].friction, scenario.vehicle)
+    return 2.0 * steady_torque(get_surface("dry_asphalt"), scenario.vehicle)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Built-in scenarios
+
+
+def paper_scenario(name: str) -> Scenario:
+    """One of the paper's 15 scenarios (``D``, ``W``, ``S``, ``D-S-D``, ...), switching at 2 s and 4 s."""
+    letters = name.split("-")
+    if name not in PAPER_SCENARIOS:
+        raise ValueError(f"unknown built-in scenario {name!r}; built-in: {', '.join(PAPER_SCENARIOS)}")
+    segments = []
+    for i, letter in enumerate(letters):
+        surface = PAPER_SURFACES[letter]
+        until = PAPER_SWITCH_TIMES[i] if i < len(letters) - 1 else None
+        segments.append(Segment(get_surface(surface), until_time=until, surface=surface))
+    return Scenario(name=name, segments=tuple(segments))
+
+
+def builtin_names() -> tuple[str, ...]:
+    """Names of the built-in scenarios."""
+    return PAPER_SCENARIOS
+
+
+# --------------------------------------------------------------------------------------------------------
+# Files
+
+
+def load_scenario(spec: "str | Path | Scenario") -> Scenario:
+    """A scenario from a built-in name, a TOML file path, or a ``Scenario`` (returned as is).
+
+    Raises ``ScenarioError`` (a ``ValueError``) listing every problem of a broken file, ``ValueError`` for
+    a name that is neither built in nor an existing file.
+    """
+    if isinstance(spec, Scenario):
+        return spec
+    if isinstance(spec, str) and spec in PAPER_SCENARIOS:
+        return paper_scenario(spec)
+    path = Path(spec)
+    if path.is_file():
+        return scenario_from_file(path)
+    raise ValueError(
+        f"scenario {str(spec)!r} is neither a built-in name ({', '.join(PAPER_SCENARIOS)}) nor an existing file"
+    )
+
+
+def scenario_from_file(path: str | Path) -> Scenario:
+    """Parse and validate a TOML scenario file (see the module docstring)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(str(path), [f"not valid TOML: {exc}"]) from None
+    return scenario_from_dict(data, source=str(path), default_name=path.stem)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_name: str = "scenario") -> Scenario:
+    """Validate a parsed scenario table; one ``ScenarioError`` lists every problem with its key."""
+    problems: list[str] = []
+    if not isinstance(data, dict):
+        raise ScenarioError(source, [f"a scenario must be a table, got {type(data).__name__}"])
+    for key in sorted(set(data) - _TOP_KEYS):
+        problems.append(f"{key}: unknown key (known: {', '.join(sorted(_TOP_KEYS))})")
+
+    name = data.get("name", default_name)
+    if not isinstance(name, str) or not name:
+        problems.append(f"name: must be a non-empty string, got {name!r}")
+        name = default_name
+
+    def positive(key: str, table: dict[str, Any], prefix: str = "") -> float | None:
+        if key not in table:
+            return None
+        value = table[key]
+        if not _is_number(value) or value <= 0:
+            problems.append(f"{prefix}{key}: must be a positive number, got {value!r}")
+            return None
+        return float(value)
+
+    def non_negative(key: str, table: dict[str, Any], prefix: str) -> float | None:
+        if key not in table:
+            return None
+        value = table[key]
+        if not _is_number(value) or value < 0:
+            problems.append(f"{prefix}{key}: must be a number >= 0, got {value!r}")
+            return None
+        return float(value)
+
+    top: dict[str, Any] = {}
+    for key in ("v0", "brake_request", "step", "stop_speed", "t_max"):
+        value = positive(key, data)
+        if value is not None:
+            top[key] = value
+    if "v0" in top and top["v0"] <= top.get("stop_speed", 1.0):
+        problems.append(f"v0: must exceed stop_speed ({top.get('stop_speed', 1.0)}), got {top['v0']!r}")
+
+    vehicle = Vehicle()
+    if "vehicle" in data:
+        table = data["vehicle"]
+        if not isinstance(table, dict):
+            problems.append(f"vehicle: must be a table, got {table!r}")
+        else:
+            for key in sorted(set(table) - _VEHICLE_KEYS):
+                problems.append(f"vehicle.{key}: unknown key (known: {', '.join(sorted(_VEHICLE_KEYS))})")
+            values = {k: positive(k, table, "vehicle.") for k in _VEHICLE_KEYS if k in table}
+            vehicle = replace(vehicle, **{k: v for k, v in values.items() if v is not None})
+
+    sensors = Sensors()
+    if "sensors" in data:
+        table = data["sensors"]
+        if not isinstance(table, dict):
+            problems.append(f"sensors: must be a table, got {table!r}")
+        else:
+            for key in sorted(set(table) - _SENSOR_KEYS):
+                problems.append(f"sensors.{key}: unknown key (known: {', '.join(sorted(_SENSOR_KEYS))})")
+            changes: dict[str, Any] = {}
+            for key in ("speed_noise_std", "wheel_speed_noise_std"):
+                value = non_negative(key, table, "sensors.")
+                if value is not None:
+                    changes[key] = value
+            if "seed" in table:
+                seed = table["seed"]
+                if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**31:
+                    problems.append(f"sensors.seed: must be an integer in [0, 2**31), got {seed!r}")
+                else:
+                    changes["seed"] = seed
+            sensors = replace(sensors, **changes)
+
+    segments: list[Segment] = []
+    raw_segments = data.get("segments")
+    if raw_segments is None:
+        problems.append("segments: missing (at least one [[segments]] table is required)")
+    elif not isinstance(raw_segments, list) or not raw_segments:
+        problems.append(f"segments: must be a non-empty array of tables, got {raw_segments!r}")
+    else:
+        if len(raw_segments) > MAX_SEGMENTS:
+            problems.append(f"segments: at most {MAX_SEGMENTS} segments (the runway's size), got {len(raw_segments)}")
+        last = len(raw_segments) - 1
+        for i, seg in enumerate(raw_segments):
+            parsed = _parse_segment(seg, i, i == last, problems)
+            if parsed is not None:
+                segments.append(parsed)
+        if len(segments) == len(raw_segments):
+            _check_schedule(segments, problems)
+
+    if problems:
+        raise ScenarioError(source, problems)
+    return Scenario(name=name, segments=tuple(segments), vehicle=vehicle, sensors=sensors, source=source, **top)
+
+
+def _parse_segment(seg: Any, i: int, is_last: bool, problems: list[str]) -> Segment | None:
+    prefix = f"segments[{i}]."
+    if not isinstance(seg, dict):
+        problems.append(f"segments[{i}]: must be a table, got {seg!r}")
+        return None
+    ok = True
+    for key in sorted(set(seg) - _SEGMENT_KEYS):
+        problems.append(f"{prefix}{key}: unknown key (known: {', '.join(sorted(_SEGMENT_KEYS))})")
+        ok = False
+    given = [k for k in ("surface", "burckhardt", "magic_formula") if k in seg]
+    friction: FrictionCurve | None = None
+    if len(given) != 1:
+        problems.append(
+            f"{prefix}surface: give exactly one of surface, burckhardt, magic_formula"
+            f" (got {', '.join(given) if given else 'none'})"
+        )
+        ok = False
+    elif given[0] == "surface":
+        try:
+            friction = get_surface(seg["surface"])
+        except ValueError:
+            problems.append(f"{prefix}surface: unknown surface {seg['surface']!r} (known: {', '.join(SURFACES)})")
+            ok = False
+    elif given[0] == "burckhardt":
+        value = seg["burckhardt"]
+        if not isinstance(value, list) or len(value) != 3 or not all(_is_number(v) for v in value):
+            problems.append(f"{prefix}burckhardt: must be [c1, c2, c3] (three finite numbers), got {value!r}")
+            ok = False
+        else:
+            try:
+                friction = Burckhardt(*(float(v) for v in value))
+            except ValueError as exc:
+                problems.append(f"{prefix}burckhardt: {exc}")
+                ok = False
+    else:
+        value = seg["magic_formula"]
+        if not isinstance(value, dict) or set(value) != set(_MF_KEYS) or not all(_is_number(v) for v in value.values()):
+            problems.append(
+                f"{prefix}magic_formula: must be a table with the numbers B, C, D, E and nothing else, got {value!r}"
+            )
+            ok = False
+        else:
+            try:
+                friction = MagicFormula(*(float(value[k]) for k in _MF_KEYS))
+            except ValueError as exc:
+                problems.append(f"{prefix}magic_formula: {exc}")
+                ok = False
+
+    ends = [k for k in ("until_time", "until_distance") if k in seg]
+    until_time = until_distance = None
+    if is_last:
+        if ends:
+            problems.append(f"{prefix}{ends[0]}: the last segment lasts to the end and takes no until_time/until_distance")
+            ok = False
+    elif len(ends) != 1:
+        problems.append(
+            f"{prefix}until_time: every segment but the last needs exactly one of until_time, until_distance"
+            f" (got {', '.join(ends) if ends else 'neither'})"
+        )
+        ok = False
+    else:
+        value = seg[ends[0]]
+        if not _is_number(value) or value <= 0:
+            problems.append(f"{prefix}{ends[0]}: must be a positive number, got {value!r}")
+            ok = False
+        elif ends[0] == "until_time":
+            until_time = float(value)
+        else:
+            until_distance = float(value)
+    if not ok or friction is None:
+        return None
+    return Segment(friction, until_time=until_time, until_distance=until_distance, surface=seg.get("surface"))
+
+
+def _check_schedule(segments: list[Segment], problems: list[str]) -> None:
+    """Ends increase within each kind; one friction family."""
+    families = {s.friction.model for s in segments}
+    if len(families) > 1:
+        problems.append(
+            "segments: all segments must use one friction family (Burckhardt, or Magic Formula), the plant's"
+            " friction_model is fixed for a run"
+        )
+    for kind, attr in (("until_time", "until_time"), ("until_distance", "until_distance")):
+        previous: tuple[int, float] | None = None
+        for i, seg in enumerate(segments):
+            value = getattr(seg, attr)
+            if value is None:
+                continue
+            if previous is not None and value <= previous[1]:
+                problems.append(
+                    f"segments[{i}].{kind}: ends must increase, got {value!r} after segments[{previous[0]}].{kind}"
+                    f" = {previous[1]!r}"
+                )
+            previous = (i, value)
+
+
+def _check_values(s: Scenario) -> list[str]:
+    """Checks of a constructed Scenario (also guards scenarios built in code)."""
+    problems = []
+    for key in ("v0", "step", "stop_speed", "t_max"):
+        value = getattr(s, key)
+        if not _is_number(value) or value <= 0:
+            problems.append(f"{key}: must be a positive number, got {value!r}")
+    if s.brake_request is not None and (not _is_number(s.brake_request) or s.brake_request <= 0):
+        problems.append(f"brake_request: must be a positive number, got {s.brake_request!r}")
+    if not s.segments:
+        problems.append("segments: at least one segment is required")
+    elif len(s.segments) > MAX_SEGMENTS:
+        problems.append(f"segments: at most {MAX_SEGMENTS} segments, got {len(s.segments)}")
+    elif len({seg.friction.model for seg in s.segments}) > 1:
+        problems.append("segments: all segments must use one friction family")
+    elif s.segments[-1].end_kind != 0 or any(seg.end_kind == 0 for seg in s.segments[:-1]):
+        problems.append("segments: every segment but the last needs an end, the last none")
+    for key in ("mass", "inertia", "radius", "g"):
+        value = getattr(s.vehicle, key)
+        if not _is_number(value) or value <= 0:
+            problems.append(f"vehicle.{key}: must be a positive number, got {value!r}")
+    return problems
+
+
+ScenarioLike = Union[str, Path, Scenario]
+SurfaceSchedule = Callable[[float, float], FrictionCurve]

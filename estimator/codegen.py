@@ -1,0 +1,745 @@
+"""ONNX graph → self-contained C inference code for MLP-shaped networks.
+
+The estimator FMU runs the network as generated C (no ONNX Runtime, no heap, no I/O): this module reads
+an ONNX file with the ``onnx`` package, lowers its graph to a short list of dense / element-wise steps
+and prints them as one header, ``network.h``, holding the weights as ``static const`` arrays in the
+model's precision and the function ``network_forward(in, out)``.
+
+Supported operators (what an MLP export produces): Gemm (transA, transB, alpha, beta), MatMul, Add,
+Sub, Mul, Div (one operand a constant: input normalisation, biases), Relu, LeakyRelu, Tanh, Sigmoid,
+Identity, Flatten and Reshape (only when they keep the batch axis apart). Anything else, a weight that
+is not an initializer / Constant, more than one graph input or output, or a non-float type is refused
+with an error naming the node and its operator. ``validate_model`` returns the same findings as a list
+of readable problems instead of raising.
+
+Only ``onnx`` and ``numpy`` are imported (the estimator package never depends on the co-simulation side).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Union
+
+import numpy as np
+import onnx
+from onnx import numpy_helper
+
+__all__ = [
+    "SUPPORTED_OPS",
+    "UnsupportedModelError",
+    "Step",
+    "NetworkProgram",
+    "lower_model",
+    "validate_model",
+    "generate_c",
+    "run_program",
+]
+
+#: Operators the code generator understands.
+SUPPORTED_OPS: tuple[str, ...] = (
+    "Gemm", "MatMul", "Add", "Sub", "Mul", "Div", "Relu", "LeakyRelu", "Tanh", "Sigmoid",
+    "Identity", "Flatten", "Reshape", "Constant",
+)
+
+_ELEMENTWISE_BINARY = ("Add", "Sub", "Mul", "Div")
+_UNARY = ("Relu", "LeakyRelu", "Tanh", "Sigmoid")
+_FLOAT_TYPES = {onnx.TensorProto.FLOAT: np.float32, onnx.TensorProto.DOUBLE: np.float64}
+
+#: Batch sizes used to tell the batch axis from feature axes: a dim that is 1 at batch 1 and 7 at
+#: batch 7 is the batch axis, a dim that is the same at both is a feature axis, anything else mixes them.
+_B1, _B7 = 1, 7
+
+ModelLike = Union[str, Path, bytes, onnx.ModelProto]
+
+
+class UnsupportedModelError(ValueError):
+    """The ONNX graph cannot be turned into C code; the message lists every problem found."""
+
+    def __init__(self, problems: list[str]):
+        self.problems = list(problems)
+        super().__init__("unsupported ONNX model:\n  - " + "\n  - ".join(self.problems))
+
+
+class _NodeError(Exception):
+    """Internal: one problem found while lowering a node."""
+
+
+@dataclass(frozen=True)
+class Step:
+    """One step of the lowered program, acting on the flat batch-1 activation vector.
+
+    kind: "dense" (y = x @ weight + bias, weight shaped (n_in, n_out)), "binary" (element-wise with a
+    constant vector ``const``; ``op`` in add/sub/rsub/mul/div/rdiv, where rsub = c - x and rdiv = c / x),
+    "relu", "leaky_relu" (slope ``alpha``), "tanh", "sigmoid".
+    """
+
+    kind: str
+    n_in: int
+    n_out: int
+    node: str
+    weight: np.ndarray | None = None
+    bias: np.ndarray | None = None
+    op: str = ""
+    const: np.ndarray | None = None
+    alpha: float = 0.0
+
+
+@dataclass
+class NetworkProgram:
+    """A lowered network: a chain of :class:`Step` from the graph input to the graph output."""
+
+    dtype: type  # np.float32 or np.float64
+    n_inputs: int
+    n_outputs: int
+    input_name: str
+    output_name: str
+    input_shape: tuple
+    output_shape: tuple
+    steps: list[Step] = field(default_factory=list)
+    opset: int = 0
+    producer: str = ""
+
+    @property
+    def max_width(self) -> int:
+        """The widest activation vector (size of each scratch buffer)."""
+        return max([self.n_inputs, self.n_outputs] + [s.n_out for s in self.steps])
+
+    @property
+    def n_parameters(self) -> int:
+        """Number of stored weights (dense weights + biases + element-wise constants)."""
+        n = 0
+        for s in self.steps:
+            for a in (s.weight, s.bias, s.const):
+                if a is not None:
+                    n += int(a.size)
+        return n
+
+    @property
+    def c_type(self) -> str:
+        """The C type of every weight and activation."""
+        return "double" if self.dtype == np.float64 else "float"
+
+    def summary(self) -> list[str]:
+        """One human-readable line per step."""
+        lines = []
+        for s in self.steps:
+            if s.kind == "dense":
+                lines.append(f"dense {s.n_in}->{s.n_out} ({s.node})")
+            elif s.kind == "binary":
+                lines.append(f"{s.op} const[{s.const.size}] ({s.node})")
+            else:
+                lines.append(f"{s.kind} [{s.n_out}] ({s.node})")
+        return lines
+
+
+# --------------------------------------------------------------------------------------------------
+# Reading
+
+
+def _load(model: ModelLike) -> onnx.ModelProto:
+    if isinstance(model, onnx.ModelProto):
+        return model
+    if isinstance(model, (bytes, bytearray)):
+        return onnx.load_from_string(bytes(model))
+    path = Path(model)
+    if not path.is_file():
+        raise FileNotFoundError(f"ONNX model {str(path)!r} does not exist (expected a .onnx file)")
+    try:
+        return onnx.load(str(path))
+    except Exception as exc:  # onnx raises DecodeError and friends
+        raise ValueError(f"cannot read {str(path)!r} as an ONNX model: {exc}") from exc
+
+
+def _describe(node: onnx.NodeProto, index: int) -> str:
+    if node.name:
+        name = repr(node.name)
+    elif node.output:
+        name = f"#{index} (unnamed, output {node.output[0]!r})"
+    else:
+        name = f"#{index} (unnamed)"
+    return f"node {name!s} (operator {node.op_type})"
+
+
+def _shape_of(value_info: onnx.ValueInfoProto) -> tuple | None:
+    """The declared shape: ints for fixed dims, "N" for a symbolic/unknown dim; None if unranked."""
+    t = value_info.type.tensor_type
+    if not t.HasField("shape"):
+        return None
+    dims: list = []
+    for d in t.shape.dim:
+        dims.append(int(d.dim_value) if d.HasField("dim_value") else "N")
+    return tuple(dims)
+
+
+def _at(shape: tuple, batch: int) -> tuple:
+    return tuple(batch if d == "N" else d for d in shape)
+
+
+def _symbolic(shape1: tuple, shape7: tuple, what: str) -> tuple:
+    """Recombine the shapes seen at batch 1 and 7 into a symbolic shape, or fail if the batch mixes."""
+    if len(shape1) != len(shape7):
+        raise _NodeError(f"{what} changes rank with the batch size")
+    out: list = []
+    for a, b in zip(shape1, shape7):
+        if a == b:
+            out.append(int(a))
+        elif a == _B1 and b == _B7:
+            out.append("N")
+        else:
+            raise _NodeError(f"{what} merges the batch axis with feature axes (shape {shape1} at batch 1, "
+                             f"{shape7} at batch 7); only batch-preserving reshapes are supported")
+    if out.count("N") > 1:
+        raise _NodeError(f"{what} has more than one batch axis")
+    return tuple(out)
+
+
+def _size(shape: tuple) -> int:
+    return int(np.prod([d for d in shape if d != "N"], dtype=np.int64))
+
+
+def _constant_from_node(node: onnx.NodeProto) -> np.ndarray:
+    for attr in node.attribute:
+        if attr.name == "value":
+            return numpy_helper.to_array(attr.t)
+        if attr.name == "value_float":
+            return np.array(attr.f, dtype=np.float32)
+        if attr.name == "value_floats":
+            return np.array(list(attr.floats), dtype=np.float32)
+        if attr.name == "value_int":
+            return np.array(attr.i, dtype=np.int64)
+        if attr.name == "value_ints":
+            return np.array(list(attr.ints), dtype=np.int64)
+    raise _NodeError("Constant without a supported value attribute (value, value_float(s), value_int(s))")
+
+
+def _attrs(node: onnx.NodeProto) -> dict:
+    return {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
+
+
+# --------------------------------------------------------------------------------------------------
+# Lowering
+
+
+def lower_model(model: ModelLike) -> NetworkProgram:
+    """Lower an ONNX model to a :class:`NetworkProgram`; raise :class:`UnsupportedModelError` otherwise."""
+    program, problems = _lower(_load(model))
+    if problems:
+        raise UnsupportedModelError(problems)
+    assert program is not None
+    return program
+
+
+def validate_model(model: ModelLike) -> list[str]:
+    """All problems that keep the model from being turned into C code (an empty list: it can be)."""
+    try:
+        proto = _load(model)
+    except (OSError, ValueError) as exc:
+        return [str(exc)]
+    return _lower(proto)[1]
+
+
+def _lower(model: onnx.ModelProto) -> tuple[NetworkProgram | None, list[str]]:
+    graph = model.graph
+    problems: list[str] = []
+    init_names = {t.name for t in graph.initializer}
+    inputs = [i for i in graph.input if i.name not in init_names]  # IR < 4 lists initializers as inputs
+    if len(inputs) != 1:
+        problems.append(f"the graph must have exactly one input, it has {len(inputs)}: "
+                        f"{[i.name for i in inputs]}")
+    if len(graph.output) != 1:
+        problems.append(f"the graph must have exactly one output, it has {len(graph.output)}: "
+                        f"{[o.name for o in graph.output]}")
+    for vi, role in [(v, "input") for v in inputs] + [(v, "output") for v in graph.output]:
+        et = vi.type.tensor_type.elem_type
+        if et not in _FLOAT_TYPES:
+            problems.append(f"graph {role} {vi.name!r} has element type "
+                            f"{onnx.TensorProto.DataType.Name(et) if et else 'unknown'}; "
+                            "expected FLOAT (float32) or DOUBLE (float64)")
+    for i, node in enumerate(graph.node):
+        if node.domain not in ("", "ai.onnx"):
+            problems.append(f"{_describe(node, i)} is in domain {node.domain!r}; only the default ONNX "
+                            "domain is supported")
+        elif node.op_type not in SUPPORTED_OPS:
+            problems.append(f"{_describe(node, i)} is not supported; supported operators: "
+                            f"{', '.join(SUPPORTED_OPS)}")
+    if graph.sparse_initializer:
+        problems.append("sparse initializers are not supported")
+    if problems:
+        return None, problems
+
+    dtype = _FLOAT_TYPES[inputs[0].type.tensor_type.elem_type]
+    out_dtype = _FLOAT_TYPES[graph.output[0].type.tensor_type.elem_type]
+    if out_dtype != dtype:
+        return None, [f"graph input is {np.dtype(dtype).name} but output is {np.dtype(out_dtype).name}; "
+                      "mixed precision is not supported"]
+    in_shape = _shape_of(inputs[0])
+    if in_shape is None or len(in_shape) == 0:
+        return None, [f"graph input {inputs[0].name!r} has no ranked shape; expected e.g. [batch, features]"]
+    if in_shape.count("N") > 1:
+        return None, [f"graph input {inputs[0].name!r} has shape {list(in_shape)} with more than one "
+                      "symbolic axis; only the batch axis may be symbolic"]
+
+    opset = max([o.version for o in model.opset_import if o.domain in ("", "ai.onnx")] or [0])
+    consts: dict[str, np.ndarray] = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    dyn: dict[str, tuple] = {inputs[0].name: in_shape}  # dynamic tensor name -> symbolic shape
+    producer: dict[str, Step | None] = {}
+    chain: dict[str, tuple[str | None, list[Step]]] = {inputs[0].name: (None, [])}
+    problems = []
+
+    for i, node in enumerate(graph.node):
+        where = _describe(node, i)
+        try:
+            _lower_node(node, where, consts, dyn, chain, dtype, opset)
+        except _NodeError as exc:
+            problems.append(f"{where}: {exc}")
+            return None, problems
+
+    out_name = graph.output[0].name
+    if out_name in consts:
+        return None, [f"graph output {out_name!r} does not depend on the input"]
+    if out_name not in dyn:
+        return None, [f"graph output {out_name!r} is not produced by any node"]
+    steps = _collect(chain, out_name)
+    out_shape = dyn[out_name]
+    declared = _shape_of(graph.output[0])
+    if declared is not None and len(declared) == len(out_shape):
+        for d, o in zip(declared, out_shape):
+            if d != "N" and o != "N" and d != o and d != 0:
+                return None, [f"graph output {out_name!r} is declared {list(declared)} but computes "
+                              f"{list(out_shape)}"]
+    program = NetworkProgram(
+        dtype=dtype, n_inputs=_size(in_shape), n_outputs=_size(out_shape), input_name=inputs[0].name,
+        output_name=out_name, input_shape=in_shape, output_shape=out_shape, steps=steps, opset=opset,
+        producer=f"{model.producer_name} {model.producer_version}".strip(),
+    )
+    for s in steps:
+        for arr, what in ((s.weight, "weight"), (s.bias, "bias"), (s.const, "constant")):
+            if arr is not None and not np.all(np.isfinite(arr)):
+                problems.append(f"node {s.node}: {what} holds NaN or Inf values")
+    return (None, problems) if problems else (program, [])
+
+
+def _collect(chain: dict, name: str) -> list[Step]:
+    steps: list[Step] = []
+    while name is not None:
+        parent, own = chain[name]
+        steps[:0] = own
+        name = parent
+    return steps
+
+
+def _lower_node(node, where, consts, dyn, chain, dtype, opset) -> None:
+    op = node.op_type
+    outs = [o for o in node.output if o]
+    if op == "Constant":
+        consts[outs[0]] = _constant_from_node(node)
+        return
+    ins = list(node.input)
+    dynamic = [n for n in ins if n and n in dyn]
+    unknown = [n for n in ins if n and n not in dyn and n not in consts]
+    if unknown:
+        raise _NodeError(f"input(s) {unknown} are neither the graph input, a node output, an initializer "
+                         "nor a Constant")
+    attrs = _attrs(node)
+    label = node.name or outs[0]
+
+    if not dynamic:  # constant folding (e.g. a normalisation constant computed from two constants)
+        consts[outs[0]] = _fold(op, node, ins, consts, attrs, where)
+        return
+    if len(dynamic) > 1 and op not in ("Reshape",):
+        if op in ("Gemm", "MatMul"):
+            raise _NodeError(f"dynamic weight: inputs {dynamic} are all computed at run time; the weight "
+                             "must be an initializer or a Constant")
+        raise _NodeError(f"inputs {dynamic} are all computed at run time; element-wise operators "
+                         "are supported only with a constant operand")
+    x = dynamic[0]
+    shape = dyn[x]
+    steps: list[Step] = []
+
+    def const_of(name: str, what: str) -> np.ndarray:
+        if name in dyn:
+            raise _NodeError(f"dynamic weight: {what} {name!r} is computed at run time; it must be an "
+                             "initializer or a Constant")
+        arr = consts[name]
+        if arr.dtype.kind != "f":
+            raise _NodeError(f"{what} {name!r} has type {arr.dtype}; expected a floating-point tensor")
+        if arr.dtype != np.dtype(dtype):
+            raise _NodeError(f"{what} {name!r} is {arr.dtype} in a {np.dtype(dtype).name} model; mixed "
+                             "precision is not supported")
+        return arr
+
+    if op in ("Gemm", "MatMul"):
+        steps, new_shape = _lower_linear(op, ins, x, shape, attrs, const_of, label)
+    elif op in _ELEMENTWISE_BINARY:
+        if len(ins) != 2:
+            raise _NodeError(f"expected 2 inputs, got {len(ins)}")
+        c_name = ins[1] if ins[0] == x else ins[0]
+        c = const_of(c_name, "constant operand")
+        try:
+            s1 = np.broadcast_shapes(_at(shape, _B1), c.shape)
+            s7 = np.broadcast_shapes(_at(shape, _B7), c.shape)
+        except ValueError:
+            raise _NodeError(f"constant {c_name!r} of shape {list(c.shape)} does not broadcast to the "
+                             f"activation shape {list(shape)}") from None
+        if s1 != _at(shape, _B1) or s7 != _at(shape, _B7):
+            raise _NodeError(f"constant {c_name!r} of shape {list(c.shape)} would enlarge the activation "
+                             f"of shape {list(shape)}; only broadcasting onto the activation is supported")
+        vec = np.broadcast_to(c, _at(shape, _B1)).reshape(-1).astype(dtype)
+        first_is_x = ins[0] == x
+        code = {"Add": "add", "Mul": "mul", "Sub": "sub" if first_is_x else "rsub",
+                "Div": "div" if first_is_x else "rdiv"}[op]
+        n = _size(shape)
+        steps = [Step("binary", n, n, label, op=code, const=np.ascontiguousarray(vec))]
+        new_shape = shape
+    elif op in _UNARY or op == "Identity":
+        n = _size(shape)
+        if op == "Relu":
+            steps = [Step("relu", n, n, label)]
+        elif op == "LeakyRelu":
+            steps = [Step("leaky_relu", n, n, label, alpha=float(attrs.get("alpha", 0.01)))]
+        elif op == "Tanh":
+            steps = [Step("tanh", n, n, label)]
+        elif op == "Sigmoid":
+            steps = [Step("sigmoid", n, n, label)]
+        new_shape = shape
+    elif op == "Flatten":
+        axis = int(attrs.get("axis", 1))
+
+        def flat(s: tuple) -> tuple:
+            a = axis + len(s) if axis < 0 else axis
+            if not 0 <= a <= len(s):
+                raise _NodeError(f"axis {axis} out of range for rank {len(s)}")
+            return (int(np.prod(s[:a], dtype=np.int64)), int(np.prod(s[a:], dtype=np.int64)))
+
+        new_shape = _symbolic(flat(_at(shape, _B1)), flat(_at(shape, _B7)), "Flatten")
+    elif op == "Reshape":
+        if len(ins) < 2 or ins[1] in dyn or ins[1] not in consts:
+            raise _NodeError("the target shape must be an initializer or a Constant")
+        target = consts[ins[1]].astype(np.int64).reshape(-1)
+        allowzero = int(attrs.get("allowzero", 0))
+
+        def reshaped(s: tuple) -> tuple:
+            t = [int(v) for v in target]
+            if not allowzero:
+                for j, v in enumerate(t):
+                    if v == 0:
+                        if j >= len(s):
+                            raise _NodeError(f"target shape {list(target)} copies axis {j} of a rank-{len(s)} "
+                                             "tensor")
+                        t[j] = s[j]
+            try:
+                return np.empty(s, dtype=np.uint8).reshape(t).shape
+            except ValueError as exc:
+                raise _NodeError(f"cannot reshape {list(s)} to {list(target)}: {exc}") from None
+
+        new_shape = _symbolic(reshaped(_at(shape, _B1)), reshaped(_at(shape, _B7)), "Reshape")
+    else:  # pragma: no cover - filtered by SUPPORTED_OPS before lowering
+        raise _NodeError("operator not supported")
+
+    for o in outs[:1]:
+        dyn[o] = new_shape
+        chain[o] = (x, steps)
+    if len(outs) > 1:
+        raise _NodeError(f"{len(outs)} outputs; only single-output nodes are supported")
+
+
+def _lower_linear(op, ins, x, shape, attrs, const_of, label):
+    """Gemm / MatMul with exactly one run-time operand → one dense step (weights laid out (n_in, n_out))."""
+    if len(ins) < 2:
+        raise _NodeError(f"expected at least 2 inputs, got {len(ins)}")
+    a_name, b_name = ins[0], ins[1]
+    x_first = a_name == x
+    w = const_of(b_name if x_first else a_name, "weight")
+    n_feat = _size(shape)
+    bias = None
+    if op == "Gemm":
+        alpha = float(attrs.get("alpha", 1.0))
+        beta = float(attrs.get("beta", 1.0))
+        trans_a = int(attrs.get("transA", 0))
+        trans_b = int(attrs.get("transB", 0))
+        if len(shape) != 2 or w.ndim != 2:
+            raise _NodeError(f"Gemm needs 2-D operands, got activation {list(shape)} and weight "
+                             f"{list(w.shape)}")
+        if x_first:
+            # A is the activation: A' = (batch, K); B' = (K, N) is the weight.
+            a1 = _at(shape, _B1)[::-1] if trans_a else _at(shape, _B1)
+            sa = shape[::-1] if trans_a else shape
+            if sa[0] not in ("N", 1):
+                raise _NodeError(f"activation {list(shape)} (transA={trans_a}) has no batch axis in front")
+            wk = w.T if trans_b else w
+            if wk.shape[0] != a1[1]:
+                raise _NodeError(f"inner dimensions differ: activation {list(shape)} (transA={trans_a}), "
+                                 f"weight {list(w.shape)} (transB={trans_b})")
+            weight = alpha * wk
+            out_shape = (sa[0], wk.shape[1])
+        else:
+            # B is the activation: B' = (K, batch); A' = (M, K) is the weight; y = (M, batch).
+            sb = shape[::-1] if trans_b else shape
+            if sb[1] not in ("N", 1):
+                raise _NodeError(f"activation {list(shape)} (transB={trans_b}) has no batch axis behind")
+            wm = w.T if trans_a else w
+            if wm.shape[1] != sb[0]:
+                raise _NodeError(f"inner dimensions differ: weight {list(w.shape)} (transA={trans_a}), "
+                                 f"activation {list(shape)} (transB={trans_b})")
+            weight = (alpha * wm).T
+            out_shape = (wm.shape[0], sb[1])
+        if len(ins) > 2 and ins[2]:
+            c = const_of(ins[2], "bias")
+            for b in (_B1, _B7):
+                o = _at(out_shape, b)
+                try:
+                    ok = np.broadcast_shapes(c.shape, o) == o
+                except ValueError:
+                    ok = False
+                if not ok:
+                    raise _NodeError(f"bias {ins[2]!r} of shape {list(c.shape)} does not broadcast to the "
+                                     f"output shape {list(out_shape)}")
+            bias = (beta * np.broadcast_to(c, _at(out_shape, _B1))).reshape(-1)
+    else:  # MatMul with rank 1 or 2 operands (numpy semantics)
+        if len(shape) > 2 or w.ndim > 2 or w.ndim == 0:
+            raise _NodeError(f"MatMul supported for rank-1/2 operands only, got activation {list(shape)} "
+                             f"and weight {list(w.shape)}")
+        if x_first:
+            k = shape[-1]
+            if w.shape[0] != k or (len(shape) == 2 and shape[0] not in ("N", 1)):
+                raise _NodeError(f"cannot multiply activation {list(shape)} by weight {list(w.shape)}")
+            weight = w if w.ndim == 2 else w[:, None]
+            out_shape = (shape[:-1] if len(shape) == 2 else ()) + ((w.shape[1],) if w.ndim == 2 else ())
+        else:
+            k = shape[0]
+            if w.shape[-1] != k or (len(shape) == 2 and shape[1] not in ("N", 1)):
+                raise _NodeError(f"cannot multiply weight {list(w.shape)} by activation {list(shape)}")
+            weight = w.T if w.ndim == 2 else w[:, None]
+            out_shape = ((w.shape[0],) if w.ndim == 2 else ()) + (shape[1:] if len(shape) == 2 else ())
+    if weight.shape[0] != n_feat:
+        raise _NodeError(f"weight maps {weight.shape[0]} features but the activation has {n_feat}")
+    weight = np.ascontiguousarray(weight, dtype=w.dtype)
+    if bias is not None:
+        bias = np.ascontiguousarray(bias, dtype=w.dtype)
+    step = Step("dense", int(weight.shape[0]), int(weight.shape[1]), label, weight=weight, bias=bias)
+    return [step], tuple(out_shape)
+
+
+def _fold(op, node, ins, consts, attrs, where) -> np.ndarray:
+    """Evaluate a node whose inputs are all constants (NumPy semantics of the supported operators)."""
+    vals = [consts[n] for n in ins if n]
+    if op == "Identity":
+        return vals[0]
+    if op in _ELEMENTWISE_BINARY:
+        a, b = vals
+        return {"Add": np.add, "Sub": np.subtract, "Mul": np.multiply, "Div": np.divide}[op](a, b)
+    if op == "Reshape":
+        t = [int(v) for v in vals[1].reshape(-1)]
+        if not int(attrs.get("allowzero", 0)):
+            t = [vals[0].shape[j] if v == 0 else v for j, v in enumerate(t)]
+        return vals[0].reshape(t)
+    if op == "Flatten":
+        axis = int(attrs.get("axis", 1))
+        a = vals[0]
+        ax = axis + a.ndim if axis < 0 else axis
+        return a.reshape(int(np.prod(a.shape[:ax])), -1)
+    if op == "Relu":
+        return np.maximum(vals[0], 0)
+    if op == "Tanh":
+        return np.tanh(vals[0])
+    if op == "Sigmoid":
+        return 1 / (1 + np.exp(-vals[0]))
+    if op == "LeakyRelu":
+        al = float(attrs.get("alpha", 0.01))
+        return np.where(vals[0] >= 0, vals[0], al * vals[0]).astype(vals[0].dtype)
+    raise _NodeError("cannot fold this operator on constants")
+
+
+# --------------------------------------------------------------------------------------------------
+# A NumPy interpreter of the lowered program (used to cross-check the lowering, not the C code)
+
+
+def run_program(program: NetworkProgram, x: np.ndarray) -> np.ndarray:
+    """Evaluate the lowered program on a batch ``x`` of shape (n, n_inputs) with NumPy."""
+    h = np.asarray(x, dtype=program.dtype).reshape(-1, program.n_inputs)
+    for s in program.steps:
+        if s.kind == "dense":
+            h = h @ s.weight + (s.bias if s.bias is not None else 0)
+        elif s.kind == "binary":
+            c = s.const
+            h = {"add": lambda: h + c, "sub": lambda: h - c, "rsub": lambda: c - h, "mul": lambda: h * c,
+                 "div": lambda: h / c, "rdiv": lambda: c / h}[s.op]()
+        elif s.kind == "relu":
+            h = np.maximum(h, 0)
+        elif s.kind == "leaky_relu":
+            h = np.where(h >= 0, h, s.alpha * h)
+        elif s.kind == "tanh":
+            h = np.tanh(h)
+        elif s.kind == "sigmoid":
+            h = 1 / (1 + np.exp(-h))
+        h = h.astype(program.dtype)
+    return h
+
+
+# --------------------------------------------------------------------------------------------------
+# C emission
+
+
+def _c_literal(v: float, is_double: bool) -> str:
+    if is_double:
+        return repr(float(v))  # repr round-trips a double exactly
+    s = f"{float(np.float32(v)):.9g}"  # 9 significant digits round-trip a float32
+    if "e" not in s and "." not in s and "inf" not in s and "nan" not in s:
+        s += ".0"
+    return s + "f"
+
+
+def _c_array(name: str, arr: np.ndarray, c_type: str, is_double: bool, per_line: int = 8) -> str:
+    flat = np.asarray(arr).reshape(-1)
+    items = [_c_literal(v, is_double) for v in flat]
+    lines = [", ".join(items[i:i + per_line]) for i in range(0, len(items), per_line)]
+    body = ",\n    ".join(lines)
+    return f"static const {c_type} {name}[{flat.size}] = {{\n    {body}\n}};\n"
+
+
+def generate_c(model: ModelLike, *, prefix: str = "network", source_name: str | None = None) -> str:
+    """C source text of ``<prefix>.h``: weights + ``void <prefix>_forward(const T *in, T *out)``.
+
+    T is ``float`` for float32 models and ``double`` for float64 models (typedef ``<prefix>_real_t``).
+    Macros: ``<PREFIX>_INPUTS``, ``<PREFIX>_OUTPUTS``, ``<PREFIX>_MAX_WIDTH``, ``<PREFIX>_IS_DOUBLE``,
+    ``<PREFIX>_SHA256`` (of the serialized model). The function uses two fixed-size stack buffers,
+    no heap and no I/O; it includes only <math.h>.
+    """
+    if not prefix.isidentifier():
+        raise ValueError(f"prefix {prefix!r} is not a C identifier")
+    proto = _load(model)
+    program = lower_model(proto)
+    if isinstance(model, (str, Path)):
+        digest = hashlib.sha256(Path(model).read_bytes()).hexdigest()
+        source_name = source_name or Path(model).name
+    else:
+        digest = hashlib.sha256(proto.SerializeToString()).hexdigest()
+    return _emit(program, prefix, source_name or "<in-memory model>", digest)
+
+
+def _dot_form(s: Step) -> bool:
+    """Dense steps with few outputs are emitted as dot products (a tile of outputs would be mostly empty)."""
+    return s.n_out < 8
+
+
+def _tile(is_double: bool) -> int:
+    """Outputs per register tile of a dense step (8 AVX / 16 SSE registers of accumulators)."""
+    return 16 if is_double else 32
+
+
+def _packed(w: np.ndarray, tile: int) -> np.ndarray:
+    """Weights (n_in, n_out) re-laid out [tile][in][lane], the last tile padded with zeros."""
+    n_in, n_out = w.shape
+    nt = -(-n_out // tile)
+    padded = np.zeros((n_in, nt * tile), dtype=w.dtype)
+    padded[:, :n_out] = w
+    return np.ascontiguousarray(padded.reshape(n_in, nt, tile).transpose(1, 0, 2))
+
+
+def _emit(p: NetworkProgram, prefix: str, source_name: str, digest: str) -> str:
+    P = prefix.upper()
+    T = f"{prefix}_real_t"
+    ct = p.c_type
+    is_double = ct == "double"
+    tile = _tile(is_double)
+    fn = {"tanh": "tanh" if is_double else "tanhf", "exp": "exp" if is_double else "expf"}
+    one = "1.0" if is_double else "1.0f"
+    zero = "0.0" if is_double else "0.0f"
+    safe_name = source_name.replace("*/", "* /")
+    # scratch buffers: the widest activation, rounded up to whole tiles (a tile writes all its lanes)
+    width = max([p.max_width] + [-(-s.n_out // tile) * tile for s in p.steps
+                                  if s.kind == "dense" and not _dot_form(s)])
+    out: list[str] = [
+        f"/* {prefix}.h: generated by optislip estimator.codegen from {safe_name}; do not edit.\n"
+        f" * ONNX SHA-256 {digest}, opset {p.opset}, producer {p.producer or 'unknown'}.\n"
+        f" * {p.n_inputs} inputs -> {p.n_outputs} outputs, {ct} precision, {p.n_parameters} parameters.\n"
+        " * Steps:\n" + "".join(f" *   {line.replace('*/', '* /')}\n" for line in p.summary()) +
+        " * No heap allocation and no I/O: weights are static const, scratch buffers live on the stack.\n"
+        " * Every sum is accumulated in input order (no reassociation), in the model's precision.\n"
+        " */\n",
+        f"#ifndef {P}_H\n#define {P}_H\n\n#include <math.h>\n\n",
+        f"#define {P}_INPUTS {p.n_inputs}\n#define {P}_OUTPUTS {p.n_outputs}\n",
+        f"#define {P}_MAX_WIDTH {p.max_width}\n#define {P}_IS_DOUBLE {int(is_double)}\n",
+        f"#define {P}_N_PARAMETERS {p.n_parameters}\n#define {P}_SHA256 \"{digest}\"\n\n",
+        f"typedef {ct} {T};\n\n",
+    ]
+    for j, s in enumerate(p.steps):
+        if s.kind == "dense":
+            if _dot_form(s):
+                out.append(f"/* step {j}: dense {s.n_in}->{s.n_out} ({s.node}); weight laid out [out][in] */\n")
+                out.append(_c_array(f"{prefix}_w{j}", s.weight.T, T, is_double))
+                if s.bias is not None:
+                    out.append(_c_array(f"{prefix}_b{j}", s.bias, T, is_double))
+            else:
+                nt = -(-s.n_out // tile)
+                out.append(f"/* step {j}: dense {s.n_in}->{s.n_out} ({s.node}); weight laid out "
+                           f"[{nt} tiles][{s.n_in} in][{tile} out], zero-padded */\n")
+                out.append(_c_array(f"{prefix}_w{j}", _packed(s.weight, tile), T, is_double))
+                bias = np.zeros(nt * tile, dtype=s.weight.dtype)
+                if s.bias is not None:
+                    bias[:s.n_out] = s.bias
+                out.append(_c_array(f"{prefix}_b{j}", bias, T, is_double))
+        elif s.kind == "binary":
+            if not np.all(s.const == s.const[0]):
+                out.append(f"/* step {j}: {s.op} with a constant vector ({s.node}) */\n")
+                out.append(_c_array(f"{prefix}_c{j}", s.const, T, is_double))
+    out.append("\n")
+    # Optimised even when the FMU is built with -O2. On x86-64 Linux with GCC an x86-64-v3 (AVX2) clone is
+    # built too and picked at load time (ifunc): the binary still runs on any x86-64 CPU. Results are the
+    # same sums in the same order either way (ISO C mode: no FMA contraction).
+    out.append("#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__) \\\n"
+               f"    && !defined({P}_NO_CLONES)\n"
+               f"#define {P}_HOT __attribute__((optimize(\"O3\"), target_clones(\"arch=x86-64-v3\", \"default\")))\n"
+               "#elif defined(__GNUC__) && !defined(__clang__)\n"
+               f"#define {P}_HOT __attribute__((optimize(\"O3\")))\n#else\n#define {P}_HOT\n#endif\n\n")
+    out.append(f"/* Evaluate the network on one input vector (batch 1). in: {P}_INPUTS values, "
+               f"out: {P}_OUTPUTS values. */\n")
+    out.append(f"static {P}_HOT void {prefix}_forward(const {T} *in, {T} *out)\n{{\n")
+    out.append(f"    {T} buf_a[{width}], buf_b[{width}];\n")
+    out.append(f"    {T} *x = buf_a, *y = buf_b, *t;\n    int i, k, j;\n")
+    out.append(f"    for (i = 0; i < {p.n_inputs}; ++i) x[i] = in[i];\n")
+    out.append("    (void)k; (void)t; (void)y; (void)j;\n")
+    for j, s in enumerate(p.steps):
+        out.append(f"    /* step {j}: {s.kind}{' ' + s.op if s.op else ''} ({s.node.replace('*/', '* /')}) */\n")
+        n = s.n_out
+        if s.kind == "dense":
+            w = f"{prefix}_w{j}"
+            if _dot_form(s):  # few outputs: one contiguous dot product per output
+                init = f"{prefix}_b{j}[i]" if s.bias is not None else zero
+                out.append(f"    for (i = 0; i < {n}; ++i) {{\n"
+                           f"        const {T} *wi = {w} + (long)i * {s.n_in};\n"
+                           f"        {T} acc = {init};\n"
+                           f"        for (k = 0; k < {s.n_in}; ++k) acc += wi[k] * x[k];\n"
+                           f"        y[i] = acc;\n    }}\n")
+            else:  # register tiles of outputs; each tile streams its weights contiguously
+                nt = -(-n // tile)
+                out.append(f"    for (j = 0; j < {nt}; ++j) {{\n"
+                           f"        const {T} *wt = {w} + (long)j * {s.n_in * tile};\n"
+                           f"        {T} acc[{tile}];\n"
+                           f"        for (i = 0; i < {tile}; ++i) acc[i] = {prefix}_b{j}[j * {tile} + i];\n"
+                           f"        for (k = 0; k < {s.n_in}; ++k) {{\n"
+                           f"            const {T} xk = x[k];\n"
+                           f"            const {T} *wk = wt + (long)k * {tile};\n"
+                           f"            for (i = 0; i < {tile}; ++i) acc[i] += xk * wk[i];\n"
+                           f"        }}\n"
+                           f"        for (i = 0; i < {tile}; ++i) y[j * {tile} + i] = acc[i];\n    }}\n")
+            out.append("    t = x; x = y; y = t;\n")
+        elif s.kind == "binary":
+            scalar = bool(np.all(s.const == s.const[0]))
+            c = _c_literal(s.const[0], is_double) if scalar else f"{prefix}_c{j}[i]"
+            expr = {"add": f"x[i] + {c}", "sub": f"x[i] - {c}", "rsub": f"{c} - x[i]",
+                    "mul": f"x[i] * {c}", "div": f"x[i] / {c}", "rdiv": f"{c} / x[i]"}[s.op]
+            out.append(f"    for (i = 0; i < {n}; ++i) x[i] = {expr};\n")
+        elif s.kind == "relu":
+            out.append(f"    for (i = 0; i < {n}; ++i) x[i] = x[i] > {zero} ? x[i] : {zero};\n")
+        elif s.kind == "leaky_relu":
+            a = _c_literal(s.alpha, is_double)
+            out.append(f"    for (i = 0; i < {n}; ++i) x[i] = x[i] >= {zero} ? x[i] : {a} * x[i];\n")
+        elif s.kind == "tanh":
+            out.append(f"    for (i = 0; i < {n}; ++i) x[i] = {fn['tanh']}(x[i]);\n")
+        elif s.kind == "sigmoid":
+            out.append(f"    for (i = 0; i < {n}; ++i) x[i] = {one} / ({one} + {fn['exp']}(-x[i]));\n")
+    out.append(f"    for (i = 0; i < {p.n_outputs}; ++i) out[i] = x[i];\n}}\n\n#endif /* {P}_H */\n")
+    return "".join(out)

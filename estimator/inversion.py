@@ -1,0 +1,189 @@
+"""Model inversion: measured (lambda, mu) pairs from v, omega and the applied brake torque.
+
+This is the Python reference of the estimator FMUs (``slip_estimator``, ``rls_estimator``, any drop-in;
+docs/contracts.md "Estimator FMU interface"). The C FMUs must reproduce it sample for sample, so every
+detail is fixed here.
+
+Equations (the paper's wheel equation, algorithms.md §2: it needs no accelerometer and, for this plant,
+|J domega/dt| is < 1 % of Tw, so mu is governed by how well Tw is known, which the FMU is given exactly;
+the vehicle equation mu = -dv/dt / g would need a differentiated ground speed and is biased on an aircraft
+by drag and thrust):
+
+    lambda_k = (v_k - r omega_k) / v_k
+    raw_k    = (omega_k - omega_{k-1}) / (t_k - t_{k-1})          backward difference between samples
+    d_k      = raw_k                         at the first difference after a (re)start
+    d_k      = d_{k-1} + a (raw_k - d_{k-1}), a = dt / (tau + dt)  afterwards (tau = derivative_tau;
+                                                                    tau = 0 gives d_k = raw_k)
+    Tbar_k   = (integral of the held brake_torque input over [t_{k-1}, t_k]) / (integrated time)
+    mu_k     = (J d_k + Tbar_k) / (r M g)
+
+Sampling schedule (:meth:`ModelInversion.communication_point`): samples are due at the instants
+``n * sample_period`` (n = 0, 1, 2, ...). At a communication point ``t`` a sample is taken iff
+``t >= n_next * Ts - 1e-9 * Ts``; then ``n_next = floor(t / Ts + 1e-9) + 1`` (anchored, no drift; at most one
+sample per communication point, instants that fell between two points are skipped). The torque integral is
+advanced in :meth:`ModelInversion.do_step` with the input held over ``[t, t + h]``.
+
+At a due sample, in this order:
+
+1. ``invalid``: v, omega or Tbar not finite, or v < 0, omega < 0, Tbar < 0 -> no pair; the inversion
+   restarts (previous omega, derivative filter and torque integral are forgotten; the torque integral
+   restarts from this point); a warning is logged.
+2. ``slow``: v < min_speed -> no sample at all: nothing changes except the schedule (outputs held; the
+   torque integral keeps running since the last sample).
+3. ``first``: no previous sample since the start or a restart -> omega_{k-1} = omega_k, t_{k-1} = t_k,
+   torque integral reset; lambda_k is reported, no pair.
+4. ``pair``: the equations above; then omega_{k-1} = omega_k, t_{k-1} = t_k, torque integral reset.
+
+Before the first taken sample, Tbar uses whatever was integrated since the start; the first sample only
+initialises and resets it, so that value never enters a pair. :meth:`ModelInversion.push` takes one sample
+with a given Tbar, bypassing the schedule and the integral (a stream of already-sampled signals).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from .reference import Vehicle
+
+log = logging.getLogger(__name__)
+
+SCHEDULE_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class InversionSample:
+    """Result of one due sample. ``kind``: "pair", "first", "slow" or "invalid"; ``lam``/``mu`` are NaN where
+    the kind does not define them (mu only for "pair"; lam for "pair" and "first")."""
+
+    kind: str
+    t: float
+    lam: float = math.nan
+    mu: float = math.nan
+    torque_mean: float = math.nan
+    omega_dot: float = math.nan
+
+    @property
+    def is_pair(self) -> bool:
+        """True when a (lambda, mu) pair was produced."""
+        return self.kind == "pair"
+
+
+def _check_positive(name: str, value: float, allow_zero: bool = False) -> float:
+    if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+        raise ValueError(f"{name} must be a finite number {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+    return float(value)
+
+
+class ModelInversion:
+    """The estimator FMUs' sampling and model inversion (see the module docstring for every rule)."""
+
+    def __init__(self, vehicle: Vehicle = Vehicle(), *, sample_period: float = 1e-3, min_speed: float = 3.0,
+                 derivative_tau: float = 0.0):
+        self.vehicle = vehicle
+        self.sample_period = _check_positive("sample_period", sample_period)
+        self.min_speed = _check_positive("min_speed", min_speed, allow_zero=True)
+        self.derivative_tau = _check_positive("derivative_tau", derivative_tau, allow_zero=True)
+        self._rMg = vehicle.radius * vehicle.mass * vehicle.g
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the freshly instantiated state."""
+        self._next_index = 0
+        self._have_prev = False
+        self._t_prev = 0.0
+        self._w_prev = 0.0
+        self._have_d = False
+        self._d = 0.0
+        self._torque_int = 0.0
+        self._torque_time = 0.0
+        self.n_invalid = 0
+
+    # -- schedule and torque integral (FMU behaviour) ------------------------------------------------------
+    def due(self, t: float) -> bool:
+        """Whether a sample is due at communication point ``t``."""
+        return t >= self._next_index * self.sample_period - SCHEDULE_EPS * self.sample_period
+
+    def communication_point(self, t: float, v_meas: float, omega_meas: float) -> Optional[InversionSample]:
+        """Take the sample due at communication point ``t`` (inputs already set); None if none is due."""
+        if not self.due(t):
+            return None
+        self._next_index = math.floor(t / self.sample_period + SCHEDULE_EPS) + 1
+        if self._torque_time > 0.0:
+            tbar = self._torque_int / self._torque_time
+        else:
+            tbar = 0.0  # nothing integrated yet: only possible at a first sample, where Tbar is not used
+        return self._sample(t, v_meas, omega_meas, tbar)
+
+    def do_step(self, h: float, brake_torque: float) -> None:
+        """Integrate the held ``brake_torque`` input over a communication step of length ``h``."""
+        self._torque_int += brake_torque * h
+        self._torque_time += h
+
+    # -- one sample ------------------------------------------------------------------------------------------
+    def push(self, t: float, v_meas: float, omega_meas: float, brake_torque_mean: float) -> InversionSample:
+        """Take one sample at time ``t`` with the mean torque over [t_prev, t] given directly."""
+        return self._sample(t, v_meas, omega_meas, brake_torque_mean)
+
+    def _restart(self) -> None:
+        self._have_prev = False
+        self._have_d = False
+        self._d = 0.0
+        self._torque_int = 0.0
+        self._torque_time = 0.0
+
+    def _sample(self, t: float, v: float, w: float, tbar: float) -> InversionSample:
+        finite = all(isinstance(q, (int, float, np.floating)) and math.isfinite(q) for q in (v, w, tbar))
+        if not finite or v < 0.0 or w < 0.0 or tbar < 0.0:
+            self.n_invalid += 1
+            log.warning("estimator inputs at t = %.6g s are not usable (v_meas = %r m/s, omega_meas = %r rad/s, "
+                        "mean brake_torque = %r N.m; expected finite values >= 0): sample dropped", t, v, w, tbar)
+            self._restart()
+            return InversionSample("invalid", t)
+        if v < self.min_speed or v == 0.0:
+            return InversionSample("slow", t)
+        veh = self.vehicle
+        lam = (v - veh.radius * w) / v
+        if not self._have_prev:
+            self._have_prev = True
+            self._t_prev, self._w_prev = t, w
+            self._torque_int = 0.0
+            self._torque_time = 0.0
+            return InversionSample("first", t, lam=lam)
+        dt = t - self._t_prev
+        if not dt > 0.0:
+            raise ValueError(f"sample times must increase: t = {t!r} after {self._t_prev!r}")
+        raw = (w - self._w_prev) / dt
+        if not self._have_d:
+            self._d, self._have_d = raw, True
+        else:
+            self._d += dt / (self.derivative_tau + dt) * (raw - self._d)
+        mu = (veh.inertia * self._d + tbar) / self._rMg
+        self._t_prev, self._w_prev = t, w
+        self._torque_int = 0.0
+        self._torque_time = 0.0
+        return InversionSample("pair", t, lam=lam, mu=mu, torque_mean=tbar, omega_dot=self._d)
+
+
+def invert_signals(t: np.ndarray, v_meas: np.ndarray, omega_meas: np.ndarray, brake_torque: np.ndarray, *,
+                   vehicle: Vehicle = Vehicle(), sample_period: float = 1e-3, min_speed: float = 3.0,
+                   derivative_tau: float = 0.0) -> dict[str, np.ndarray]:
+    """Run the FMU-exact inversion over signals at communication points ``t`` (row k: inputs at t_k;
+    ``brake_torque[k]`` is the torque applied over [t_k, t_{k+1}]), e.g. an output of
+    :func:`estimator.reference.simulate_reference`. Returns the pairs: ``t``, ``lam``, ``mu``, ``torque_mean``,
+    ``omega_dot`` (one entry per pair)."""
+    t = np.asarray(t, dtype=float)
+    inv = ModelInversion(vehicle, sample_period=sample_period, min_speed=min_speed, derivative_tau=derivative_tau)
+    pairs: list[InversionSample] = []
+    for k in range(t.size):
+        s = inv.communication_point(float(t[k]), float(v_meas[k]), float(omega_meas[k]))
+        if s is not None and s.is_pair:
+            pairs.append(s)
+        if k + 1 < t.size:
+            inv.do_step(float(t[k + 1] - t[k]), float(brake_torque[k]))
+    return {name: np.array([getattr(p, name) for p in pairs], dtype=float)
+            for name in ("t", "lam", "mu", "torque_mean", "omega_dot")}

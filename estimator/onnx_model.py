@@ -1,0 +1,130 @@
+"""The estimator's ONNX format: writing an MLP as an ONNX graph, loading and checking it, running it.
+
+The graph is plain ``Gemm`` (+ ``Relu``/``Tanh``) layers: input ``x`` of shape ``[N, 2P]`` float32 (dynamic
+batch axis ``N``, layout ``lam_1, mu_1, ..., lam_P, mu_P``), output ``slip_opt`` of shape ``[N, 1]``.
+It is written directly from the trained weights (no exporter dependency; every consumer, including the
+ONNX->C code generator, sees the same few operators).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+INPUT_NAME = "x"
+OUTPUT_NAME = "slip_opt"
+OPSET = 17
+IR_VERSION = 8
+
+
+def mlp_to_onnx(weights: Sequence[np.ndarray], biases: Sequence[np.ndarray], activation: str,
+                window: int, doc: str = "") -> "onnx.ModelProto":  # noqa: F821
+    """An ONNX model of an MLP. ``weights[i]`` has torch's ``nn.Linear`` layout ``(out, in)``; the activation
+    follows every layer but the last."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    if activation not in ("relu", "tanh"):
+        raise ValueError(f"activation must be 'relu' or 'tanh', got {activation!r}")
+    if len(weights) != len(biases) or not weights:
+        raise ValueError(f"need as many bias vectors as weight matrices (>= 1), got {len(weights)}, {len(biases)}")
+    if weights[0].shape[1] != 2 * window or weights[-1].shape[0] != 1:
+        raise ValueError(
+            f"first layer must take 2P = {2 * window} inputs and the last give 1 output, "
+            f"got shapes {weights[0].shape} ... {weights[-1].shape}"
+        )
+    nodes, inits = [], []
+    cur = INPUT_NAME
+    for i, (w, b) in enumerate(zip(weights, biases)):
+        inits.append(numpy_helper.from_array(np.ascontiguousarray(w, dtype=np.float32), f"W{i}"))
+        inits.append(numpy_helper.from_array(np.ascontiguousarray(b, dtype=np.float32), f"b{i}"))
+        last = i == len(weights) - 1
+        out = OUTPUT_NAME if last else f"h{i}"
+        nodes.append(helper.make_node("Gemm", [cur, f"W{i}", f"b{i}"], [out if last else f"z{i}"], transB=1,
+                                      name=f"gemm{i}"))
+        if not last:
+            nodes.append(helper.make_node("Relu" if activation == "relu" else "Tanh", [f"z{i}"], [out],
+                                          name=f"act{i}"))
+        cur = out
+    graph = helper.make_graph(
+        nodes, "slip_mlp",
+        [helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, ["N", 2 * window])],
+        [helper.make_tensor_value_info(OUTPUT_NAME, TensorProto.FLOAT, ["N", 1])],
+        initializer=inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="optislip",
+                              doc_string=doc)
+    model.ir_version = IR_VERSION
+    helper.set_model_props(model, {"window": str(window), "layout": "lam_1,mu_1,...,lam_P,mu_P"})
+    onnx.checker.check_model(model)
+    return model
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex SHA-256 of a file."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def input_width(path: str | Path) -> int:
+    """The fixed input width (2P) of an estimator ONNX file; ``ValueError`` if it is not ``[N, width]``."""
+    import onnx
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"ONNX model {str(path)!r} does not exist")
+    try:
+        model = onnx.load(str(path), load_external_data=False)
+    except Exception as exc:  # onnx raises DecodeError and others for garbage files
+        raise ValueError(f"{str(path)!r} is not a readable ONNX model: {exc}") from None
+    inputs = [i for i in model.graph.input if i.name not in {t.name for t in model.graph.initializer}]
+    if len(inputs) != 1:
+        raise ValueError(f"ONNX model {str(path)!r} must have exactly one input, got {[i.name for i in inputs]}")
+    dims = inputs[0].type.tensor_type.shape.dim
+    if len(dims) != 2 or not dims[1].HasField("dim_value"):
+        raise ValueError(f"ONNX model {str(path)!r}: input {inputs[0].name!r} must have shape [N, 2P] "
+                         f"with a fixed width, got {len(dims)} dimensions")
+    return int(dims[1].dim_value)
+
+
+def check_window(path: str | Path, window: int) -> None:
+    """Raise ``ValueError`` unless the ONNX model takes 2 * ``window`` inputs (P = ``window`` pairs)."""
+    width = input_width(path)
+    if width != 2 * window:
+        raise ValueError(
+            f"ONNX model {str(path)!r} takes {width} inputs, but the configuration has P = {window} pairs, "
+            f"i.e. {2 * window} inputs (2P); use the model trained with this P or the matching config"
+        )
+
+
+class OnnxSlipModel:
+    """An estimator ONNX file on onnxruntime (single-threaded CPU session)."""
+
+    def __init__(self, path: str | Path):
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        self.width = input_width(self.path)
+        if self.width % 2:
+            raise ValueError(f"ONNX model {str(self.path)!r} has odd input width {self.width}; expected 2P")
+        self.window = self.width // 2
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = 1
+        opts.inter_op_num_threads = 1
+        self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
+        self.input_name = self.session.get_inputs()[0].name
+
+    def predict(self, x: np.ndarray, batch: int = 65536) -> np.ndarray:
+        """lambda* for each row of ``x`` (N, 2P), as a float32 vector (N,)."""
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        if x.ndim != 2 or x.shape[1] != self.width:
+            raise ValueError(f"inputs must have shape (N, {self.width}), got {x.shape}")
+        out = [self.session.run(None, {self.input_name: x[i:i + batch]})[0].reshape(-1)
+               for i in range(0, x.shape[0], batch)]
+        return np.concatenate(out) if out else np.zeros(0, np.float32)

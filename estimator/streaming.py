@@ -1,0 +1,194 @@
+"""Streaming optimal-slip estimators: the Python reference of the estimator FMUs' outputs.
+
+:class:`StreamingEstimator` holds what every estimator FMU shares (the parameters and outputs of
+docs/contracts.md "Estimator FMU interface" and the :class:`~estimator.inversion.ModelInversion` in front);
+:class:`MLPEstimator` feeds the pairs to the ONNX MLP on onnxruntime; :class:`estimator.rls.RLSEstimator`
+to the RLS baseline.
+
+Three ways to drive one:
+
+* FMU-exact: :meth:`~StreamingEstimator.communication_point` at each communication point (after setting
+  ``v_meas``/``omega_meas``), then :meth:`~StreamingEstimator.do_step` with the applied torque; or
+  :meth:`~StreamingEstimator.run_signals` over whole recorded signals;
+* one sample at a time: :meth:`~StreamingEstimator.push` (t, v_meas, omega_meas, brake_torque_mean);
+* pairs directly: :meth:`~StreamingEstimator.push_pair` (lambda, mu).
+
+Outputs (attributes), updated at each taken sample:
+
+* ``slip_meas``: lambda of the latest sample with usable inputs and v >= min_speed (first samples included);
+* ``mu_meas``: mu of the latest pair;
+* ``valid``: False after a sample with unusable inputs, True again at the next usable one (True at start);
+* ``slip_opt_hat``: ``fallback_slip_opt`` after an unusable sample and (MLP) while the window is not full,
+  else the estimator's value clipped to [slip_opt_min, slip_opt_max]; held while v < min_speed;
+* ``window_fill`` / ``window_full``: pairs in the window (MLP) or RLS updates done.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from .inversion import InversionSample, ModelInversion
+from .onnx_model import OnnxSlipModel
+from .reference import Vehicle
+
+
+class StreamingEstimator:
+    """Common part of the estimators: parameters, inversion, outputs. Subclasses implement ``_pair`` and
+    ``_sample_without_pair``."""
+
+    def __init__(self, vehicle: Vehicle = Vehicle(), *, sample_period: float = 1e-3, min_speed: float = 3.0,
+                 fallback_slip_opt: float = 0.1, slip_opt_min: float = 0.02, slip_opt_max: float = 0.4,
+                 derivative_tau: float = 0.0):
+        for name, value in (("fallback_slip_opt", fallback_slip_opt), ("slip_opt_min", slip_opt_min),
+                            ("slip_opt_max", slip_opt_max)):
+            if not isinstance(value, (int, float)) or not (0.0 <= value <= 1.0):
+                raise ValueError(f"{name} must be a slip in [0, 1], got {value!r}")
+        if slip_opt_min > slip_opt_max:
+            raise ValueError(f"slip_opt_min = {slip_opt_min!r} must not exceed slip_opt_max = {slip_opt_max!r}")
+        self.vehicle = vehicle
+        self.fallback_slip_opt = float(fallback_slip_opt)
+        self.slip_opt_min = float(slip_opt_min)
+        self.slip_opt_max = float(slip_opt_max)
+        self.inversion = ModelInversion(vehicle, sample_period=sample_period, min_speed=min_speed,
+                                        derivative_tau=derivative_tau)
+        self.reset()
+
+    # -- state --------------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Back to the freshly instantiated state."""
+        self.inversion.reset()
+        self.slip_opt_hat = self.fallback_slip_opt
+        self.slip_meas = 0.0
+        self.mu_meas = 0.0
+        self.valid = True
+        self._reset_estimator()
+
+    def _reset_estimator(self) -> None:
+        raise NotImplementedError
+
+    @property
+    def window_fill(self) -> int:
+        """Pairs in the window (MLP) / updates done (RLS)."""
+        raise NotImplementedError
+
+    @property
+    def window_full(self) -> bool:
+        """Whether the estimator produces its own estimate (not the fallback)."""
+        raise NotImplementedError
+
+    def clip(self, value: float) -> float:
+        """``value`` limited to [slip_opt_min, slip_opt_max]; NaN gives the fallback."""
+        if not math.isfinite(value):
+            return self.fallback_slip_opt
+        return min(max(value, self.slip_opt_min), self.slip_opt_max)
+
+    # -- driving ----------------------------------------------------------------------------------------------
+    def communication_point(self, t: float, v_meas: float, omega_meas: float) -> float:
+        """FMU-exact: take the sample due at ``t`` (if any); returns ``slip_opt_hat``."""
+        s = self.inversion.communication_point(t, v_meas, omega_meas)
+        if s is not None:
+            self._handle(s)
+        return self.slip_opt_hat
+
+    def do_step(self, h: float, brake_torque: float) -> None:
+        """FMU-exact: the torque applied over the next ``h`` seconds."""
+        self.inversion.do_step(h, brake_torque)
+
+    def push(self, t: float, v_meas: float, omega_meas: float, brake_torque_mean: float) -> float:
+        """One sample with the mean torque since the previous sample; returns ``slip_opt_hat``."""
+        self._handle(self.inversion.push(t, v_meas, omega_meas, brake_torque_mean))
+        return self.slip_opt_hat
+
+    def push_pair(self, lam: float, mu: float, t: float = 0.0) -> float:
+        """One (lambda, mu) pair directly (no inversion); returns ``slip_opt_hat``."""
+        lam, mu = float(lam), float(mu)
+        if not (math.isfinite(lam) and math.isfinite(mu)):
+            raise ValueError(f"push_pair needs finite lambda and mu, got {lam!r}, {mu!r}")
+        self._handle(InversionSample("pair", float(t), lam=lam, mu=mu))
+        return self.slip_opt_hat
+
+    def _handle(self, s: InversionSample) -> None:
+        if s.kind == "slow":
+            return
+        if s.kind == "invalid":
+            self.valid = False
+            self.slip_opt_hat = self.fallback_slip_opt
+            return
+        self.valid = True
+        self.slip_meas = s.lam
+        if s.kind == "first":
+            self._sample_without_pair(s.t)
+            return
+        self.mu_meas = s.mu
+        self._pair(s.lam, s.mu, s.t)
+
+    def _pair(self, lam: float, mu: float, t: float) -> None:
+        raise NotImplementedError
+
+    def _sample_without_pair(self, t: float) -> None:
+        raise NotImplementedError
+
+    def run_signals(self, t: np.ndarray, v_meas: np.ndarray, omega_meas: np.ndarray,
+                    brake_torque: np.ndarray) -> dict[str, np.ndarray]:
+        """FMU-exact run over signals at communication points (``brake_torque[k]`` applied over
+        [t_k, t_{k+1}]); returns the outputs at each communication point (arrays like ``t``)."""
+        t = np.asarray(t, dtype=float)
+        names = ("slip_opt_hat", "slip_meas", "mu_meas", "valid", "window_fill")
+        out = {n: np.empty(t.size, dtype=bool if n == "valid" else (np.int32 if n == "window_fill" else float))
+               for n in names}
+        for k in range(t.size):
+            self.communication_point(float(t[k]), float(v_meas[k]), float(omega_meas[k]))
+            out["slip_opt_hat"][k] = self.slip_opt_hat
+            out["slip_meas"][k] = self.slip_meas
+            out["mu_meas"][k] = self.mu_meas
+            out["valid"][k] = self.valid
+            out["window_fill"][k] = self.window_fill
+            if k + 1 < t.size:
+                self.do_step(float(t[k + 1] - t[k]), float(brake_torque[k]))
+        out["t"] = t.copy()
+        return out
+
+
+class MLPEstimator(StreamingEstimator):
+    """The paper's estimator: the last P pairs (oldest first, interleaved lambda, mu) through the ONNX MLP.
+
+    Before P pairs have arrived the output is ``fallback_slip_opt``; from then on it is recomputed at every
+    pair. ``model_path`` defaults to ``models.DEFAULT_MODEL``; P is the model's input width / 2.
+    """
+
+    def __init__(self, model_path: str | Path | None = None, vehicle: Vehicle = Vehicle(), **kwargs):
+        if model_path is None:
+            from models import DEFAULT_MODEL
+
+            model_path = DEFAULT_MODEL
+        self.model = OnnxSlipModel(model_path)
+        self.window = self.model.window
+        self._x = np.zeros((1, 2 * self.window), dtype=np.float32)
+        super().__init__(vehicle, **kwargs)
+
+    def _reset_estimator(self) -> None:
+        self._pairs: deque[tuple[float, float]] = deque(maxlen=self.window)
+
+    @property
+    def window_fill(self) -> int:
+        return len(self._pairs)
+
+    @property
+    def window_full(self) -> bool:
+        return len(self._pairs) == self.window
+
+    def _sample_without_pair(self, t: float) -> None:
+        pass
+
+    def _pair(self, lam: float, mu: float, t: float) -> None:
+        self._pairs.append((lam, mu))
+        if not self.window_full:
+            self.slip_opt_hat = self.fallback_slip_opt
+            return
+        self._x[0, :] = np.asarray(self._pairs, dtype=np.float32).reshape(-1)
+        self.slip_opt_hat = self.clip(float(self.model.predict(self._x)[0]))

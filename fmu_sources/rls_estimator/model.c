@@ -1,0 +1,204 @@
+/*
+ * rls_estimator -- the RLS optimal-slip baseline (de Castro et al. 2011/2012, reconstructed in
+ * algorithms.md §3.2-§3.3) behind the estimator FMU interface of docs/contracts.md.
+ *
+ * Sampling and model inversion are those of slip_estimator (the same rules; estimator/inversion.py is the
+ * Python reference of both). Each pair (lambda, mu) updates the linear parameterisation
+ *   mu(lambda) ~ theta . phi(lambda),  phi = [1 - exp(-a1 lambda), 1 - exp(-a2 lambda), lambda]
+ * by exponentially weighted RLS, in exactly the order of estimator/rls.py (its docstring lists the steps);
+ * the first maximiser of the fitted curve on the grid 0.020, 0.021, ..., 0.300 is the new peak and the
+ * estimate moves towards it by at most rate_limit * sample_period.
+ */
+#include <math.h>
+
+#include "model.h"
+
+#define SCHEDULE_EPS 1e-9 /* same as estimator/inversion.py: tolerance on n Ts, relative to Ts */
+#define GRID_LO 0.02
+#define GRID_STEP 0.001
+#define GRID_N 281 /* 0.020 ... 0.300 */
+#define TWO_PI 6.283185307179586476925286766559
+
+static double clip_output(const Variables *v, double value) {
+    if (!isfinite(value)) return v->fallback_slip_opt;
+    if (value < v->slip_opt_min) value = v->slip_opt_min;
+    if (value > v->slip_opt_max) value = v->slip_opt_max;
+    return value;
+}
+
+void model_reset(ModelInstance *inst) {
+    ModelState *s = model_state(inst);
+    Variables *v = model_variables(inst);
+    int i;
+    s->next_index = 0.0;
+    s->fresh_point = false;
+    s->have_prev = false;
+    s->t_prev = 0.0;
+    s->w_prev = 0.0;
+    s->have_d = false;
+    s->d = 0.0;
+    s->torque_int = 0.0;
+    s->torque_time = 0.0;
+    s->n_invalid = 0;
+    s->theta[0] = v->theta0_1;
+    s->theta[1] = v->theta0_2;
+    s->theta[2] = v->theta0_3;
+    for (i = 0; i < 9; i++) s->P[i] = (i % 4 == 0) ? v->p0 : 0.0;
+    s->lam_hat = v->initial_slip_opt;
+    s->updates = 0;
+    v->slip_opt_hat = clip_output(v, s->lam_hat);
+    v->slip_meas = 0.0;
+    v->mu_meas = 0.0;
+    v->valid = true;
+    v->window_fill = 0;
+}
+
+ModelStatus model_initialize(ModelInstance *inst) {
+    Variables *v = model_variables(inst);
+    if (v->slip_opt_min > v->slip_opt_max) {
+        model_log_error(inst, "slip_opt_min = %g must not exceed slip_opt_max = %g", v->slip_opt_min,
+                        v->slip_opt_max);
+        return MODEL_ERROR;
+    }
+    if (!isfinite(v->theta0_1) || !isfinite(v->theta0_2) || !isfinite(v->theta0_3)) {
+        model_log_error(inst, "theta0 = (%g, %g, %g): expected finite values", v->theta0_1, v->theta0_2, v->theta0_3);
+        return MODEL_ERROR;
+    }
+    model_reset(inst); /* parameters may have changed since instantiation */
+    model_state(inst)->fresh_point = true; /* the framework's calculate after init must not sample */
+    return MODEL_OK;
+}
+
+static bool sample_due(const Variables *v, const ModelState *s, double t) {
+    return t >= s->next_index * v->sample_period - SCHEDULE_EPS * v->sample_period;
+}
+
+static void output(Variables *v, const ModelState *s, double t) {
+    const double d = v->dither ? v->dither_amplitude * sin(TWO_PI * v->dither_frequency * t) : 0.0;
+    v->slip_opt_hat = clip_output(v, s->lam_hat + d);
+}
+
+/* One RLS update with the pair (lam, mu): estimator/rls.py steps 2-7. */
+static void rls_update(Variables *v, ModelState *s, double lam, double mu) {
+    double phi[3], pphi[3], K[3], den, err, tr, best = -INFINITY, lam_new = GRID_LO, step;
+    int i, j, best_i = 0;
+    phi[0] = 1.0 - exp(-v->rate_a1 * lam);
+    phi[1] = 1.0 - exp(-v->rate_a2 * lam);
+    phi[2] = lam;
+    for (i = 0; i < 3; i++) pphi[i] = s->P[3 * i] * phi[0] + s->P[3 * i + 1] * phi[1] + s->P[3 * i + 2] * phi[2];
+    den = v->forgetting + (phi[0] * pphi[0] + phi[1] * pphi[1] + phi[2] * pphi[2]);
+    for (i = 0; i < 3; i++) K[i] = pphi[i] / den;
+    err = mu - (phi[0] * s->theta[0] + phi[1] * s->theta[1] + phi[2] * s->theta[2]);
+    for (i = 0; i < 3; i++) s->theta[i] = s->theta[i] + K[i] * err;
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 3; j++) s->P[3 * i + j] = (s->P[3 * i + j] - K[i] * pphi[j]) / v->forgetting;
+    tr = s->P[0] + s->P[4] + s->P[8];
+    if (tr > v->trace_max) {
+        const double scale = v->trace_max / tr;
+        for (i = 0; i < 9; i++) s->P[i] = s->P[i] * scale;
+    }
+    /* peak of the fitted curve: the first maximiser on the grid */
+    for (i = 0; i < GRID_N; i++) {
+        const double g = GRID_LO + GRID_STEP * i;
+        const double f = (1.0 - exp(-v->rate_a1 * g)) * s->theta[0] + (1.0 - exp(-v->rate_a2 * g)) * s->theta[1] +
+                         g * s->theta[2];
+        if (f > best) {
+            best = f;
+            best_i = i;
+        }
+    }
+    lam_new = GRID_LO + GRID_STEP * best_i;
+    step = v->rate_limit * v->sample_period;
+    {
+        double delta = lam_new - s->lam_hat;
+        if (delta < -step) delta = -step;
+        if (delta > step) delta = step;
+        s->lam_hat += delta;
+    }
+    if (s->updates < INT32_MAX) s->updates++;
+}
+
+static ModelStatus take_sample(ModelInstance *inst, double t) {
+    Variables *v = model_variables(inst);
+    ModelState *s = model_state(inst);
+    const double vm = v->v_meas, wm = v->omega_meas;
+    double tbar, lam;
+
+    s->next_index = floor(t / v->sample_period + SCHEDULE_EPS) + 1.0;
+    tbar = s->torque_time > 0.0 ? s->torque_int / s->torque_time : 0.0;
+
+    if (!isfinite(vm) || !isfinite(wm) || !isfinite(tbar) || vm < 0.0 || wm < 0.0 || tbar < 0.0) {
+        s->n_invalid++;
+        model_log_warning(inst,
+                          "estimator inputs at t = %.6g s are not usable (v_meas = %g m/s, omega_meas = %g rad/s, "
+                          "mean brake_torque = %g N.m; expected finite values >= 0): sample dropped, "
+                          "output falls back to %g",
+                          t, vm, wm, tbar, v->fallback_slip_opt);
+        s->have_prev = false;
+        s->have_d = false;
+        s->d = 0.0;
+        s->torque_int = 0.0;
+        s->torque_time = 0.0;
+        v->valid = false;
+        v->slip_opt_hat = v->fallback_slip_opt;
+        return MODEL_WARNING;
+    }
+    if (vm < v->min_speed || vm == 0.0) return MODEL_OK; /* too slow: outputs held */
+
+    lam = (vm - v->radius * wm) / vm;
+    v->valid = true;
+    v->slip_meas = lam;
+    if (!s->have_prev) {
+        s->have_prev = true;
+        s->t_prev = t;
+        s->w_prev = wm;
+        s->torque_int = 0.0;
+        s->torque_time = 0.0;
+        output(v, s, t);
+        return MODEL_OK;
+    }
+    {
+        const double dt = t - s->t_prev;
+        const double raw = (wm - s->w_prev) / dt;
+        double mu;
+        if (!s->have_d) {
+            s->d = raw;
+            s->have_d = true;
+        } else {
+            s->d += dt / (v->derivative_tau + dt) * (raw - s->d);
+        }
+        mu = (v->inertia * s->d + tbar) / (v->radius * v->mass * v->g);
+        s->t_prev = t;
+        s->w_prev = wm;
+        s->torque_int = 0.0;
+        s->torque_time = 0.0;
+        v->mu_meas = mu;
+        if (lam >= v->lambda_min) rls_update(v, s, lam, mu);
+        v->window_fill = s->updates;
+        output(v, s, t);
+    }
+    return MODEL_OK;
+}
+
+ModelStatus model_calculate_outputs(ModelInstance *inst) {
+    ModelState *s = model_state(inst);
+    const double t = model_time(inst);
+    if (s->fresh_point) { /* the framework's own call at a new point: inputs not set yet */
+        s->fresh_point = false;
+        return MODEL_OK;
+    }
+    if (sample_due(model_variables(inst), s, t)) return take_sample(inst, t);
+    return MODEL_OK;
+}
+
+ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
+    Variables *v = model_variables(inst);
+    ModelState *s = model_state(inst);
+    ModelStatus status = MODEL_OK;
+    s->fresh_point = false;
+    if (sample_due(v, s, t)) status = take_sample(inst, t);
+    s->torque_int += v->brake_torque * h; /* the input is held over [t, t + h] */
+    s->torque_time += h;
+    s->fresh_point = true;
+    return status;
+}

@@ -1,0 +1,210 @@
+/*
+ * slip_estimator -- the data-driven optimal-slip estimator of Crocetti et al. as a co-simulation model.
+ *
+ * At each sample (docs/contracts.md "Estimator FMU interface"; estimator/inversion.py is the Python
+ * reference of exactly this):
+ *   lambda = (v - r omega) / v,  mu = (J domega/dt + mean Tw) / (r M g)
+ * and the pair goes into a window of the last P pairs; once the window is full the generated MLP
+ * (network.h, from the ONNX file) maps x = (lambda_1, mu_1, ..., lambda_P, mu_P), oldest first, to the
+ * optimal slip. estimator_config.h (written by cosim/export.py) gives P and the training envelope.
+ *
+ * Sampling: a sample is due at the first communication point t >= n Ts (n = 0, 1, ...). It is taken by
+ * the first model_calculate_outputs after the importer set inputs at that point, or at the start of
+ * model_do_step, whichever comes first. The framework also calls model_calculate_outputs right after
+ * exitInitializationMode and after every step, before the importer had a chance to set the inputs of
+ * the new point; `fresh_point` marks that call so it never samples stale inputs.
+ */
+#include <math.h>
+
+#include "model.h"
+#include "network.h"
+#include "estimator_config.h"
+
+#define SCHEDULE_EPS 1e-9 /* same as estimator/inversion.py: tolerance on n Ts, relative to Ts */
+
+#define WINDOW_CAPACITY ((int)(sizeof(((ModelState *)0)->window_lam) / sizeof(double)))
+
+#if NETWORK_INPUTS != 2 * EST_WINDOW_PAIRS
+#error "network.h and estimator_config.h disagree on the window: NETWORK_INPUTS must be 2 * EST_WINDOW_PAIRS"
+#endif
+#if NETWORK_OUTPUTS != 1
+#error "the estimator network must have exactly one output (the optimal slip)"
+#endif
+
+/* compile-time check: the window fits the ring buffers of ModelState (model.toml, size of window_lam) */
+typedef char window_fits_in_state[(EST_WINDOW_PAIRS <= WINDOW_CAPACITY) ? 1 : -1];
+
+void model_reset(ModelInstance *inst) {
+    ModelState *s = model_state(inst);
+    Variables *v = model_variables(inst);
+    int i;
+    s->next_index = 0.0;
+    s->fresh_point = false;
+    s->have_prev = false;
+    s->t_prev = 0.0;
+    s->w_prev = 0.0;
+    s->have_d = false;
+    s->d = 0.0;
+    s->torque_int = 0.0;
+    s->torque_time = 0.0;
+    s->head = 0;
+    s->fill = 0;
+    s->n_invalid = 0;
+    for (i = 0; i < WINDOW_CAPACITY; i++) {
+        s->window_lam[i] = 0.0;
+        s->window_mu[i] = 0.0;
+    }
+    v->slip_opt_hat = v->fallback_slip_opt;
+    v->slip_meas = 0.0;
+    v->mu_meas = 0.0;
+    v->valid = false;
+    v->window_fill = 0;
+}
+
+ModelStatus model_initialize(ModelInstance *inst) {
+    Variables *v = model_variables(inst);
+    if (v->slip_opt_min > v->slip_opt_max) {
+        model_log_error(inst, "slip_opt_min = %g must not exceed slip_opt_max = %g", v->slip_opt_min,
+                        v->slip_opt_max);
+        return MODEL_ERROR;
+    }
+    model_reset(inst);
+    /* the framework's calculate right after initialization must not take the t0 sample */
+    model_state(inst)->fresh_point = true;
+    return MODEL_OK;
+}
+
+static bool sample_due(const Variables *v, const ModelState *s, double t) {
+    return t >= s->next_index * v->sample_period - SCHEDULE_EPS * v->sample_period;
+}
+
+/* Inside the training envelope (or, without one, physically plausible)? */
+static bool pair_in_envelope(double lam, double mu) {
+#if EST_HAS_ENVELOPE
+    return lam >= EST_LAMBDA_MIN && lam <= EST_LAMBDA_MAX && mu >= EST_MU_MIN && mu <= EST_MU_MAX;
+#else
+    return lam >= 0.0 && lam <= 1.0 && mu >= 0.0;
+#endif
+}
+
+static void restart_inversion(ModelState *s) {
+    s->have_prev = false;
+    s->have_d = false;
+    s->d = 0.0;
+    s->torque_int = 0.0;
+    s->torque_time = 0.0;
+}
+
+/* The window is full: run the network on it (oldest pair first) and set the outputs. */
+static void estimate(Variables *v, ModelState *s) {
+    network_real_t x[NETWORK_INPUTS], y[NETWORK_OUTPUTS];
+    bool inside = true;
+    int i;
+    for (i = 0; i < EST_WINDOW_PAIRS; i++) {
+        int j = (s->head + i) % EST_WINDOW_PAIRS; /* head is the oldest entry once the ring is full */
+        x[2 * i] = (network_real_t)s->window_lam[j];
+        x[2 * i + 1] = (network_real_t)s->window_mu[j];
+        if (!pair_in_envelope(s->window_lam[j], s->window_mu[j])) inside = false;
+    }
+    network_forward(x, y);
+    if (inside && isfinite((double)y[0])) {
+        double lam_opt = (double)y[0];
+        if (lam_opt < v->slip_opt_min) lam_opt = v->slip_opt_min;
+        if (lam_opt > v->slip_opt_max) lam_opt = v->slip_opt_max;
+        v->slip_opt_hat = lam_opt;
+        v->valid = true;
+    } else {
+        v->slip_opt_hat = v->fallback_slip_opt;
+        v->valid = false;
+    }
+}
+
+static ModelStatus take_sample(ModelInstance *inst, double t) {
+    Variables *v = model_variables(inst);
+    ModelState *s = model_state(inst);
+    const double vm = v->v_meas, wm = v->omega_meas;
+    double tbar, lam;
+
+    s->next_index = floor(t / v->sample_period + SCHEDULE_EPS) + 1.0;
+    tbar = s->torque_time > 0.0 ? s->torque_int / s->torque_time : 0.0;
+
+    if (!isfinite(vm) || !isfinite(wm) || !isfinite(tbar) || vm < 0.0 || wm < 0.0 || tbar < 0.0) {
+        /* never let these values near the window; the inversion restarts from here */
+        s->n_invalid++;
+        model_log_warning(inst,
+                          "estimator inputs at t = %.6g s are not usable (v_meas = %g m/s, omega_meas = %g rad/s, "
+                          "mean brake_torque = %g N.m; expected finite values >= 0): sample dropped, "
+                          "output falls back to %g",
+                          t, vm, wm, tbar, v->fallback_slip_opt);
+        restart_inversion(s);
+        v->valid = false;
+        v->slip_opt_hat = v->fallback_slip_opt;
+        return MODEL_WARNING;
+    }
+    if (vm < v->min_speed || vm == 0.0) return MODEL_OK; /* too slow: outputs held */
+
+    lam = (vm - v->radius * wm) / vm;
+    v->slip_meas = lam;
+    if (!s->have_prev) {
+        s->have_prev = true;
+        s->t_prev = t;
+        s->w_prev = wm;
+        s->torque_int = 0.0;
+        s->torque_time = 0.0;
+        return MODEL_OK; /* slip_opt_hat and valid held: they change with the next pair */
+    }
+    {
+        const double dt = t - s->t_prev;
+        const double raw = (wm - s->w_prev) / dt;
+        double mu;
+        if (!s->have_d) {
+            s->d = raw;
+            s->have_d = true;
+        } else {
+            s->d += dt / (v->derivative_tau + dt) * (raw - s->d);
+        }
+        mu = (v->inertia * s->d + tbar) / (v->radius * v->mass * v->g);
+        s->t_prev = t;
+        s->w_prev = wm;
+        s->torque_int = 0.0;
+        s->torque_time = 0.0;
+        v->mu_meas = mu;
+
+        s->window_lam[s->head] = lam;
+        s->window_mu[s->head] = mu;
+        s->head = (s->head + 1) % EST_WINDOW_PAIRS;
+        if (s->fill < EST_WINDOW_PAIRS) s->fill++;
+        v->window_fill = s->fill;
+        if (s->fill < EST_WINDOW_PAIRS) {
+            v->valid = false;
+            v->slip_opt_hat = v->fallback_slip_opt;
+        } else {
+            estimate(v, s);
+        }
+    }
+    return MODEL_OK;
+}
+
+ModelStatus model_calculate_outputs(ModelInstance *inst) {
+    ModelState *s = model_state(inst);
+    const double t = model_time(inst);
+    if (s->fresh_point) { /* the framework's own call at a new point: inputs not set yet */
+        s->fresh_point = false;
+        return MODEL_OK;
+    }
+    if (sample_due(model_variables(inst), s, t)) return take_sample(inst, t);
+    return MODEL_OK;
+}
+
+ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
+    Variables *v = model_variables(inst);
+    ModelState *s = model_state(inst);
+    ModelStatus status = MODEL_OK;
+    s->fresh_point = false;
+    if (sample_due(v, s, t)) status = take_sample(inst, t);
+    /* the mean torque between samples: the input is held over [t, t + h] */
+    s->torque_int += v->brake_torque * h;
+    s->torque_time += h;
+    s->fresh_point = true;
+    return status;
+}

@@ -1,0 +1,101 @@
+"""A small campaign: tables, plots, runs.csv consistent with ``simulate``, local workers equal serial."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+
+import cosim
+from cosim.campaign import resolve_scenarios
+from cosim.metrics import json_safe
+
+SCENARIOS = {
+    "DS": 'name = "D-S-short"\nv0 = 20.0\n[[segments]]\nsurface = "dry_asphalt"\nuntil_time = 0.4\n'
+          '[[segments]]\nsurface = "snow"\n',
+    "W": 'name = "W-short"\nv0 = 20.0\n[[segments]]\nsurface = "wet_asphalt"\n',
+}
+COMPARED = ("rmse_slip_opt", "stopping_distance_m", "braking_time_s", "oracle_distance_m", "limit_distance_m")
+
+
+@pytest.fixture(scope="module")
+def scenario_dir(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("scenarios")
+    for key, text in SCENARIOS.items():
+        (d / f"{key}.toml").write_text(text)
+    return d
+
+
+@pytest.fixture(scope="module")
+def estimators() -> tuple[str, ...]:
+    from cosim.build import ensure_fmus
+
+    try:
+        ensure_fmus(["slip_estimator", "rls_estimator"], 2)
+    except Exception as exc:  # noqa: BLE001 - the estimator FMUs come from another part of the project
+        pytest.skip(f"estimator FMUs not buildable yet: {exc}")
+    return ("mlp", "rls", "oracle")
+
+
+@pytest.fixture(scope="module")
+def serial(scenario_dir, estimators, tmp_path_factory):
+    out = tmp_path_factory.mktemp("results")
+    res = cosim.run_campaign(str(scenario_dir), workers=1, out_dir=out, progress=False)
+    return out, res
+
+
+def _clean(runs):
+    """Runs without wall times, NaN → None (NaN == NaN is false)."""
+    return [json_safe({k: v for k, v in r.items() if k != "wall_s"}) for r in runs]
+
+
+def test_campaign_writes_tables_and_plots(serial):
+    out, res = serial
+    names = {p.name for p in out.iterdir()}
+    assert {"runs.csv", "table2.md", "table3.md", "fig3_open_loop.png", "fig4_closed_loop_pi.png",
+            "fig4_closed_loop_smc.png"} <= names
+    assert not [n for n in names if n.startswith(".")]  # atomic writes leave no temp files
+    for png in out.glob("*.png"):
+        assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 20_000
+    # 2 scenarios x (open loop MLP, RLS + PI and SMC x MLP, RLS, oracle)
+    assert len(res.runs) == 2 * 8
+    with (out / "runs.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 16
+    assert {(r["controller"], r["estimator"]) for r in rows} == {
+        ("none", "mlp"), ("none", "rls"), *((c, e) for c in ("pi", "smc") for e in ("mlp", "rls", "oracle"))}
+    t3 = (out / "table3.md").read_text()
+    r = next(r for r in res.runs if (r["scenario"], r["controller"], r["estimator"]) == ("W-short", "smc", "mlp"))
+    assert f"{r['stopping_distance_m']:.1f}" in t3 and f"{r['rmse_slip_opt']:.4f}" in t3
+    t2 = (out / "table2.md").read_text()
+    assert "| W-short |" in t2 and "| D-S-short |" in t2
+
+
+def test_campaign_numbers_equal_simulate(serial, scenario_dir):
+    out, res = serial
+    with (out / "runs.csv").open() as fh:
+        rows = {(r["scenario"], r["controller"], r["estimator"]): r for r in csv.DictReader(fh)}
+    for path, controller, estimator in ((scenario_dir / "DS.toml", "smc", "rls"),
+                                        (scenario_dir / "DS.toml", "none", "mlp"),
+                                        (scenario_dir / "W.toml", "pi", "oracle")):
+        m = cosim.simulate(path, controller=controller, estimator=estimator).metrics
+        row = rows[(m["scenario"], controller, estimator)]
+        for key in COMPARED:
+            assert float(row[key]) == m[key], (path.name, controller, estimator, key)
+
+
+def test_local_workers_equal_serial(serial, scenario_dir, tmp_path):
+    _, res = serial
+    par = cosim.run_campaign(str(scenario_dir), workers=2, out_dir=tmp_path, progress=False)
+    assert _clean(par.runs) == _clean(res.runs)
+
+
+def test_scenario_specs(scenario_dir):
+    assert [s.name for s in resolve_scenarios("paper")][:3] == ["D", "W", "S"]
+    assert [s.name for s in resolve_scenarios("D,S-W-D")] == ["D", "S-W-D"]
+    assert [s.name for s in resolve_scenarios(str(scenario_dir))] == ["D-S-short", "W-short"]
+    with pytest.raises(ValueError, match="unique"):
+        resolve_scenarios("D,D")
+    with pytest.raises(ValueError, match="controllers must be pi or smc"):
+        cosim.run_campaign("D", controllers=("none",), out_dir="unused")
