@@ -755,7 +755,7 @@ def ensure_fmus(names: Iterable[str], fmi_version: int, cache_dir: str | os.Path
     builds into its own temporary file, then renames atomically).
     """
     _check_version(fmi_version)
-    names = list(names)
+    names = [names] if isinstance(names, str) else list(names)
     known = fmu_sources.model_names()
     unknown = [n for n in names if n not in known]
     if unknown:

@@ -111,6 +111,15 @@ def _window_and_envelope(program: codegen.NetworkProgram, meta: dict | None, onn
         raise ValueError(f"ONNX model {str(onnx_path)!r} gives {program.n_outputs} outputs; an estimator gives "
                          "exactly one (the optimal slip)")
     window = width // 2
+    import onnx  # the model's own properties (estimator.onnx_model writes "window" and "layout")
+
+    props = {p.key: p.value for p in onnx.load(str(onnx_path), load_external_data=False).metadata_props}
+    if "window" in props and props["window"].strip() != str(window):
+        raise ValueError(f"ONNX model {str(onnx_path)!r} declares window = {props['window']!r} pairs in its "
+                         f"metadata_props but takes {width} inputs (P = {window}); expected 2P inputs")
+    if "layout" in props and not props["layout"].replace(" ", "").startswith("lam_1,mu_1"):
+        raise ValueError(f"ONNX model {str(onnx_path)!r} declares input layout {props['layout']!r}; the FMU "
+                         f"feeds {LAYOUT!r}")
     if window > 512:
         raise ValueError(f"ONNX model {str(onnx_path)!r} needs a window of P = {window} pairs; the estimator FMU "
                          "holds at most 512 (fmu_sources/slip_estimator/model.toml, window_lam size)")

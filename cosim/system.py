@@ -7,7 +7,8 @@ FMU path, start values of its parameters and inputs), each connection joins an o
 The instances of a braking system (docs/contracts.md, "The closed loop")::
 
     plant       quarter_car       outputs v, omega, x, slip, mu, v_meas, omega_meas, slip_opt_true, stopped
-    runway      runway            input x; outputs c1 c2 c3 mf_B mf_C mf_D mf_E (the surface in force)
+    runway      runway            input x; outputs c1 c2 c3 (Burckhardt) or mf_B mf_C mf_D mf_E (Magic
+                                  Formula): the surface in force, wired to the plant's inputs of that name
     estimator   slip_estimator | rls_estimator | a drop-in FMU (absent for the oracle)
     controller  slip_controller   inputs slip, slip_ref, brake_request (a start value), v; output brake_torque
 
@@ -217,7 +218,10 @@ def braking_system(
         Component("runway", Path(paths["runway"]), runway_start_values(scenario), role="runway"),
     ]
     connections = [Connection(("plant", "x"), ("runway", "x"))]
-    connections += [Connection(("runway", s), ("plant", s)) for s in FRICTION_SIGNALS]
+    # Only the family in use is wired (the plant's friction_model is fixed for the run; the other family's
+    # inputs keep their start values), which saves four transfers per step.
+    family = FRICTION_SIGNALS[:3] if first.model == 0 else FRICTION_SIGNALS[3:]
+    connections += [Connection(("runway", s), ("plant", s)) for s in family]
     order = ["plant", "runway"]
     est_start: dict[str, StartValue] = {"mass": veh.mass, "inertia": veh.inertia, "radius": veh.radius, "g": veh.g}
     est_start.update(estimator_params or {})

@@ -644,9 +644,6 @@ def _emit(p: NetworkProgram, prefix: str, source_name: str, digest: str) -> str:
     ct = p.c_type
     is_double = ct == "double"
     tile = _tile(is_double)
-    fn = {"tanh": "tanh" if is_double else "tanhf", "exp": "exp" if is_double else "expf"}
-    one = "1.0" if is_double else "1.0f"
-    zero = "0.0" if is_double else "0.0f"
     safe_name = source_name.replace("*/", "* /")
     # scratch buffers: the widest activation, rounded up to whole tiles (a tile writes all its lanes)
     width = max([p.max_width] + [-(-s.n_out // tile) * tile for s in p.steps
@@ -686,17 +683,38 @@ def _emit(p: NetworkProgram, prefix: str, source_name: str, digest: str) -> str:
                 out.append(f"/* step {j}: {s.op} with a constant vector ({s.node}) */\n")
                 out.append(_c_array(f"{prefix}_c{j}", s.const, T, is_double))
     out.append("\n")
-    # Optimised even when the FMU is built with -O2. On x86-64 Linux with GCC an x86-64-v3 (AVX2) clone is
-    # built too and picked at load time (ifunc): the binary still runs on any x86-64 CPU. Results are the
-    # same sums in the same order either way (ISO C mode: no FMA contraction).
-    out.append("#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__) \\\n"
-               f"    && !defined({P}_NO_CLONES)\n"
-               f"#define {P}_HOT __attribute__((optimize(\"O3\"), target_clones(\"arch=x86-64-v3\", \"default\")))\n"
-               "#elif defined(__GNUC__) && !defined(__clang__)\n"
-               f"#define {P}_HOT __attribute__((optimize(\"O3\")))\n#else\n#define {P}_HOT\n#endif\n\n")
+    # Two versions of the same function: a portable one (plain C, auto-vectorised) and, on x86-64 with
+    # GCC/clang, an AVX2 one with explicit 32-byte vectors, chosen at run time from the CPU's features, so
+    # the binary runs on any x86-64 CPU. Both add the terms of every sum in input order; compiled in ISO C
+    # mode (no FMA contraction) they give bit-identical results.
+    out.append("#if defined(__GNUC__) && !defined(__clang__)\n"
+               f"#define {P}_O3 __attribute__((optimize(\"O3\")))\n#else\n#define {P}_O3\n#endif\n")
+    out.append("#if (defined(__GNUC__) || defined(__clang__)) && defined(__x86_64__) && "
+               f"!defined({P}_NO_DISPATCH)\n#define {P}_AVX2 1\n"
+               f"typedef {T} {prefix}_vec_t __attribute__((vector_size(32), aligned(sizeof({T}))));\n"
+               f"static {P}_O3 __attribute__((target(\"avx2\"))) void {prefix}_forward_avx2(const {T} *in, {T} *out)\n"
+               "{\n" + _forward_body(p, prefix, width, tile, vector=True) + "}\n"
+               f"#else\n#define {P}_AVX2 0\n#endif\n\n")
+    out.append(f"static {P}_O3 void {prefix}_forward_portable(const {T} *in, {T} *out)\n{{\n"
+               + _forward_body(p, prefix, width, tile, vector=False) + "}\n\n")
     out.append(f"/* Evaluate the network on one input vector (batch 1). in: {P}_INPUTS values, "
                f"out: {P}_OUTPUTS values. */\n")
-    out.append(f"static {P}_HOT void {prefix}_forward(const {T} *in, {T} *out)\n{{\n")
+    out.append(f"static void {prefix}_forward(const {T} *in, {T} *out)\n{{\n"
+               f"#if {P}_AVX2\n"
+               f"    if (__builtin_cpu_supports(\"avx2\")) {{\n        {prefix}_forward_avx2(in, out);\n"
+               "        return;\n    }\n#endif\n"
+               f"    {prefix}_forward_portable(in, out);\n}}\n\n#endif /* {P}_H */\n")
+    return "".join(out)
+
+
+def _forward_body(p: NetworkProgram, prefix: str, width: int, tile: int, *, vector: bool) -> str:
+    """The statements of one forward function (``vector``: GNU vector extension for the dense tiles)."""
+    T = f"{prefix}_real_t"
+    is_double = p.c_type == "double"
+    fn = {"tanh": "tanh" if is_double else "tanhf", "exp": "exp" if is_double else "expf"}
+    one = "1.0" if is_double else "1.0f"
+    zero = "0.0" if is_double else "0.0f"
+    out: list[str] = []
     out.append(f"    {T} buf_a[{width}], buf_b[{width}];\n")
     out.append(f"    {T} *x = buf_a, *y = buf_b, *t;\n    int i, k, j;\n")
     out.append(f"    for (i = 0; i < {p.n_inputs}; ++i) x[i] = in[i];\n")
@@ -713,6 +731,22 @@ def _emit(p: NetworkProgram, prefix: str, source_name: str, digest: str) -> str:
                            f"        {T} acc = {init};\n"
                            f"        for (k = 0; k < {s.n_in}; ++k) acc += wi[k] * x[k];\n"
                            f"        y[i] = acc;\n    }}\n")
+            elif vector:  # 4 accumulator vectors per tile of outputs
+                nt = -(-n // tile)
+                bcast = ", ".join(["xk"] * (tile // 4))
+                vec = f"{prefix}_vec_t"
+                out.append(f"    for (j = 0; j < {nt}; ++j) {{\n"
+                           f"        const {vec} *wt = (const {vec} *)({w} + (long)j * {s.n_in * tile});\n"
+                           f"        const {prefix}_vec_t *b = (const {prefix}_vec_t *)({prefix}_b{j} + j * {tile});\n"
+                           f"        {prefix}_vec_t a0 = b[0], a1 = b[1], a2 = b[2], a3 = b[3];\n"
+                           f"        {prefix}_vec_t *yt = ({prefix}_vec_t *)(y + j * {tile});\n"
+                           f"        for (k = 0; k < {s.n_in}; ++k) {{\n"
+                           f"            const {T} xk = x[k];\n"
+                           f"            const {prefix}_vec_t xv = {{{bcast}}};\n"
+                           f"            const {prefix}_vec_t *wk = wt + 4 * k;\n"
+                           f"            a0 += xv * wk[0]; a1 += xv * wk[1]; a2 += xv * wk[2]; a3 += xv * wk[3];\n"
+                           f"        }}\n"
+                           f"        yt[0] = a0; yt[1] = a1; yt[2] = a2; yt[3] = a3;\n    }}\n")
             else:  # register tiles of outputs; each tile streams its weights contiguously
                 nt = -(-n // tile)
                 out.append(f"    for (j = 0; j < {nt}; ++j) {{\n"
@@ -741,5 +775,5 @@ def _emit(p: NetworkProgram, prefix: str, source_name: str, digest: str) -> str:
             out.append(f"    for (i = 0; i < {n}; ++i) x[i] = {fn['tanh']}(x[i]);\n")
         elif s.kind == "sigmoid":
             out.append(f"    for (i = 0; i < {n}; ++i) x[i] = {one} / ({one} + {fn['exp']}(-x[i]));\n")
-    out.append(f"    for (i = 0; i < {p.n_outputs}; ++i) out[i] = x[i];\n}}\n\n#endif /* {P}_H */\n")
+    out.append(f"    for (i = 0; i < {p.n_outputs}; ++i) out[i] = x[i];\n")
     return "".join(out)

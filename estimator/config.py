@@ -143,6 +143,7 @@ SCHEMA: dict[str, dict[str, Any]] = {
         "seed": _int(0),
         "optimizer": _choice("sgd", "adam"),
         "lr": _float(0.0, strict=True),
+        "lr_schedule": _choice("constant", "cosine"),
         "momentum": _float(0.0, max_value=1.0),
         "weight_decay": _float(0.0),
         "loss": _choice("mse"),

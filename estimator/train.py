@@ -80,6 +80,9 @@ def train_model(data: Dataset, cfg: dict[str, Any], log: Callable[[str], None] =
     else:
         opt = torch.optim.Adam(net.parameters(), lr=tr["lr"], weight_decay=tr["weight_decay"])
     loss_fn = torch.nn.MSELoss()
+    # Cosine annealing from lr to 0 over the configured epochs (stepped once per epoch).
+    sched = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=tr["epochs"])
+             if tr["lr_schedule"] == "cosine" else None)
 
     xt = torch.from_numpy(data.splits["train"].x)
     yt = torch.from_numpy(data.splits["train"].y).reshape(-1, 1)
@@ -114,8 +117,11 @@ def train_model(data: Dataset, cfg: dict[str, Any], log: Callable[[str], None] =
             opt.step()
             total += float(loss.detach()) * idx.shape[0]
         train_loss = total / xt.shape[0]
+        lr_used = float(opt.param_groups[0]["lr"])
+        if sched is not None:
+            sched.step()
         vloss = val_loss()
-        history.append({"epoch": epoch, "train_mse": train_loss, "validation_mse": vloss,
+        history.append({"epoch": epoch, "train_mse": train_loss, "validation_mse": vloss, "lr": lr_used,
                         "seconds": time.perf_counter() - t0})
         # Without a validation split the training loss decides.
         score = vloss if np.isfinite(vloss) else train_loss

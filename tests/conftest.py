@@ -8,8 +8,10 @@ in the order of docs/contracts.md "The closed loop" (the real master is cosim/ma
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import math
+import shutil
 import sys
 import warnings
 from pathlib import Path
@@ -38,6 +40,12 @@ from fmpy.fmi3 import FMU3Slave  # noqa: E402
 __all__ = ["FMICallException", "Slave", "braking_loop"]
 
 _EXTRACTED: dict[str, str] = {}
+
+
+@atexit.register
+def _remove_extracted() -> None:
+    for d in _EXTRACTED.values():
+        shutil.rmtree(d, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

@@ -342,3 +342,13 @@ def test_package_data_ships_every_c_source():
         if path.is_file() and path.suffix not in (".py", ".pyc") and "__pycache__" not in path.parts:
             rel = path.relative_to(fmu_sources.SOURCES_DIR).as_posix()
             assert any(fnmatch.fnmatch(rel, g) for g in globs), rel
+
+
+@pytest.mark.parametrize("name", PLAIN)
+@pytest.mark.parametrize("v", (2, 3))
+def test_generic_importer_runs_the_default_experiment(built_fmus, name, v):
+    """fmpy.simulate_fmu (a generic importer: its own call sequence and output sampling) runs every FMU."""
+    from fmpy import simulate_fmu
+
+    result = simulate_fmu(str(built_fmus[(name, v)]), stop_time=0.2, output_interval=1e-3)
+    assert len(result) >= 200 and result["time"][-1] == pytest.approx(0.2)

@@ -29,19 +29,25 @@ def scenario_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def estimators() -> tuple[str, ...]:
+    """The paper's estimators; without the shipped MLP model (another part of the project) RLS and oracle."""
     from cosim.build import ensure_fmus
 
-    try:
-        ensure_fmus(["slip_estimator", "rls_estimator"], 2)
-    except Exception as exc:  # noqa: BLE001 - the estimator FMUs come from another part of the project
-        pytest.skip(f"estimator FMUs not buildable yet: {exc}")
-    return ("mlp", "rls", "oracle")
+    found = []
+    for name, fmu in (("mlp", "slip_estimator"), ("rls", "rls_estimator")):
+        try:
+            ensure_fmus([fmu], 2)
+            found.append(name)
+        except Exception:  # noqa: BLE001
+            pass
+    if not found:
+        pytest.skip("no estimator FMU buildable yet")
+    return (*found, "oracle")
 
 
 @pytest.fixture(scope="module")
 def serial(scenario_dir, estimators, tmp_path_factory):
     out = tmp_path_factory.mktemp("results")
-    res = cosim.run_campaign(str(scenario_dir), workers=1, out_dir=out, progress=False)
+    res = cosim.run_campaign(str(scenario_dir), workers=1, out_dir=out, progress=False, estimators=estimators)
     return out, res
 
 
@@ -50,7 +56,7 @@ def _clean(runs):
     return [json_safe({k: v for k, v in r.items() if k != "wall_s"}) for r in runs]
 
 
-def test_campaign_writes_tables_and_plots(serial):
+def test_campaign_writes_tables_and_plots(serial, estimators):
     out, res = serial
     names = {p.name for p in out.iterdir()}
     assert {"runs.csv", "table2.md", "table3.md", "fig3_open_loop.png", "fig4_closed_loop_pi.png",
@@ -59,25 +65,29 @@ def test_campaign_writes_tables_and_plots(serial):
     for png in out.glob("*.png"):
         assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 20_000
     # 2 scenarios x (open loop MLP, RLS + PI and SMC x MLP, RLS, oracle)
-    assert len(res.runs) == 2 * 8
+    est = [e for e in estimators if e != "oracle"]
+    expected = {("none", e) for e in est} | {(c, e) for c in ("pi", "smc") for e in estimators}
+    assert len(res.runs) == 2 * len(expected)
     with (out / "runs.csv").open() as fh:
         rows = list(csv.DictReader(fh))
-    assert len(rows) == 16
-    assert {(r["controller"], r["estimator"]) for r in rows} == {
-        ("none", "mlp"), ("none", "rls"), *((c, e) for c in ("pi", "smc") for e in ("mlp", "rls", "oracle"))}
+    assert len(rows) == len(res.runs)
+    assert {(r["controller"], r["estimator"]) for r in rows} == expected
     t3 = (out / "table3.md").read_text()
-    r = next(r for r in res.runs if (r["scenario"], r["controller"], r["estimator"]) == ("W-short", "smc", "mlp"))
+    r = next(r for r in res.runs if (r["scenario"], r["controller"], r["estimator"]) == ("W-short", "smc", est[0]))
     assert f"{r['stopping_distance_m']:.1f}" in t3 and f"{r['rmse_slip_opt']:.4f}" in t3
     t2 = (out / "table2.md").read_text()
     assert "| W-short |" in t2 and "| D-S-short |" in t2
 
 
-def test_campaign_numbers_equal_simulate(serial, scenario_dir):
+def test_campaign_numbers_equal_simulate(serial, scenario_dir, estimators):
     out, res = serial
     with (out / "runs.csv").open() as fh:
         rows = {(r["scenario"], r["controller"], r["estimator"]): r for r in csv.DictReader(fh)}
-    for path, controller, estimator in ((scenario_dir / "DS.toml", "smc", "rls"),
-                                        (scenario_dir / "DS.toml", "none", "mlp"),
+    est = [e for e in estimators if e != "oracle"]
+    # the open-loop run of the last estimator is scored as an observer beside the first: check both
+    for path, controller, estimator in ((scenario_dir / "DS.toml", "smc", est[-1]),
+                                        (scenario_dir / "DS.toml", "none", est[0]),
+                                        (scenario_dir / "DS.toml", "none", est[-1]),
                                         (scenario_dir / "W.toml", "pi", "oracle")):
         m = cosim.simulate(path, controller=controller, estimator=estimator).metrics
         row = rows[(m["scenario"], controller, estimator)]
@@ -85,9 +95,9 @@ def test_campaign_numbers_equal_simulate(serial, scenario_dir):
             assert float(row[key]) == m[key], (path.name, controller, estimator, key)
 
 
-def test_local_workers_equal_serial(serial, scenario_dir, tmp_path):
+def test_local_workers_equal_serial(serial, scenario_dir, tmp_path, estimators):
     _, res = serial
-    par = cosim.run_campaign(str(scenario_dir), workers=2, out_dir=tmp_path, progress=False)
+    par = cosim.run_campaign(str(scenario_dir), workers=2, out_dir=tmp_path, progress=False, estimators=estimators)
     assert _clean(par.runs) == _clean(res.runs)
 
 

@@ -141,6 +141,19 @@ def test_paper_shaped_mlp_matches_onnxruntime_on_10000_windows(tmp_path):
     assert np.max(np.abs(codegen.run_program(codegen.lower_model(path), x) - y_ort)) <= 1e-5
 
 
+def test_portable_and_avx2_paths_give_identical_results(tmp_path):
+    """The generated header has a portable and (x86-64) an AVX2 version of the forward function; they add
+    the same terms in the same order, so their results are bit-identical (and both match onnxruntime)."""
+    path = torch_mlp(tmp_path / "mlp.onnx", 60, [70, 40], "tanh", seed=4)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    fast = compile_networks(tmp_path / "a", {"network": path})["network"]
+    portable = compile_networks(tmp_path / "b", {"network": path}, extra_flags=["-DNETWORK_NO_DISPATCH"])["network"]
+    x = np.random.default_rng(9).uniform(-1, 1.5, (3000, 60)).astype(np.float32)
+    np.testing.assert_array_equal(fast(x), portable(x))
+    assert np.max(np.abs(portable(x) - ort_run(path, x))) <= 1e-5
+
+
 def test_second_mlp_tanh_with_input_normalisation(tmp_path):
     """P = 30, three hidden layers of 64 Tanh, (x - mean) / std in the graph: the exporter is general."""
     rng = np.random.default_rng(3)

@@ -112,6 +112,14 @@ def test_wrong_input_width_or_layout_gives_a_clear_error(paper_model, tmp_path):
     onnx.save(odd, str(tmp_path / "odd.onnx"))
     with pytest.raises(ValueError, match="7 inputs.*2P"):
         export.export_estimator_fmu(tmp_path / "odd.onnx", tmp_path / "x.fmu", log=None)
+    # the ONNX file's own properties are checked too
+    m = onnx.load(str(paper_model))
+    for prop in m.metadata_props:
+        if prop.key == "window":
+            prop.value = "49"
+    onnx.save(m, str(tmp_path / "props.onnx"))
+    with pytest.raises(ValueError, match="window = '49'"):
+        export.export_estimator_fmu(tmp_path / "props.onnx", tmp_path / "x.fmu", log=None)
     with pytest.raises(FileNotFoundError, match="missing.onnx"):
         export.export_estimator_fmu(tmp_path / "missing.onnx", log=None)
     with pytest.raises(ValueError, match="identifier"):

@@ -11,7 +11,10 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
+import fmu_sources
 from conftest import FMICallException, Slave
 
 VERSIONS = (2, 3)
@@ -318,3 +321,36 @@ def test_every_model_runs_the_default_experiment_life_cycle(built_fmus, v, model
         for k in range(10):
             s.step(k * H, H)
         s.close()
+
+
+def test_fmi3_time_is_value_reference_zero(built_fmus):
+    p = plant(built_fmus, 3)
+    for k in range(3):
+        p.step(k * H, H)
+    assert p.fmu.getFloat64([0]) == [pytest.approx(3 * H)]
+    with pytest.raises(FMICallException):
+        p.fmu.setFloat64([0], [1.0])
+    assert "'time' cannot be set" in p.last_error()
+    p.close()
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(value=st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-1.0, 2.0)),
+       name=st.sampled_from(["smc_beta", "schedule_min_ratio", "kp", "brake_request", "slip"]))
+def test_set_accepts_exactly_the_finite_in_range_values(built_fmus, value, name):
+    """Property: a set succeeds iff the value is finite and inside model.toml's [min, max]; else nothing changes."""
+    import math
+
+    row = {r["name"]: r for r in fmu_sources.variable_table("slip_controller")}[name]
+    ok = math.isfinite(value) and row.get("min", -math.inf) <= value <= row.get("max", math.inf)
+    c = Slave(built_fmus[("slip_controller", 2)], "c").init()
+    before = c.get1(name)
+    if ok:
+        c.set(**{name: value})
+        assert c.get1(name) == value
+    else:
+        with pytest.raises(FMICallException):
+            c.set(**{name: value})
+        assert name in c.last_error()
+        assert c.get1(name) == before
+    c.close()

@@ -69,12 +69,21 @@ def test_master_matches_the_numpy_reference(fmus2, controller):
 
 
 def test_fmi2_and_fmi3_systems_give_the_same_metrics(fmus2, fmus3):
+    from cosim.build import ensure_fmus
+
     sc = short()
-    for controller in ("pi", "smc"):
-        m2 = cosim.simulate(sc, controller=controller, estimator="oracle", fmi_version=2, fmus=fmus2).metrics
-        m3 = cosim.simulate(sc, controller=controller, estimator="oracle", fmi_version=3, fmus=fmus3).metrics
-        m2.pop("fmi_version"), m3.pop("fmi_version")
-        assert m2 == m3
+    cases = [("pi", "oracle"), ("smc", "oracle"), ("none", "oracle")]
+    try:  # with an estimator FMU too (another part of the project builds it)
+        fmus2 = {**fmus2, **ensure_fmus(["rls_estimator"], 2)}
+        fmus3 = {**fmus3, **ensure_fmus(["rls_estimator"], 3)}
+        cases += [("smc", "rls"), ("none", "rls")]
+    except Exception:  # noqa: BLE001
+        pass
+    for controller, estimator in cases:
+        m2 = cosim.simulate(sc, controller=controller, estimator=estimator, fmi_version=2, fmus=fmus2).metrics
+        m3 = cosim.simulate(sc, controller=controller, estimator=estimator, fmi_version=3, fmus=fmus3).metrics
+        assert (m2.pop("fmi_version"), m3.pop("fmi_version")) == (2, 3)
+        assert m2 == m3, (controller, estimator)
 
 
 def test_time_grid_record_growth_and_determinism(fmus2):

@@ -91,7 +91,9 @@ def rebuilt(built_fmus, tmp_path_factory):
     for (name, v), path in sorted(built_fmus.items()):
         if name in MODELS:
             (work / f"fmi{v}").mkdir(exist_ok=True)
-            out[(name, v)] = rebuild_from_sources(Path(path), work / f"fmi{v}" / f"{name}.fmu", work)
+            scratch = work / f"scratch-{name}-{v}"
+            scratch.mkdir()
+            out[(name, v)] = rebuild_from_sources(Path(path), work / f"fmi{v}" / f"{name}.fmu", scratch)
     return out
 
 

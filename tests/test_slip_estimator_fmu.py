@@ -96,6 +96,22 @@ class FmuDriver:
         fill = (self.s.getInteger if self.version == 2 else self.s.getInt32)([self.vr("window_fill")])[0]
         return reals[0], reals[1], reals[2], bool(valid), int(fill)
 
+    def raw_get_status(self, name: str) -> int:
+        """The status code of one get call (fmpy's wrappers drop warnings)."""
+        import ctypes
+
+        vr = (ctypes.c_uint32 * 1)(self.vr(name))
+        val = (ctypes.c_double * 1)()
+        if self.version == 2:
+            f = self.s.dll.fmi2GetReal
+            f.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p]
+            f.restype = ctypes.c_int
+            return f(self.s.component, vr, 1, val)
+        f = self.s.dll.fmi3GetFloat64
+        f.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p, ctypes.c_size_t]
+        f.restype = ctypes.c_int
+        return f(self.s.component, vr, 1, val, 1)
+
     def step(self, t: float, h: float) -> None:
         self.s.doStep(t, h)
 
@@ -323,13 +339,18 @@ def test_unusable_input_is_flagged_never_crashes_and_never_enters_the_window(fmu
     t, v, w, tw = smooth_signals(TS, 0.2)
     fmu = FmuDriver(fmus[version], unzipped[version])
     k_bad = 120
+    # a bad torque is applied over [t_k, t_k+1] and seen by the sample at t_k+1
+    k_flag = k_bad + 1 if name == "brake_torque" else k_bad
     fill_before = None
     res = []
+    statuses = []
     for k in range(t.size):
         inputs = {"v_meas": v[k], "omega_meas": w[k], "brake_torque": tw[k]}
         if k == k_bad:
             inputs[name] = value
         fmu.set_inputs(inputs["v_meas"], inputs["omega_meas"], inputs["brake_torque"])
+        if k in (k_flag - 1, k_flag):
+            statuses.append(fmu.raw_get_status("slip_opt_hat"))  # this get takes the sample
         o = fmu.outputs()
         res.append(o)
         if k == k_bad - 1:
@@ -340,8 +361,7 @@ def test_unusable_input_is_flagged_never_crashes_and_never_enters_the_window(fmu
     valid = np.array([r[3] for r in res])
     fill = np.array([r[4] for r in res])
     assert np.all(np.isfinite(hat)) and np.all(np.isfinite([r[1] for r in res] + [r[2] for r in res]))
-    # a bad torque is applied over [t_k, t_k+1] and seen by the sample at t_k+1
-    k_flag = k_bad + 1 if name == "brake_torque" else k_bad
+    assert statuses == [0, 1]  # OK before, Warning for the sample with unusable inputs
     assert valid[k_flag - 1] and not valid[k_flag] and hat[k_flag] == 0.1
     assert fill[k_flag] == fill_before == P
     warnings = [m for st, m in fmu.messages if st == 1]
@@ -425,3 +445,33 @@ def test_inversion_reference_agrees_with_sampling_rule():
     idx = np.floor(np.arange(50) * 7e-4 / TS + 1e-9)
     expect = [0] + [k for k in range(1, 50) if idx[k] > idx[k - 1]]
     assert taken == expect
+
+
+def test_shipped_model_closed_loop_parity(closed_loop, tmp_path):
+    """The shipped model (when present) through the FMU equals MLPEstimator (onnxruntime) in closed loop."""
+    from cosim.export import ensure_estimator_fmu
+    from estimator.streaming import MLPEstimator
+    from models import DEFAULT_MODEL
+
+    if not Path(DEFAULT_MODEL).is_file():
+        pytest.skip("the shipped model models/slip_mlp.onnx is not there yet")
+    meta = json.loads(Path(DEFAULT_MODEL).with_suffix(".json").read_text())
+    env = meta["training_input_ranges"]
+    window = int(meta["input"]["window_pairs"])
+    fmu_path = ensure_estimator_fmu(DEFAULT_MODEL, 2, cache_dir=tmp_path)
+    r = closed_loop
+    fmu = FmuDriver(fmu_path, unzip(fmu_path, tmp_path / "u"))
+    out = fmu.run(r["t"], r["v"], r["omega"], r["brake_torque"])
+    fmu.close()
+    py = MLPEstimator(DEFAULT_MODEL).run_signals(r["t"], r["v"], r["omega"], r["brake_torque"])
+    pairs = invert_signals(r["t"], r["v"], r["omega"], r["brake_torque"])
+    inside = ((pairs["lam"] >= env["lambda"][0]) & (pairs["lam"] <= env["lambda"][1])
+              & (pairs["mu"] >= env["mu"][0]) & (pairs["mu"] <= env["mu"][1]))
+    n_pairs = np.cumsum(np.isin(r["t"], pairs["t"]))
+    expected_valid = np.array([bool(k >= window and inside[k - window:k].all()) for k in n_pairs]) & py["valid"]
+    np.testing.assert_array_equal(out["valid"], expected_valid)
+    ok = expected_valid
+    assert ok.sum() > 1000
+    diff = np.abs(out["slip_opt_hat"][ok] - py["slip_opt_hat"][ok])
+    print(f"shipped model: {ok.sum()} closed-loop windows, max |FMU - onnxruntime| = {diff.max():.2e}")
+    assert diff.max() <= 1e-5

@@ -119,3 +119,15 @@ def test_metadata_beside_model(trained):
 def test_bad_output_path(tmp_path):
     with pytest.raises(ValueError, match=r"\.onnx"):
         train_from_config(None, tmp_path / "model.pt", log=lambda s: None)
+
+
+def test_lr_schedules():
+    for schedule in ("constant", "cosine"):
+        cfg = config_from_dict({**TINY, "training": {**TINY["training"], "epochs": 4, "lr_schedule": schedule}})
+        _, info = train_model(build_dataset(cfg), cfg, log=lambda s: None)
+        lrs = [h["lr"] for h in info["history"]]
+        if schedule == "constant":
+            assert lrs == [0.02] * 4
+        else:
+            expected = [0.01 * (1 + np.cos(np.pi * e / 4)) for e in range(4)]  # 0.02 -> 0 over 4 epochs
+            np.testing.assert_allclose(lrs, expected, rtol=1e-9)

@@ -11,9 +11,18 @@
 #define INST ((ModelInstance *)c)
 
 static void fmi2_log(ModelInstance *inst, int status, const char *category, const char *message) {
+    /* FMI 2 loggers treat the message as a printf format: escape '%' so that text from the importer
+     * (log categories, values) can never be read as a conversion (found by tests/test_hardening.py). */
+    char escaped[2048];
+    size_t i = 0;
     fmi2CallbackLogger logger = (fmi2CallbackLogger)inst->fmi2_logger;
-    if (logger) logger((fmi2ComponentEnvironment)inst->environment, inst->instance_name, (fmi2Status)status,
-                       category, message);
+    if (!logger) return;
+    for (; *message && i + 2 < sizeof escaped; message++) {
+        if (*message == '%') escaped[i++] = '%';
+        escaped[i++] = *message;
+    }
+    escaped[i] = '\0';
+    logger((fmi2ComponentEnvironment)inst->environment, inst->instance_name, (fmi2Status)status, category, escaped);
 }
 
 const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
@@ -210,7 +219,7 @@ fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *va
     return status_query(c, "fmi2GetStatus", s);
 }
 fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
-    if (s == fmi2LastSuccessfulTime && value && fw_allowed(INST, "fmi2GetRealStatus", ST_STEP | ST_TERMINATED)) {
+    if (s == fmi2LastSuccessfulTime && value && INST && (INST->core.machine_state & (ST_STEP | ST_TERMINATED))) {
         *value = INST->core.time;
         return fmi2OK;
     }
@@ -221,7 +230,7 @@ fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Int
     return status_query(c, "fmi2GetIntegerStatus", s);
 }
 fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
-    if (s == fmi2Terminated && value && fw_allowed(INST, "fmi2GetBooleanStatus", ST_STEP | ST_TERMINATED)) {
+    if (s == fmi2Terminated && value && INST && (INST->core.machine_state & (ST_STEP | ST_TERMINATED))) {
         *value = fmi2False;
         return fmi2OK;
     }

@@ -192,7 +192,7 @@ int fw_set_debug_logging(ModelInstance *inst, bool logging_on, size_t n, const c
 }
 
 int fw_setup_experiment(ModelInstance *inst, double start_time, bool stop_time_defined, double stop_time) {
-    if (!fw_allowed(inst, "setupExperiment", ST_INSTANTIATED | ST_INIT)) return FW_ERROR;
+    if (!fw_allowed(inst, "setupExperiment", ST_INSTANTIATED)) return FW_ERROR;
     if (!isfinite(start_time) || (stop_time_defined && (!isfinite(stop_time) || stop_time < start_time))) {
         fw_log(inst, FW_ERROR, "logStatusError",
                "setupExperiment: startTime = %g, stopTime = %g: expected finite times with stopTime >= startTime",
@@ -310,8 +310,13 @@ static const char *type_name(VariableType t) {
     return t == VT_FLOAT64 ? "Float64/Real" : t == VT_INT32 ? "Int32/Integer" : "Boolean";
 }
 
+/* FMI 3 declares the independent variable time with value reference 0: readable, never settable. */
+static bool is_time_vr(const ModelInstance *inst, uint32_t vr, ValueKind kind) {
+    return vr == 0 && inst->fmi_version == 3 && kind == VK_DOUBLE;
+}
+
 static bool check_vrs(ModelInstance *inst, const char *function, const uint32_t *vr, size_t nvr, const void *values,
-                      ValueKind kind) {
+                      ValueKind kind, bool for_set) {
     size_t i;
     if (nvr > 0 && (!vr || !values)) {
         fw_log(inst, FW_ERROR, "logStatusError", "%s: NULL value-reference or value array with nvr = %zu",
@@ -320,6 +325,11 @@ static bool check_vrs(ModelInstance *inst, const char *function, const uint32_t 
     }
     for (i = 0; i < nvr; i++) {
         const VariableInfo *info = find_variable(vr[i]);
+        if (is_time_vr(inst, vr[i], kind)) {
+            if (!for_set) continue;
+            fw_log(inst, FW_ERROR, "logStatusError", "%s: the independent variable 'time' cannot be set", function);
+            return false;
+        }
         if (!info) {
             fw_log(inst, FW_ERROR, "logStatusError", "%s: unknown value reference %u", function, (unsigned)vr[i]);
             return false;
@@ -338,13 +348,19 @@ int fw_get(ModelInstance *inst, const char *function, const uint32_t *vr, size_t
     int status = FW_OK;
     if (!fw_allowed(inst, function, ST_INSTANTIATED | ST_INIT | ST_STEP | ST_EVENT | ST_TERMINATED | ST_ERROR))
         return FW_ERROR;
-    if (!check_vrs(inst, function, vr, nvr, values, kind)) return fw_result(inst, FW_ERROR);
+    if (!check_vrs(inst, function, vr, nvr, values, kind, false)) return fw_result(inst, FW_ERROR);
     if (nvr == 0) return FW_OK;
     status = calculate_if_dirty(inst);
     if (status >= FW_ERROR) return fw_result(inst, status);
     for (i = 0; i < nvr; i++) {
-        const VariableInfo *info = find_variable(vr[i]);
-        const char *p = (const char *)&inst->core.v + info->offset;
+        const VariableInfo *info;
+        const char *p;
+        if (is_time_vr(inst, vr[i], kind)) {
+            ((double *)values)[i] = inst->core.time;
+            continue;
+        }
+        info = find_variable(vr[i]);
+        p = (const char *)&inst->core.v + info->offset;
         switch (kind) {
         case VK_DOUBLE: memcpy((double *)values + i, p, sizeof(double)); break;
         case VK_INT: {
@@ -387,7 +403,7 @@ int fw_set(ModelInstance *inst, const char *function, const uint32_t *vr, size_t
     size_t i;
     uint32_t st;
     if (!fw_allowed(inst, function, ST_INSTANTIATED | ST_INIT | ST_STEP | ST_EVENT)) return FW_ERROR;
-    if (!check_vrs(inst, function, vr, nvr, values, kind)) return fw_result(inst, FW_ERROR);
+    if (!check_vrs(inst, function, vr, nvr, values, kind, true)) return fw_result(inst, FW_ERROR);
     st = inst->core.machine_state;
     /* Check every value first: on error nothing is stored. */
     for (i = 0; i < nvr; i++) {
@@ -508,12 +524,15 @@ int fw_free_state(ModelInstance *inst, void **state) {
 
 size_t fw_serialized_size(void) { return sizeof(FmuCore); }
 
+static bool core_valid(ModelInstance *inst, const FmuCore *c, const char *function);
+
 int fw_serialize(ModelInstance *inst, const void *state, uint8_t *bytes, size_t size) {
     if (!fw_allowed(inst, "serializeFMUState", STATE_MASK_GET)) return FW_ERROR;
     if (!state || !bytes) {
         fw_log(inst, FW_ERROR, "logStatusError", "serializeFMUState: NULL state or byte array");
         return fw_result(inst, FW_ERROR);
     }
+    if (!core_valid(inst, (const FmuCore *)state, "serializeFMUState")) return fw_result(inst, FW_ERROR);
     if (size != sizeof(FmuCore)) {
         fw_log(inst, FW_ERROR, "logStatusError", "serializeFMUState: size %zu, expected %zu", size, sizeof(FmuCore));
         return fw_result(inst, FW_ERROR);

@@ -273,10 +273,17 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
     ModelState *s = model_state(inst);
     const Friction f = current_friction(p);
     const double Tw = p->brake_torque; /* finite and >= 0: checked by the framework on set */
-    const int n = (int)fmax(1.0, ceil(h / SUBSTEP_MAX - 1e-9));
-    const double dt = h / n;
-    int k;
+    const double nd = fmax(1.0, ceil(h / SUBSTEP_MAX - 1e-9));
+    int n, k;
+    double dt;
     if (s->stopped) return MODEL_OK;
+    if (nd > 1e8) { /* also keeps the int conversion defined */
+        model_log_error(inst, "quarter_car: communication step %g s needs %g substeps of 1e-4 s: expected h <= 1e4 s",
+                        h, nd);
+        return MODEL_ERROR;
+    }
+    n = (int)nd;
+    dt = h / n;
     for (k = 0; k < n; k++) {
         const double v = s->v;
         const double w1 = solve_omega(&f, p, v, s->omega, dt, Tw);
