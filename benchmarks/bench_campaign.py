@@ -23,17 +23,31 @@ def main() -> None:
     ap.add_argument("--scenarios", default="paper")
     ap.add_argument("--workers", default="1,2")
     ap.add_argument("--fmi", type=int, default=2)
+    ap.add_argument("--mlp-fmu", default=None, help="use this estimator FMU as the MLP (default: the shipped model)")
     args = ap.parse_args()
-    ensure_fmus(["quarter_car", "runway", "slip_controller", "slip_estimator", "rls_estimator"], args.fmi, log=print)
-    print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs visible, Python {platform.python_version()}")
+    names = ["quarter_car", "runway", "slip_controller", "rls_estimator"] + ([] if args.mlp_fmu else ["slip_estimator"])
+    fmus = ensure_fmus(names, args.fmi, log=print)
+    if args.mlp_fmu:
+        fmus["slip_estimator"] = args.mlp_fmu
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs visible, load average {load:.2f} at start, "
+          f"Python {platform.python_version()}")
     walls = {}
     reference = None
     for w in [int(x) for x in args.workers.split(",")]:
         with tempfile.TemporaryDirectory() as out:
             t0 = time.perf_counter()
-            res = cosim.run_campaign(args.scenarios, workers=w, out_dir=out, fmi_version=args.fmi, progress=True)
+            res = cosim.run_campaign(args.scenarios, workers=w, out_dir=out, fmi_version=args.fmi, progress=True,
+                                     fmus=fmus)
             walls[w] = time.perf_counter() - t0
-        steps = sum(r["steps"] for r in res.runs)
+        # open loop scores both estimators in one run: count its steps once
+        seen = set()
+        steps = 0
+        for r in res.runs:
+            key = (r["scenario"], r["controller"], r["estimator"] if r["controller"] != "none" else "")
+            if key not in seen:
+                seen.add(key)
+                steps += r["steps"]
         runs = [json_safe({k: v for k, v in r.items() if k != "wall_s"}) for r in res.runs]
         same = "" if reference is None else f", identical to {min(walls)} worker(s): {runs == reference}"
         reference = reference or runs

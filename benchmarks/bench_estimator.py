@@ -138,20 +138,21 @@ def main(argv: list[str] | None = None) -> int:
         return s
 
     h = 1e-3
-    raw_step = None
-    results: dict[str, float] = {}
+    candidates: dict[str, tuple] = {}  # name -> (function of the call index, calls per round)
+    slaves = []
     for name, period in (("sample", h), ("idle", 1e6)):
         s = instance(period)
+        slaves.append(s)
         f = s.dll.fmi2DoStep
         f.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
         f.restype = ctypes.c_int
         comp = s.component
         k = [0]
-        for _ in range(program.n_inputs // 2 + 2):  # fill the window: from now on every step infers
+        for _ in range(width // 2 + 2):  # fill the window: from now on every step infers
             f(comp, k[0] * h, h, 1)
             k[0] += 1
-        fill = s.getInteger([vr["window_fill"]])[0]
         if name == "sample":
+            fill = s.getInteger([vr["window_fill"]])[0]
             assert fill == width // 2 and s.getBoolean([vr["valid"]])[0], (fill, "window must be full")
 
         def raw(_i, f=f, comp=comp, k=k):
@@ -162,13 +163,9 @@ def main(argv: list[str] | None = None) -> int:
             s.doStep(k[0] * h, h)
             k[0] += 1
 
-        results[f"fmu_{name}_ctypes"] = best_per_call(raw, args.n, args.repeat)
-        results[f"fmu_{name}_fmpy"] = best_per_call(wrapped, args.n, args.repeat)
+        candidates[f"fmu_{name}_ctypes"] = (raw, args.n)
         if name == "sample":
-            raw_step = raw
-        s.terminate()
-        s.freeInstance()
-    del raw_step
+            candidates["fmu_sample_fmpy"] = (wrapped, args.n)
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
@@ -177,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     in_name = sess.get_inputs()[0].name
     x = np.random.default_rng(1).uniform(0, 1, (1, width)).astype(np.float32)
     feed = {in_name: x}
-    results["onnxruntime"] = best_per_call(lambda _i: sess.run(None, feed), args.n, args.repeat)
+    candidates["onnxruntime"] = (lambda _i: sess.run(None, feed), args.n)
 
     torch.set_num_threads(1)
     net = torch_network(program)
@@ -185,7 +182,17 @@ def main(argv: list[str] | None = None) -> int:
     with torch.inference_mode():
         ref = sess.run(None, feed)[0].reshape(-1)
         assert np.allclose(net(xt).numpy().reshape(-1), ref, atol=1e-5), "torch rebuild differs from onnxruntime"
-        results["torch"] = best_per_call(lambda _i: net(xt), max(args.n // 4, 1000), args.repeat)
+    candidates["torch"] = (lambda _i: net(xt), max(args.n // 4, 1000))
+
+    # Rounds interleave the candidates, so a load change on a shared machine hits all of them alike.
+    results = {name: float("inf") for name in candidates}
+    with torch.inference_mode():
+        for _ in range(args.repeat):
+            for name, (fn, n) in candidates.items():
+                results[name] = min(results[name], best_per_call(fn, n, 1))
+    for s in slaves:
+        s.terminate()
+        s.freeInstance()
 
     base = results["onnxruntime"]
     print(f"\nper call, best of {args.repeat} rounds (lower is better); ratio = time / onnxruntime batch-1 time")

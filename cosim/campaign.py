@@ -105,7 +105,7 @@ def _fmus_needed(estimators: Sequence[str]) -> list[str]:
 def run_task(task: Task) -> dict[str, Any]:
     """Run one task (in any process): one metrics dict per estimator scored (the estimator, then the
     observers), and decimated time series per estimator if ``keep_series``."""
-    from cosim import _optional_record, _record_for
+    from cosim import _optional_record
     from cosim import metrics as M
     from cosim.master import Master
     from cosim.system import braking_system

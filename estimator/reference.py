@@ -440,7 +440,8 @@ def simulate_batch(friction: Union[Sequence[Union[Burckhardt, MagicFormula]],
             run = ~stopped
             if not np.any(run):
                 break
-            vs = np.where(run, v, 1.0)   # stopped runs: harmless dummy values, results discarded
+            all_run = bool(run.all())
+            vs = v if all_run else np.where(run, v, 1.0)   # stopped runs: dummy values, results discarded
             top = vs / r
             tol = NEWTON_RTOL * a * np.maximum(1.0, w)
 
@@ -449,15 +450,16 @@ def simulate_batch(friction: Union[Sequence[Union[Burckhardt, MagicFormula]],
                 mu_, dmu_ = _mu_dmu_vec(lam_, model, params, any_mf)
                 return a * (wp - w) - rMg * mu_ + Tw, a + rMg * dmu_ * r / vs
 
-            f_lo, _ = res(np.zeros(B))
-            f_hi, _ = res(top)
-            locked = f_lo >= 0.0
-            free = ~locked & (f_hi <= 0.0)
+            # One evaluation on the stacked points (locked end, free end, Newton start) instead of three.
+            pts = np.stack([np.zeros(B), top, np.clip(w, 0.0, top)])
+            F, DF = res(pts)
+            locked = F[0] >= 0.0
+            free = ~locked & (F[1] <= 0.0)
             lo, hi = np.zeros(B), top.copy()
-            wp = np.clip(w, 0.0, top)
+            wp, f, df = pts[2], F[2], DF[2]
             todo = ~locked & ~free
-            for _it in range(NEWTON_MAX_ITER):
-                f, df = res(wp)
+            # Same iteration count as _solve_omega: at most NEWTON_MAX_ITER evaluations.
+            for it in range(NEWTON_MAX_ITER):
                 todo = todo & (np.abs(f) > tol)
                 if not np.any(todo):
                     break
@@ -468,13 +470,19 @@ def simulate_batch(friction: Union[Sequence[Union[Burckhardt, MagicFormula]],
                 bad = ~((lo < nxt) & (nxt < hi))
                 nxt = np.where(bad, 0.5 * (lo + hi), nxt)
                 wp = np.where(todo, nxt, wp)
+                if it < NEWTON_MAX_ITER - 1:
+                    f, df = res(wp)
             wp = np.where(locked, 0.0, np.where(free, top, wp))
             lam_p = (vs - r * wp) / vs
             mu_p, _ = _mu_dmu_vec(lam_p, model, params, any_mf)
             v_new = vs - dt * mu_p * g
-            x = np.where(run, x + dt * (vs + v_new) / 2.0, x)
-            w = np.where(run, wp, w)
-            v = np.where(run, v_new, v)
+            if all_run:
+                x = x + dt * (vs + v_new) / 2.0
+                w, v = wp, v_new
+            else:
+                x = np.where(run, x + dt * (vs + v_new) / 2.0, x)
+                w = np.where(run, wp, w)
+                v = np.where(run, v_new, v)
             stopped = stopped | (run & (v_new < stop_speed))
         k += 1
     out = {name: np.stack(vals) for name, vals in cols.items()}

@@ -223,35 +223,37 @@ def train_from_config(config_path: str | Path | None = None, out_path: str | Pat
         if not parity <= PARITY_TOLERANCE:
             raise RuntimeError(f"ONNX export mismatch: max abs difference {parity:.3e} > {PARITY_TOLERANCE}")
         rmse = rmse_by_split(OnnxSlipModel(tmp), data)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; the model is package data others read
+        meta = {
+            "format": METADATA_FORMAT,
+            "onnx_file": out_path.name,
+            "onnx_sha256": sha256_file(tmp),
+            "input": {"name": INPUT_NAME, "shape": ["N", 2 * data.window], "dtype": "float32",
+                      "window_pairs": data.window, "order": ["lambda", "mu"],
+                      "layout": "interleaved: x = (lambda_1, mu_1, lambda_2, mu_2, ..., lambda_P, mu_P), oldest first"},
+            "output": {"name": OUTPUT_NAME, "shape": ["N", 1], "dtype": "float32", "meaning": "optimal slip lambda*"},
+            "training_input_ranges": input_ranges(data),
+            "config_file": str(config_path) if config_path else str(DEFAULT_CONFIG.name),
+            "config": cfg,
+            "dataset_seed": cfg["dataset"]["seed"],
+            "training_seed": cfg["training"]["seed"],
+            "dataset_sizes": {k: len(v) for k, v in data.splits.items()},
+            "dataset_curves": int(data.curves.shape[0]),
+            "versions": _versions(),
+            "metrics": {"rmse": rmse, "best_epoch": info["best_epoch"], "epochs_run": info["epochs_run"],
+                        "train_seconds": info["train_seconds"], "history": info["history"]},
+            "onnx_parity": {"max_abs_diff": parity, "tolerance": PARITY_TOLERANCE,
+                            "windows": len(data.splits["validation"]), "split": "validation"},
+        }
+        mpath = metadata_path(out_path)
+        tmp_meta = mpath.with_suffix(".json.tmp")
+        tmp_meta.write_text(json.dumps(meta, indent=2, allow_nan=True) + "\n")
+        # Both files are complete before either is renamed, so the pair is never out of step for long.
         os.replace(tmp, out_path)
+        os.replace(tmp_meta, mpath)
     finally:
         if tmp.exists():
             tmp.unlink()
-    meta = {
-        "format": METADATA_FORMAT,
-        "onnx_file": out_path.name,
-        "onnx_sha256": sha256_file(out_path),
-        "input": {"name": INPUT_NAME, "shape": ["N", 2 * data.window], "dtype": "float32",
-                  "window_pairs": data.window, "order": ["lambda", "mu"],
-                  "layout": "interleaved: x = (lambda_1, mu_1, lambda_2, mu_2, ..., lambda_P, mu_P), oldest first"},
-        "output": {"name": OUTPUT_NAME, "shape": ["N", 1], "dtype": "float32", "meaning": "optimal slip lambda*"},
-        "training_input_ranges": input_ranges(data),
-        "config_file": str(config_path) if config_path else str(DEFAULT_CONFIG.name),
-        "config": cfg,
-        "dataset_seed": cfg["dataset"]["seed"],
-        "training_seed": cfg["training"]["seed"],
-        "dataset_sizes": {k: len(v) for k, v in data.splits.items()},
-        "dataset_curves": int(data.curves.shape[0]),
-        "versions": _versions(),
-        "metrics": {"rmse": rmse, "best_epoch": info["best_epoch"], "epochs_run": info["epochs_run"],
-                    "train_seconds": info["train_seconds"], "history": info["history"]},
-        "onnx_parity": {"max_abs_diff": parity, "tolerance": PARITY_TOLERANCE,
-                        "windows": len(data.splits["validation"]), "split": "validation"},
-    }
-    mpath = metadata_path(out_path)
-    tmp_meta = mpath.with_suffix(".json.tmp")
-    tmp_meta.write_text(json.dumps(meta, indent=2, allow_nan=True) + "\n")
-    os.replace(tmp_meta, mpath)
     log("rmse: " + ", ".join(f"{k} {v:.4f}" for k, v in rmse.items()))
     log(f"wrote {out_path} and {mpath} (training {info['train_seconds']:.0f} s, {info['epochs_run']} epochs)")
     return out_path

@@ -12,9 +12,9 @@ from cosim.campaign import resolve_scenarios
 from cosim.metrics import json_safe
 
 SCENARIOS = {
-    "DS": 'name = "D-S-short"\nv0 = 20.0\n[[segments]]\nsurface = "dry_asphalt"\nuntil_time = 0.4\n'
+    "DS": 'name = "D-S-short"\nv0 = 12.0\n[[segments]]\nsurface = "dry_asphalt"\nuntil_time = 0.4\n'
           '[[segments]]\nsurface = "snow"\n',
-    "W": 'name = "W-short"\nv0 = 20.0\n[[segments]]\nsurface = "wet_asphalt"\n',
+    "W": 'name = "W-short"\nv0 = 12.0\n[[segments]]\nsurface = "wet_asphalt"\n',
 }
 COMPARED = ("rmse_slip_opt", "stopping_distance_m", "braking_time_s", "oracle_distance_m", "limit_distance_m")
 

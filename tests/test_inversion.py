@@ -3,7 +3,6 @@ averaging, the derivative filter, bad input."""
 
 import logging
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,12 +12,6 @@ from estimator.friction import SURFACES
 from estimator.inversion import ModelInversion, invert_signals
 from estimator.reference import Vehicle, simulate_reference
 
-_TOML = Path(__file__).resolve().parents[1] / "fmu_sources" / "slip_controller" / "model.toml"
-# TEST-ONLY fallback: the default gains of docs/contracts.md, used only while
-# fmu_sources/slip_controller/model.toml (their real home) does not exist yet.
-_CONTRACT_GAINS = dict(kp=10.0, ki=200.0, smc_beta=0.5, smc_eps=0.05, smc_k0=20.0, gain_scheduling=True,
-                       schedule_speed=80.0, schedule_min_ratio=0.02)
-GAINS = None if _TOML.is_file() else _CONTRACT_GAINS
 RMG = 0.3 * 1600.0 * 9.81
 
 
@@ -26,7 +19,7 @@ RMG = 0.3 * 1600.0 * 9.81
                                                        ("wet_asphalt", "none", 3000.0), ("snow", "pi", 11000.0)])
 def test_recovers_lambda_and_mu_from_noise_free_simulation(surface, controller, torque):
     s = SURFACES[surface]
-    o = simulate_reference(s, controller=controller, controller_params=GAINS, brake_request=torque, v0=30.0,
+    o = simulate_reference(s, controller=controller, brake_request=torque, v0=30.0,
                            t_max=0.8)
     p = invert_signals(o["t"], o["v"], o["omega"], o["brake_torque"])
     k = np.round(p["t"] / 1e-3).astype(int)
@@ -39,7 +32,7 @@ def test_recovers_lambda_and_mu_from_noise_free_simulation(surface, controller, 
 
 
 def test_recovery_at_fine_step_holds_through_the_transient():
-    o = simulate_reference(SURFACES["dry_asphalt"], controller="smc", controller_params=GAINS, v0=30.0, step=1e-4,
+    o = simulate_reference(SURFACES["dry_asphalt"], controller="smc", v0=30.0, step=1e-4,
                            t_max=0.3)
     p = invert_signals(o["t"], o["v"], o["omega"], o["brake_torque"], sample_period=1e-4)
     k = np.round(p["t"] / 1e-4).astype(int)

@@ -1,7 +1,6 @@
 """NumPy reference simulator: the physics limit, the scalar vs batch implementations, limiting cases."""
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,18 +8,6 @@ import pytest
 from estimator.friction import SURFACES, Burckhardt, MagicFormula
 from estimator.reference import Vehicle, limit_distance, simulate_batch, simulate_reference, substeps
 
-_TOML = Path(__file__).resolve().parents[1] / "fmu_sources" / "slip_controller" / "model.toml"
-# TEST-ONLY fallback: the default gains of docs/contracts.md, used only while their real home,
-# fmu_sources/slip_controller/model.toml, does not exist yet (then the simulator reads that file).
-_CONTRACT_GAINS = dict(kp=10.0, ki=200.0, smc_beta=0.5, smc_eps=0.05, smc_k0=20.0, gain_scheduling=True,
-                       schedule_speed=80.0, schedule_min_ratio=0.02)
-
-
-def gains(**overrides):
-    base = None if _TOML.is_file() else dict(_CONTRACT_GAINS)
-    if overrides:
-        base = {**(base or {}), **overrides}
-    return base
 
 
 # The physics limit of issue 2 / algorithms.md §1 (v0 = 80 m/s, stop at 1 m/s, braking at mu*).
@@ -37,7 +24,7 @@ def test_limit_distance_matches_table(name):
 @pytest.mark.parametrize("controller", ["smc", "pi"])
 @pytest.mark.parametrize("name", list(PHYSICS_LIMIT_M))
 def test_oracle_reaches_physics_limit(name, controller):
-    out = simulate_reference(SURFACES[name], controller=controller, controller_params=gains())
+    out = simulate_reference(SURFACES[name], controller=controller)
     assert out["stopped"][-1] and out["v"][-1] < 1.0
     assert abs(out["x"][-1] / PHYSICS_LIMIT_M[name] - 1.0) < 0.005
 
@@ -60,10 +47,10 @@ def test_batch_equals_scalar_mixed_families_and_stop():
     tb = np.array([11000.0, 2000.0, 8000.0, 4000.0])
     ref = np.array([0.12, 0.05, 0.1, 0.2])
     for controller, t_max in (("smc", 0.8), ("pi", 0.4)):
-        b = simulate_batch(curves, controller=controller, controller_params=gains(), t_max=t_max, v0=v0,
+        b = simulate_batch(curves, controller=controller, t_max=t_max, v0=v0,
                            slip_ref=ref, brake_request=tb)
         for i, c in enumerate(curves):
-            o = simulate_reference(c, controller=controller, controller_params=gains(), t_max=t_max, v0=v0[i],
+            o = simulate_reference(c, controller=controller, t_max=t_max, v0=v0[i],
                                    slip_ref=float(ref[i]), brake_request=tb[i])
             n = b["n_rows"][i]
             assert n == len(o["t"])
@@ -82,8 +69,8 @@ def test_batch_surface_schedule_and_oracle():
         params = np.where(snowy[:, None], np.array(snow.params), np.array(dry.params))
         return np.zeros(x.shape[0], dtype=int), params
 
-    b = simulate_batch(sched, batch=2, controller="smc", controller_params=gains(), t_max=0.3, v0=np.array([20.0, 10.0]))
-    o = simulate_reference(lambda t, x: snow if x > 3.0 else dry, controller="smc", controller_params=gains(),
+    b = simulate_batch(sched, batch=2, controller="smc", t_max=0.3, v0=np.array([20.0, 10.0]))
+    o = simulate_reference(lambda t, x: snow if x > 3.0 else dry, controller="smc",
                            t_max=0.3, v0=20.0)
     np.testing.assert_allclose(b["x"][:, 0], o["x"], rtol=1e-9, atol=1e-9)
     assert set(np.round(o["slip_opt_true"], 4)) == {round(dry.peak()[0], 4), round(snow.peak()[0], 4)}
@@ -107,7 +94,7 @@ def test_free_rolling_keeps_speed():
 
 @pytest.mark.parametrize("controller", ["pi", "smc"])
 def test_higher_reference_gives_more_torque_and_slip(controller):
-    runs = [simulate_reference(SURFACES["wet_asphalt"], controller=controller, controller_params=gains(),
+    runs = [simulate_reference(SURFACES["wet_asphalt"], controller=controller,
                                slip_ref=r, t_max=0.6) for r in (0.05, 0.10)]
     late = slice(-200, None)
     lo, hi = (np.mean(o["slip"][late]) for o in runs)
@@ -148,3 +135,17 @@ def test_bad_input_is_named():
         limit_distance(SURFACES["snow"], v0=1.0, stop_speed=2.0)
     with pytest.raises(ValueError, match="cannot stop"):
         limit_distance(Burckhardt(0.1, 2.0, 0.5))
+
+
+def test_default_gains_come_from_the_controller_model_toml():
+    from fmu_sources import start_values
+
+    from estimator.reference import CONTROLLER_KEYS, controller_defaults
+
+    sv = start_values("slip_controller")
+    assert controller_defaults() == {k: sv[k] for k in CONTROLLER_KEYS}
+    # an override takes effect (a tenfold smaller PI gain tracks the reference worse)
+    kw = dict(controller="pi", slip_ref=0.1, t_max=0.3, v0=30.0)
+    base = simulate_reference(SURFACES["wet_asphalt"], **kw)
+    soft = simulate_reference(SURFACES["wet_asphalt"], controller_params={"kp": sv["kp"] / 10, "ki": sv["ki"] / 10}, **kw)
+    assert np.mean(np.abs(soft["slip"][100:] - 0.1)) > np.mean(np.abs(base["slip"][100:] - 0.1))

@@ -2,7 +2,6 @@
 excitation (pairs and closed loop), covariance cap, rate limit, skip rule, dither."""
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,12 +11,6 @@ from estimator.inversion import invert_signals
 from estimator.reference import simulate_reference
 from estimator.rls import GRID, THETA0, RLSEstimator, regressor
 
-_TOML = Path(__file__).resolve().parents[1] / "fmu_sources" / "slip_controller" / "model.toml"
-# TEST-ONLY fallback: the default gains of docs/contracts.md, used only while
-# fmu_sources/slip_controller/model.toml (their real home) does not exist yet.
-_CONTRACT_GAINS = dict(kp=10.0, ki=200.0, smc_beta=0.5, smc_eps=0.05, smc_k0=20.0, gain_scheduling=True,
-                       schedule_speed=80.0, schedule_min_ratio=0.02)
-GAINS = None if _TOML.is_file() else _CONTRACT_GAINS
 
 
 def test_theta0_is_the_wet_asphalt_fit():
@@ -61,7 +54,7 @@ def test_converges_on_swept_pairs(name):
 @pytest.mark.parametrize("name", REFERENCE_ROADS)
 def test_converges_in_closed_loop_with_excited_reference(name):
     s = SURFACES[name]
-    o = simulate_reference(s, controller="pi", controller_params=GAINS, t_max=4.0,
+    o = simulate_reference(s, controller="pi", t_max=4.0,
                            slip_ref=lambda t, v, lam: 0.13 + 0.08 * math.sin(2 * math.pi * 2.0 * t))
     est = RLSEstimator()
     out = est.run_signals(o["t"], o["v"], o["omega"], o["brake_torque"])

@@ -102,6 +102,8 @@ def test_metadata_beside_model(trained):
     path, lines = trained
     meta = json.loads(path.with_suffix(".json").read_text())
     assert meta["onnx_sha256"] == sha256_file(path)
+    assert path.stat().st_mode & 0o044 == 0o044          # readable by others (package data)
+    assert not list(path.parent.glob("*.tmp")) and sorted(p.suffix for p in path.parent.iterdir()) == [".json", ".onnx", ".toml"]
     assert meta["input"]["window_pairs"] == 10 and meta["input"]["order"] == ["lambda", "mu"]
     assert meta["input"]["shape"] == ["N", 20] and meta["output"]["name"] == "slip_opt"
     assert meta["onnx_parity"]["max_abs_diff"] <= 1e-5

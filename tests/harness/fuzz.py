@@ -31,6 +31,7 @@ import math
 import os
 import random
 import re
+import struct
 import subprocess
 import sys
 import tempfile
@@ -69,6 +70,7 @@ class FMUInfo:
     ints: list[int] = field(default_factory=list)
     bools: list[int] = field(default_factory=list)
     inputs: list[int] = field(default_factory=list)  # settable reals (inputs and tunable parameters)
+    real_inputs: list[int] = field(default_factory=list)  # Float64 inputs only
 
 
 def load_info(fmu: str | Path, workdir: str | Path | None = None) -> FMUInfo:
@@ -91,6 +93,8 @@ def load_info(fmu: str | Path, workdir: str | Path | None = None) -> FMUInfo:
             info.reals.append(v.valueReference)
             if v.causality in ("input", "parameter"):
                 info.inputs.append(v.valueReference)
+            if v.causality == "input":
+                info.real_inputs.append(v.valueReference)
         elif v.type in ("Integer", "Int32", "Enumeration"):
             info.ints.append(v.valueReference)
         elif v.type == "Boolean":
@@ -106,11 +110,11 @@ class Generator:
     """The operations of sequence ``seed``, chosen with feedback from the statuses the FMU returned (the
     FMU is deterministic, so a seed always gives the same sequence; ``Runner.trace`` records it)."""
 
-    def __init__(self, seed: int, info: FMUInfo) -> None:
+    def __init__(self, seed: int, info: FMUInfo, clock: list[float] | None = None) -> None:
         self.rng = random.Random(seed * 1_000_003 + info.version)
         self.info = info
         self.phase = ["none", "none"]  # what each slot is in, from the statuses seen
-        self.t = [0.0, 0.0]
+        self.t = clock if clock is not None else [0.0, 0.0]  # each slot's FMU time (kept by the Runner)
 
     def _vrs(self, kind: str) -> list[int]:
         rng, info = self.rng, self.info
@@ -146,6 +150,11 @@ class Generator:
                     rng.random() < 0.3)
         if ph == "error" and r < 0.6:
             return ("reset", s) if rng.random() < 0.8 else ("free", s)
+        if ph in ("unknown", "step") and r < 0.15:
+            # a stretch of plausible driving: inputs in (1, 100), steps of 1 ms (reaches the model's depth)
+            return ("drive", s, rng.randint(1, 30), rng.randrange(1 << 30))
+        if ph == "unknown" and r < 0.5:
+            return ("do_step", s, self.t[s], rng.choice(STEPS[:5]))
         if ph == "instantiated" and r < 0.6:
             start = 0.0 if rng.random() < 0.85 else rng.choice(FLOATS)
             return ("enter_init", s, start, rng.random() < 0.2, rng.choice([10.0, 1e300, -1.0, math.nan, 0.5]))
@@ -177,7 +186,7 @@ class Generator:
             return ("serialize", s, rng.randint(0, 3), rng.choice(["ok", "ok", "small", "large", "zero"]))
         if op == "deserialize":
             mut = rng.choice(["valid", "valid", "truncated", "extended", "random", "random_len", "flip_header",
-                              "flip_body", "flip_body", "empty", "zeros"])
+                              "flip_body", "flip_body", "empty", "zeros", "poke32", "poke32", "poke64"])
             return ("deserialize", s, mut, rng.randrange(1 << 30), rng.random() < 0.7)
         if op == "debug":
             return ("debug", s, rng.random() < 0.5, rng.sample(range(len(CATEGORIES)), rng.randint(0, 3)))
@@ -195,21 +204,19 @@ class Generator:
         good = status is not None and status < 3
         if name == "instantiate":
             if ok_instance:
-                self.phase[s], self.t[s] = "instantiated", 0.0
+                self.phase[s] = "instantiated"
         elif name == "free":
             self.phase[s] = "none"
         elif status is not None and status >= 3 and self.phase[s] != "none":
             self.phase[s] = "error"
         elif name == "reset" and good:
-            self.phase[s], self.t[s] = "instantiated", 0.0
+            self.phase[s] = "instantiated"
         elif name == "enter_init" and good:
-            self.phase[s], self.t[s] = "init", op[2]
+            self.phase[s] = "init"
         elif name == "exit_init" and good:
             self.phase[s] = "step"
         elif name == "terminate" and good:
             self.phase[s] = "terminated"
-        elif name == "do_step" and good:
-            self.t[s] = op[2] + op[3]
         elif name in ("set_state", "deserialize") and good:
             self.phase[s] = "unknown"  # a restored state may be in any mode
 
@@ -240,6 +247,9 @@ class Runner:
         self.blob: bytes | None = None  # last serialized state
         self.messages = 0
         self.last: int | None = None
+        self.clock = [0.0, 0.0]  # each slot's FMU time as the FMU should see it
+        self.state_time: dict[int, float] = {}  # FMU state pointer -> its time
+        self.blob_time = 0.0
         self._declare()
 
     # ---- ctypes declarations ----
@@ -360,7 +370,7 @@ class Runner:
 
     def run(self, seed: int, n_calls: int, trace: Any = None) -> list[tuple]:
         """Run sequence ``seed`` until ``n_calls`` calls; → its operations (each also sent to ``trace``)."""
-        gen = Generator(seed, self.info)
+        gen = Generator(seed, self.info, self.clock)
         ops: list[tuple] = []
         start = self.calls
         while self.calls - start < n_calls:
@@ -410,23 +420,29 @@ class Runner:
             if variant != "ok" and h:
                 self.violations.append(f"instantiate with a bad {variant} returned an instance")
             self.slots[s] = h or None
+            self.clock[s] = 0.0
         elif name == "enter_init":
             _, _, start, stop_def, stop = op
             if self.v3:
-                self.call("enter", inst, False, 0.0, start, stop_def, stop)
+                st = self.call("enter", inst, False, 0.0, start, stop_def, stop)
             else:
-                self.call("setup", inst, 0, 0.0, start, int(stop_def), stop)
-                self.call("enter", inst)
+                st = self.call("setup", inst, 0, 0.0, start, int(stop_def), stop)
+                if st < 3:
+                    st = self.call("enter", inst)
+            if st < 3:
+                self.clock[s] = start
         elif name == "exit_init":
             self.call("exit", inst)
         elif name == "do_step":
             _, _, t, h = op
             if self.v3:
                 b1, b2, b3, d = ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool(), ctypes.c_double()
-                self.call("step", inst, t, h, True, ctypes.byref(b1), ctypes.byref(b2), ctypes.byref(b3),
-                          ctypes.byref(d))
+                st = self.call("step", inst, t, h, True, ctypes.byref(b1), ctypes.byref(b2), ctypes.byref(b3),
+                               ctypes.byref(d))
             else:
-                self.call("step", inst, t, h, 1)
+                st = self.call("step", inst, t, h, 1)
+            if st < 3:
+                self.clock[s] = t + h
         elif name in ("set", "get"):
             _, _, kind, vr_list = op[:4]
             vr = (ctypes.c_uint32 * max(1, len(vr_list)))(*vr_list)
@@ -450,13 +466,15 @@ class Runner:
             if j is None:
                 return
             ptr = ctypes.c_void_p(self.states[j])
-            self.call("gets", inst, ctypes.byref(ptr))
+            if self.call("gets", inst, ctypes.byref(ptr)) < 3 and ptr.value:
+                self.state_time[ptr.value] = self.clock[s]
             self.states[j] = ptr.value
         elif name == "set_state":
             st = self.states[op[2]]
             if st is None and inst is not None and op[2] % 2:
                 return  # NULL states are tried half the time
-            self.call("sets", inst, st)
+            if self.call("sets", inst, st) < 3:
+                self.clock[s] = self.state_time.get(st, self.clock[s])
         elif name == "free_state":
             j = op[2]
             ptr = ctypes.c_void_p(self.states[j])
@@ -484,6 +502,7 @@ class Runner:
                 self.violations.append(f"serialize into {alloc} bytes (state is {n}) returned {r}, expected Error")
             if how == "ok" and r is not None and r < 3:
                 self.blob = bytes(buf)[:n]
+                self.blob_time = self.state_time.get(st, 0.0)
         elif name == "deserialize":
             _, _, mut, rseed, then_set = op
             rng = random.Random(rseed)
@@ -514,6 +533,23 @@ class Runner:
                         pos = rng.randrange(HEADER_BYTES, len(b))
                         b[pos] = rng.randrange(256) if rng.random() < 0.5 else b[pos] ^ (1 << rng.randrange(8))
                 data = bytes(b)
+            elif mut == "poke32":  # one aligned int32 field set to an extreme value (indices, counters)
+                b = bytearray(base)
+                if len(b) >= HEADER_BYTES + 4:
+                    # mostly fields that hold small integers now (indices, counters, flags: the fields
+                    # that address memory), else any aligned word
+                    small = [q for q in range(HEADER_BYTES, len(b) - 3, 4)
+                             if 0 < struct.unpack_from("<i", b, q)[0] < 4096]
+                    pos = rng.choice(small) if small and rng.random() < 0.8 else (
+                        HEADER_BYTES + 4 * rng.randrange((len(b) - HEADER_BYTES) // 4))
+                    b[pos:pos + 4] = struct.pack("<i", rng.choice([2**31 - 1, -(2**31), -1, 1 << 16, 513]))
+                data = bytes(b)
+            elif mut == "poke64":  # one aligned double field set to NaN, Inf or a huge value
+                b = bytearray(base)
+                if len(b) >= HEADER_BYTES + 8:
+                    pos = HEADER_BYTES + 8 * rng.randrange((len(b) - HEADER_BYTES) // 8)
+                    b[pos:pos + 8] = struct.pack("<d", rng.choice([math.nan, math.inf, -math.inf, 1e308, -1e308]))
+                data = bytes(b)
             elif mut == "zeros":
                 data = bytes(len(base))
             else:
@@ -524,14 +560,18 @@ class Runner:
             r = self.call("deser", inst, buf, len(data), ctypes.byref(ptr))
             if inst is not None:
                 self.states[j] = ptr.value
+                if r is not None and r < 3 and ptr.value:
+                    self.state_time[ptr.value] = self.blob_time
             must_fail = mut in ("truncated", "extended", "random_len", "flip_header", "empty", "zeros") or (
                 mut == "random" and data[:HEADER_BYTES] != base[:HEADER_BYTES])
             if must_fail and self.blob is not None and r is not None and r < 3 and data != self.blob:
                 self.violations.append(f"deserialize of {mut} bytes ({len(data)} B) returned {r}, expected Error")
             if then_set and r is not None and r < 3:
-                self.call("sets", inst, self.states[j])
+                if self.call("sets", inst, self.states[j]) < 3:
+                    self.clock[s] = self.blob_time
         elif name == "reset":
-            self.call("reset", inst)
+            if self.call("reset", inst) < 3:
+                self.clock[s] = 0.0
         elif name == "terminate":
             self.call("term", inst)
         elif name == "free":
@@ -551,6 +591,21 @@ class Runner:
                 self.call("debug", inst, on, len(cats), arr)
             else:
                 self.call("debug", inst, int(on), len(cats), arr)
+        elif name == "drive":
+            _, _, n, rseed = op
+            rng = random.Random(rseed)
+            vr = (ctypes.c_uint32 * max(1, len(self.info.real_inputs)))(*self.info.real_inputs)
+            nin = len(self.info.real_inputs)
+            base = [rng.uniform(1.0, 100.0) for _ in range(nin)]
+            for k in range(n):
+                vals = (ctypes.c_double * max(1, nin))(*[b * (1 - 0.002 * k) for b in base])
+                extra = (nin,) if self.v3 else ()
+                if nin and self.call("setr", inst, vr, nin, vals, *extra) >= 3:
+                    return
+                if self.do(("do_step", s, self.clock[s], 1e-3)) is False:
+                    return
+                if self.last is not None and self.last >= 3:
+                    return
         elif name == "status":
             if not self.v3:
                 d = ctypes.c_double()

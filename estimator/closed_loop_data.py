@@ -1,0 +1,426 @@
+"""Training windows the estimator really sees: closed- and open-loop braking runs of the NumPy reference.
+
+The paper's windows are cut along a whole friction curve (a sweep of lambda over 0.05 per window). In a
+braking run the estimator sees something else: in closed loop the window sits near the set-point (lambda
+almost constant), at brake onset it holds the spin-down from lambda = 0, after a surface switch it mixes two
+surfaces, and in open loop it may hold a locked wheel. This module generates such windows with
+:func:`estimator.reference.simulate_batch` (the exact physics and controllers of the FMUs), passes the
+measured signals through the FMU's inversion (:func:`invert_batch`, the vectorised equal of
+:func:`estimator.inversion.invert_signals`, checked against it by the tests) and labels each window with
+lambda* of the surface in force at its newest pair (so windows that straddle a switch are labelled with the
+new surface: the network learns to trust the newest pairs when the window is inconsistent).
+
+What is randomised (:class:`ClosedLoopConfig`, every range a config key):
+
+* surfaces: Burckhardt curves drawn uniformly from a friction box (wider than the paper's cube), a share of
+  Pacejka Magic-Formula tyres; only curves with an interior peak lambda* in ``lambda_star_range`` are kept;
+* runways: 1 to ``max_segments`` segments, each ending after a random time or a random distance;
+* vehicles: mass, wheel inertia, radius (one vehicle per simulated batch), initial speed per run;
+* controller: open loop (pilot torque a random multiple of the initial surface's steady peak torque), PI or
+  SMC with the slip_controller's default gains (closed-loop Tb = twice the dry-asphalt steady torque of the
+  vehicle, like the scenarios);
+* set-point (closed loop): the true lambda* of the surface in force with a piecewise-constant relative and
+  absolute error, a lag after each switch (an estimator still on the old surface), optional dither, the
+  fallback set-point over the first window fill; or a piecewise-constant random set-point;
+* sensor noise on v and omega (white, per sample), a share of runs noise-free.
+
+All randomness comes from one seed (``numpy.random.SeedSequence``): same config, same windows.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Callable
+
+import numpy as np
+
+from .dataset import WindowSet
+from .friction import Burckhardt, MagicFormula, burckhardt_peak, get_surface
+from .reference import Vehicle, simulate_batch
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    """Every knob of the closed-loop window generator (see the module docstring)."""
+
+    seed: int = 7
+    window: int = 50                   # P pairs (must equal the model's)
+    runs: int = 1536                   # braking runs in total
+    batch: int = 64                    # runs simulated at once (one vehicle per batch)
+    t_max: float = 3.0                 # s simulated per run (runs are short; random v0 covers low speeds)
+    step: float = 1e-3                 # communication step = sample period (the FMU default)
+    stride: int = 10                   # window stride away from switches / brake onset
+    dense_span: int = 80               # pairs after brake onset and after each switch cut with stride 1
+    min_speed: float = 3.0             # the estimator's min_speed
+    fallback_slip_opt: float = 0.1     # set-point while the estimator's window fills
+    # surfaces
+    c1: tuple[float, float] = (0.10, 1.50)
+    c2: tuple[float, float] = (15.0, 120.0)
+    c3: tuple[float, float] = (0.0, 0.70)
+    lambda_star_range: tuple[float, float] = (0.03, 0.35)
+    min_mu_at_1_ratio: float = 0.3     # mu(1) >= this * mu* (no curve collapsing to zero at lock)
+    mf_share: float = 0.15             # share of Magic-Formula surfaces
+    mf_B: tuple[float, float] = (4.0, 14.0)
+    mf_C: tuple[float, float] = (1.3, 2.0)
+    mf_D: tuple[float, float] = (0.1, 1.3)
+    mf_E: tuple[float, float] = (-0.5, 1.0)
+    max_segments: int = 5
+    segment_time: tuple[float, float] = (0.25, 2.0)     # s, a time-ended segment's duration
+    segment_distance: tuple[float, float] = (10.0, 120.0)  # m, a distance-ended segment's length
+    distance_share: float = 0.4
+    # vehicles
+    mass: tuple[float, float] = (600.0, 4000.0)
+    inertia: tuple[float, float] = (0.2, 2.5)
+    radius: tuple[float, float] = (0.22, 0.55)
+    nominal_vehicle_share: float = 0.35  # batches with the paper's vehicle
+    v0: tuple[float, float] = (8.0, 95.0)
+    # controllers and set-points
+    controller_shares: tuple[float, float, float] = (0.2, 0.4, 0.4)   # none, pi, smc
+    open_loop_torque: tuple[float, float] = (0.6, 1.8)  # x steady peak torque of the initial surface
+    open_loop_exact_share: float = 0.4                  # open-loop runs at exactly 1 x (the paper's Tb)
+    rel_error: float = 0.25            # set-point = lambda* (1 + a) + b, a ~ N(0, rel_error) ...
+    abs_error: float = 0.015           # ... b ~ N(0, abs_error), redrawn every `error_hold` s
+    error_hold: tuple[float, float] = (0.1, 1.0)
+    exact_share: float = 0.3           # share of error intervals with a = b = 0 (a converged estimator)
+    lag: tuple[float, float] = (0.0, 0.3)   # s the set-point keeps the old surface's lambda* after a switch
+    random_ref_share: float = 0.15     # runs with a piecewise-constant random set-point instead
+    random_ref: tuple[float, float] = (0.02, 0.35)
+    dither_share: float = 0.3
+    dither_amplitude: tuple[float, float] = (0.0, 0.015)
+    dither_frequency: tuple[float, float] = (2.0, 10.0)
+    fallback_share: float = 0.8        # runs whose set-point is the fallback during the first window fill
+    # sensors
+    noise_share: float = 0.5
+    speed_noise_std: tuple[float, float] = (0.0, 0.05)       # m/s
+    wheel_speed_noise_std: tuple[float, float] = (0.0, 0.02)  # rad/s
+
+    @staticmethod
+    def from_dict(d: dict[str, Any], source: str = "<dict>") -> "ClosedLoopConfig":
+        """A config from a table (e.g. ``[closed_loop]`` of a TOML file); one ``ValueError`` lists every
+        unknown key or wrong value."""
+        known = {f.name: f for f in fields(ClosedLoopConfig)}
+        base = ClosedLoopConfig()
+        problems: list[str] = []
+        kw: dict[str, Any] = {}
+        for key, value in d.items():
+            if key not in known:
+                problems.append(f"{key}: unknown key (known: {', '.join(known)})")
+                continue
+            default = getattr(base, key)
+            if isinstance(default, tuple):
+                if not (isinstance(value, (list, tuple)) and len(value) == len(default)
+                        and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                                for x in value)):
+                    problems.append(f"{key} = {value!r}: expected {len(default)} finite numbers")
+                    continue
+                value = tuple(float(x) for x in value)
+                if len(default) == 2 and value[0] > value[1]:
+                    problems.append(f"{key} = {list(value)!r}: expected [low, high] with low <= high")
+                    continue
+            elif isinstance(default, int):
+                if not (isinstance(value, int) and not isinstance(value, bool)) or value < (0 if key == "seed" else 1):
+                    problems.append(f"{key} = {value!r}: expected an integer >= {0 if key == 'seed' else 1}")
+                    continue
+            else:
+                if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+                        and value >= 0):
+                    problems.append(f"{key} = {value!r}: expected a finite number >= 0")
+                    continue
+                value = float(value)
+            kw[key] = value
+        cfg = replace(base, **kw) if not problems else base
+        if not problems:
+            problems += cfg.problems()
+        if problems:
+            raise ValueError(f"invalid closed-loop config {source}:\n  - " + "\n  - ".join(problems))
+        return cfg
+
+    def problems(self) -> list[str]:
+        """Cross-field checks."""
+        out = []
+        if abs(sum(self.controller_shares) - 1.0) > 1e-9 or min(self.controller_shares) < 0:
+            out.append(f"controller_shares = {list(self.controller_shares)}: expected 3 shares >= 0 summing to 1")
+        for name in ("mf_share", "distance_share", "nominal_vehicle_share", "open_loop_exact_share", "exact_share",
+                     "random_ref_share", "dither_share", "fallback_share", "noise_share"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                out.append(f"{name} = {getattr(self, name)!r}: expected a share in [0, 1]")
+        if not 0.0 < self.lambda_star_range[0] < self.lambda_star_range[1] < 1.0:
+            out.append(f"lambda_star_range = {list(self.lambda_star_range)}: expected 0 < low < high < 1")
+        if self.c2[0] <= 0 or self.mass[0] <= 0 or self.inertia[0] <= 0 or self.radius[0] <= 0 or self.v0[0] <= 0:
+            out.append("c2, mass, inertia, radius and v0 ranges must be > 0")
+        if self.step <= 0 or self.t_max <= 0:
+            out.append("step and t_max must be > 0")
+        return out
+
+
+# --------------------------------------------------------------------------------------------------------
+# Random surfaces, runways, vehicles
+
+
+def random_burckhardt(rng: np.random.Generator, cfg: ClosedLoopConfig) -> Burckhardt:
+    """A Burckhardt curve uniform in the config's box with an interior peak in ``lambda_star_range`` and
+    ``mu(1) >= min_mu_at_1_ratio * mu*`` (rejection sampling)."""
+    lo_star, hi_star = cfg.lambda_star_range
+    for _ in range(10000):
+        c1, c2, c3 = rng.uniform(cfg.c1[0], cfg.c1[1]), rng.uniform(cfg.c2[0], cfg.c2[1]), rng.uniform(*cfg.c3)
+        lam, mu = burckhardt_peak(c1, c2, c3)
+        if not (lo_star <= lam <= hi_star) or mu <= 0.03:
+            continue
+        if c1 * (1 - math.exp(-c2)) - c3 < cfg.min_mu_at_1_ratio * mu:
+            continue
+        return Burckhardt(float(c1), float(c2), float(c3))
+    raise RuntimeError("could not draw a Burckhardt curve inside the configured box and peak range")
+
+
+def random_magic_formula(rng: np.random.Generator, cfg: ClosedLoopConfig) -> MagicFormula:
+    """A Magic-Formula tyre with an interior peak in ``lambda_star_range`` (rejection sampling)."""
+    lo_star, hi_star = cfg.lambda_star_range
+    for _ in range(10000):
+        mf = MagicFormula(float(rng.uniform(*cfg.mf_B)), float(rng.uniform(*cfg.mf_C)), float(rng.uniform(*cfg.mf_D)),
+                          float(rng.uniform(*cfg.mf_E)))
+        lam, mu = mf.peak()
+        if not (lo_star <= lam <= hi_star) or mu <= 0.03:
+            continue
+        if float(mf.mu(1.0)) < cfg.min_mu_at_1_ratio * mu or float(np.min(mf.mu(np.linspace(0, 1, 101)))) < 0:
+            continue
+        return mf
+    raise RuntimeError("could not draw a Magic-Formula curve inside the configured ranges")
+
+
+@dataclass
+class Runway:
+    """A random surface schedule: curves, and each segment's end (kind 1 time / 2 distance, value)."""
+
+    curves: list
+    end_kind: list[int]
+    end: list[float]
+    lam_star: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def __post_init__(self) -> None:
+        self.lam_star = np.array([float(c.peak()[0]) for c in self.curves])
+
+
+def random_runway(rng: np.random.Generator, cfg: ClosedLoopConfig) -> Runway:
+    """1..max_segments segments of one friction family with random time or distance ends."""
+    n = int(rng.integers(1, cfg.max_segments + 1))
+    mf = rng.random() < cfg.mf_share
+    curves = [random_magic_formula(rng, cfg) if mf else random_burckhardt(rng, cfg) for _ in range(n)]
+    kinds, ends = [], []
+    t_end, x_end = 0.0, 0.0
+    for i in range(n - 1):
+        if rng.random() < cfg.distance_share:
+            x_end += rng.uniform(*cfg.segment_distance)
+            kinds.append(2)
+            ends.append(x_end)
+        else:
+            t_end += rng.uniform(*cfg.segment_time)
+            kinds.append(1)
+            ends.append(t_end)
+    kinds.append(0)
+    ends.append(0.0)
+    return Runway(curves, kinds, ends)
+
+
+def steady_peak_torque(curve, vehicle: Vehicle) -> float:
+    """The wheel torque (N m) holding the slip at the curve's peak: mu* g (r M + J (1 - lam*) / r)."""
+    lam, mu = curve.peak()
+    return float(mu * vehicle.g * (vehicle.radius * vehicle.mass + vehicle.inertia * (1.0 - lam) / vehicle.radius))
+
+
+# --------------------------------------------------------------------------------------------------------
+# The FMU's inversion, vectorised over runs
+
+
+def invert_batch(v_meas: np.ndarray, omega_meas: np.ndarray, brake_torque: np.ndarray, n_rows: np.ndarray, *,
+                 vehicle: Vehicle, step: float, min_speed: float = 3.0) -> dict[str, np.ndarray]:
+    """The estimator FMU's inversion (:mod:`estimator.inversion`, ``derivative_tau = 0``, sample period =
+    the communication step) over (T, B) signals of :func:`simulate_batch`.
+
+    Row k of each signal is the value at the communication point t_k; ``brake_torque[k]`` is applied over
+    [t_k, t_{k+1}]. A sample is *usable* when v, omega are finite and >= 0 and v >= min_speed; row k gives a
+    pair when samples k-1 and k are usable (an unusable sample restarts the inversion, so the next usable one
+    only initialises). The stop row (``n_rows - 1``) and everything after it give nothing (the master ends
+    the run before the estimator is read there), and neither does anything after the first slow sample (the
+    speed only falls). Returns ``lam``, ``mu`` (T, B) and ``pair`` (T, B) bool.
+    """
+    J, r, M, g = vehicle.inertia, vehicle.radius, vehicle.mass, vehicle.g
+    T, B = v_meas.shape
+    with np.errstate(invalid="ignore", divide="ignore"):
+        finite = np.isfinite(v_meas) & np.isfinite(omega_meas)
+        ok = finite & (v_meas >= 0) & (omega_meas >= 0)
+        slow = ok & (v_meas < min_speed)
+        rows = np.arange(T)[:, None]
+        first_slow = np.where(slow.any(axis=0), np.argmax(slow, axis=0), T)
+        live = (rows < (n_rows - 1)[None, :]) & (rows < first_slow[None, :])
+        usable = ok & ~slow & live
+        lam = (v_meas - r * omega_meas) / v_meas
+        pair = np.zeros((T, B), dtype=bool)
+        pair[1:] = usable[1:] & usable[:-1]
+        mu = np.full((T, B), np.nan)
+        mu[1:] = (J * ((omega_meas[1:] - omega_meas[:-1]) / step) + brake_torque[:-1]) / (r * M * g)
+    mu = np.where(pair, mu, np.nan)
+    lam = np.where(pair, lam, np.nan)
+    return {"lam": lam, "mu": mu, "pair": pair}
+
+
+# --------------------------------------------------------------------------------------------------------
+# One batch of runs
+
+
+def _segment_index(rw: Runway, t: float, x: float, idx: int) -> int:
+    while idx < len(rw.curves) - 1:
+        kind, end = rw.end_kind[idx], rw.end[idx]
+        if (kind == 1 and t >= end) or (kind == 2 and x >= end):
+            idx += 1
+        else:
+            break
+    return idx
+
+
+def simulate_runs(rng: np.random.Generator, cfg: ClosedLoopConfig, controller: str, n: int,
+                  vehicle: Vehicle) -> dict[str, Any]:
+    """Simulate ``n`` random runs with one controller and vehicle; returns the batch output of
+    :func:`simulate_batch` plus ``v_meas``, ``omega_meas`` (noisy), ``segment`` (T, B) and the runways."""
+    runways = [random_runway(rng, cfg) for _ in range(n)]
+    seg = np.zeros(n, dtype=np.int64)
+    models = np.array([rw.curves[0].model for rw in runways])
+    max_seg = max(len(rw.curves) for rw in runways)
+    ptab = np.zeros((n, max_seg, 4))
+    lstab = np.zeros((n, max_seg))
+    for i, rw in enumerate(runways):
+        for j, c in enumerate(rw.curves):
+            ptab[i, j] = c.params
+            lstab[i, j] = rw.lam_star[j]
+    seg_log: list[np.ndarray] = []
+    x_now = np.zeros(n)
+
+    def friction(t: float, x: np.ndarray):
+        for i, rw in enumerate(runways):
+            seg[i] = _segment_index(rw, t, float(x[i]), int(seg[i]))
+        x_now[:] = x
+        seg_log.append(seg.copy())
+        return models, ptab[np.arange(n), seg]
+
+    # Set-point model (closed loop).
+    P = cfg.window
+    random_ref = rng.random(n) < cfg.random_ref_share
+    fallback = rng.random(n) < cfg.fallback_share
+    dither_amp = np.where(rng.random(n) < cfg.dither_share, rng.uniform(*cfg.dither_amplitude, n), 0.0)
+    dither_f = rng.uniform(*cfg.dither_frequency, n)
+    lag = rng.uniform(*cfg.lag, n)
+    state = {"a": np.zeros(n), "b": np.zeros(n), "next": np.zeros(n), "ref": rng.uniform(*cfg.random_ref, n),
+             "last_seg": np.zeros(n, dtype=np.int64), "switch_t": np.full(n, -1e9), "shown": lstab[:, 0].copy()}
+
+    def slip_ref(t: float, v: np.ndarray, slip: np.ndarray) -> np.ndarray:
+        redraw = t >= state["next"]
+        if np.any(redraw):
+            k = int(redraw.sum())
+            exact = rng.random(k) < cfg.exact_share
+            state["a"][redraw] = np.where(exact, 0.0, rng.normal(0.0, cfg.rel_error, k))
+            state["b"][redraw] = np.where(exact, 0.0, rng.normal(0.0, cfg.abs_error, k))
+            state["ref"][redraw] = rng.uniform(*cfg.random_ref, k)
+            state["next"][redraw] = t + rng.uniform(*cfg.error_hold, k)
+        changed = seg != state["last_seg"]
+        state["switch_t"][changed] = t
+        state["last_seg"][:] = seg
+        cur = lstab[np.arange(n), seg]
+        # After a switch the set-point keeps showing the old lambda* for `lag` seconds.
+        follow = (t - state["switch_t"]) >= lag
+        state["shown"] = np.where(follow, cur, state["shown"])
+        ref = state["shown"] * (1.0 + state["a"]) + state["b"]
+        ref = np.where(random_ref, state["ref"], ref)
+        ref = ref + dither_amp * np.sin(2 * np.pi * dither_f * t)
+        ref = np.where(fallback & (t < (P + 1) * cfg.step), cfg.fallback_slip_opt, ref)
+        return np.clip(ref, 0.01, 0.6)
+
+    v0 = rng.uniform(*cfg.v0, n)
+    if controller == "none":
+        base = np.array([steady_peak_torque(rw.curves[0], vehicle) for rw in runways])
+        factor = np.where(rng.random(n) < cfg.open_loop_exact_share, 1.0, rng.uniform(*cfg.open_loop_torque, n))
+        tb = base * factor
+        ref_arg = None
+        ref_arg = 0.1  # unused by the open loop
+    else:
+        tb = 2.0 * steady_peak_torque(get_surface("dry_asphalt"), vehicle)
+        ref_arg = slip_ref
+    out = simulate_batch(friction, controller=controller, brake_request=tb, slip_ref=ref_arg, v0=v0,
+                         step=cfg.step, vehicle=vehicle, t_max=cfg.t_max, batch=n)
+    T = out["v"].shape[0]
+    noisy = rng.random(n) < cfg.noise_share
+    sv = np.where(noisy, rng.uniform(*cfg.speed_noise_std, n), 0.0)
+    sw = np.where(noisy, rng.uniform(*cfg.wheel_speed_noise_std, n), 0.0)
+    out["v_meas"] = out["v"] + sv[None, :] * rng.standard_normal((T, n))
+    out["omega_meas"] = out["omega"] + sw[None, :] * rng.standard_normal((T, n))
+    out["segment"] = np.stack(seg_log[:T])
+    out["runways"] = runways
+    return out
+
+
+def windows_from_runs(out: dict[str, Any], cfg: ClosedLoopConfig, vehicle: Vehicle, rng: np.random.Generator,
+                      curve_offset: int = 0) -> WindowSet:
+    """Windows of P consecutive pairs of every run of :func:`simulate_runs`, labelled with lambda* of the
+    surface in force at the newest pair: stride 1 over the first ``dense_span`` windows after brake onset and
+    after each surface switch, ``stride`` elsewhere (random phase)."""
+    P = cfg.window
+    inv = invert_batch(out["v_meas"], out["omega_meas"], out["brake_torque"], out["n_rows"], vehicle=vehicle,
+                       step=cfg.step, min_speed=cfg.min_speed)
+    parts = []
+    for b in range(out["v"].shape[1]):
+        rows = np.flatnonzero(inv["pair"][:, b])
+        if rows.size < P:
+            continue
+        lam = inv["lam"][rows, b]
+        mu = inv["mu"][rows, b]
+        label = out["slip_opt_true"][rows, b]
+        segs = out["segment"][rows, b]
+        ends = np.arange(P - 1, rows.size)        # index of the newest pair of each window
+        keep = ((ends - (P - 1)) % cfg.stride) == rng.integers(cfg.stride)
+        keep |= ends < P - 1 + cfg.dense_span
+        switch = np.flatnonzero(np.diff(segs) != 0) + 1     # pair index of the first pair on a new surface
+        for s in switch:
+            keep |= (ends >= s) & (ends < s + cfg.dense_span)
+        ends = ends[keep]
+        idx = ends[:, None] - (P - 1) + np.arange(P)[None, :]
+        x = np.empty((ends.size, 2 * P), dtype=np.float32)
+        x[:, 0::2] = lam[idx]
+        x[:, 1::2] = mu[idx]
+        parts.append(WindowSet(x, label[ends].astype(np.float32), np.full(ends.size, curve_offset + b, np.int64)))
+    return WindowSet.concat(parts, 2 * P)
+
+
+def random_vehicle(rng: np.random.Generator, cfg: ClosedLoopConfig) -> Vehicle:
+    """The paper's vehicle (share ``nominal_vehicle_share``) or a random one (log-uniform mass, inertia)."""
+    if rng.random() < cfg.nominal_vehicle_share:
+        return Vehicle()
+    lu = lambda lo_hi: float(math.exp(rng.uniform(math.log(lo_hi[0]), math.log(lo_hi[1]))))  # noqa: E731
+    return Vehicle(mass=lu(cfg.mass), inertia=lu(cfg.inertia), radius=float(rng.uniform(*cfg.radius)))
+
+
+def build_closed_loop_windows(cfg: ClosedLoopConfig = ClosedLoopConfig(), *,
+                              log: Callable[[str], None] | None = None) -> WindowSet:
+    """All windows of ``cfg.runs`` random runs (batches of ``cfg.batch``), deterministic for ``cfg.seed``.
+    ``curve`` of each window is its run index."""
+    import time
+
+    seqs = np.random.SeedSequence(cfg.seed).spawn(max(1, math.ceil(cfg.runs / cfg.batch)))
+    names = ("none", "pi", "smc")
+    parts = []
+    done = 0
+    t0 = time.perf_counter()
+    for i, sq in enumerate(seqs):
+        rng = np.random.default_rng(sq)
+        n = min(cfg.batch, cfg.runs - done)
+        if n <= 0:
+            break
+        controller = names[int(rng.choice(3, p=np.asarray(cfg.controller_shares)))]
+        vehicle = random_vehicle(rng, cfg)
+        out = simulate_runs(rng, cfg, controller, n, vehicle)
+        ws = windows_from_runs(out, cfg, vehicle, rng, curve_offset=done)
+        parts.append(ws)
+        done += n
+        if log is not None:
+            log(f"closed-loop batch {i + 1}/{len(seqs)}: {controller}, M = {vehicle.mass:.0f} kg, "
+                f"J = {vehicle.inertia:.2f}, r = {vehicle.radius:.2f}: {len(ws)} windows "
+                f"({time.perf_counter() - t0:.0f} s)")
+    return WindowSet.concat(parts, 2 * cfg.window)

@@ -1,0 +1,653 @@
+"""The improved optimal-slip estimator (issue 7): mixed training set, normalised MLP, asymmetric loss.
+
+``train_improved(config_path, out_path)`` reads a config like ``estimator/configs/improved.toml``:
+
+* ``[paper]``: the paper's dataset config (``estimator/configs/paper.toml`` by default, or a variant) whose
+  *training* windows are kept in the mix (so that Table I is still earned on the paper's sweep windows);
+* ``[closed_loop]``: :class:`estimator.closed_loop_data.ClosedLoopConfig` keys: the windows of simulated
+  closed- and open-loop braking runs (:mod:`estimator.closed_loop_data`); a second generator with seed
+  ``validation_seed`` gives the closed-loop validation windows;
+* ``[model]``: hidden widths, activation (``relu`` / ``tanh``);
+* ``[training]``: Adam, learning rate (cosine schedule), epochs, batch size, the undershoot weight of the
+  loss (squared error times ``undershoot_weight`` where the estimate is below the label), the weight of the
+  closed-loop windows against the paper windows, seed, threads.
+
+The exported ONNX graph is ``Sub`` / ``Div`` (constant per-input normalisation, mean and standard deviation
+of the training windows) followed by the ``Gemm`` layers of :func:`estimator.onnx_model.mlp_to_onnx`, input
+``[N, 2P]`` interleaved (lambda, mu) oldest first, output ``[N, 1]``: exactly what the estimator-FMU
+exporter takes. The metadata JSON beside it has the layout of :mod:`estimator.train` (``training_input_ranges``
+are the min/max over all training windows, so the FMU's envelope check accepts what the training saw).
+
+Why a second training entry instead of :func:`estimator.train.train_from_config`: that function takes one
+window source (the paper's sweep) and the MSE loss only. The hook wanted there: ``build_dataset`` accepting
+extra ``WindowSet`` sources, and a ``[training] loss`` option for the weighted loss and an input-normalisation
+option in ``export_onnx``. This module reuses its pieces (``build_mlp``, ``onnx_parity``, ``input_ranges``
+layout, ``mlp_to_onnx``).
+
+``closed_loop_eval(model, scenarios)`` is the fast check: the 15 paper scenarios (or any) in the NumPy
+reference closed loop with this estimator in the loop (FMU-exact inversion, window, fallback, clip, envelope),
+batched; the FMU campaign (``cosim``) is the confirmation.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from .closed_loop_data import ClosedLoopConfig, build_closed_loop_windows
+from .config import CONFIG_DIR, load_config
+from .dataset import WindowSet, build_dataset
+from .onnx_model import INPUT_NAME, OUTPUT_NAME, OnnxSlipModel, mlp_to_onnx, sha256_file
+from .reference import Vehicle, _controller_params, simulate_batch
+
+IMPROVED_CONFIG = CONFIG_DIR / "improved.toml"
+METADATA_FORMAT = "optislip-slip-mlp/1"
+PARITY_TOLERANCE = 1e-5
+
+_MODEL_KEYS = {"hidden": list, "activation": str}
+_TRAIN_KEYS = {"seed": int, "optimizer": str, "lr": float, "epochs": int, "batch_size": int,
+               "undershoot_weight": float, "closed_loop_weight": float, "weight_decay": float, "threads": int,
+               "validation_seed": int, "validation_runs": int}
+_TOP_KEYS = {"paper", "closed_loop", "model", "training"}
+
+
+def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
+    """Read and validate an improved-estimator config; one ``ValueError`` lists every problem."""
+    path = Path(path) if path is not None else IMPROVED_CONFIG
+    if not path.is_file():
+        raise ValueError(f"configuration file {str(path)!r} does not exist")
+    with open(path, "rb") as fh:
+        raw = tomllib.load(fh)
+    problems = [f"{k}: unknown key (known: {', '.join(sorted(_TOP_KEYS))})" for k in raw if k not in _TOP_KEYS]
+    paper = raw.get("paper", {})
+    paper_cfg_path = paper.get("config", "paper.toml")
+    for k in paper:
+        if k not in ("config", "stride"):
+            problems.append(f"paper.{k}: unknown key (known: config, stride)")
+    model = {"hidden": [256, 256, 128], "activation": "relu", **raw.get("model", {})}
+    for k, v in model.items():
+        if k not in _MODEL_KEYS:
+            problems.append(f"model.{k}: unknown key (known: {', '.join(_MODEL_KEYS)})")
+    if not (isinstance(model["hidden"], list) and model["hidden"] and all(isinstance(h, int) and h > 0
+                                                                         for h in model["hidden"])):
+        problems.append(f"model.hidden = {model['hidden']!r}: expected a list of widths >= 1")
+    if model["activation"] not in ("relu", "tanh"):
+        problems.append(f"model.activation = {model['activation']!r}: expected 'relu' or 'tanh'")
+    training = {"seed": 0, "optimizer": "adam", "lr": 2e-3, "epochs": 12, "batch_size": 512,
+                "undershoot_weight": 2.0, "closed_loop_weight": 1.0, "weight_decay": 0.0, "threads": 1,
+                "validation_seed": 1001, "validation_runs": 192, **raw.get("training", {})}
+    for k, v in training.items():
+        if k not in _TRAIN_KEYS:
+            problems.append(f"training.{k}: unknown key (known: {', '.join(_TRAIN_KEYS)})")
+            continue
+        want = _TRAIN_KEYS[k]
+        if want is float and not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                                  and v >= 0):
+            problems.append(f"training.{k} = {v!r}: expected a finite number >= 0")
+        if want is int and not (isinstance(v, int) and not isinstance(v, bool) and v >= (0 if "seed" in k else 1)):
+            problems.append(f"training.{k} = {v!r}: expected an integer >= {0 if 'seed' in k else 1}")
+    if training.get("optimizer") not in ("adam", "sgd"):
+        problems.append(f"training.optimizer = {training.get('optimizer')!r}: expected 'adam' or 'sgd'")
+    cl = None
+    try:
+        cl = ClosedLoopConfig.from_dict(raw.get("closed_loop", {}), f"{path} [closed_loop]")
+    except ValueError as exc:
+        problems.append(str(exc))
+    pcfg = None
+    try:
+        p = Path(paper_cfg_path)
+        pcfg = load_config(p if p.is_absolute() or p.is_file() else CONFIG_DIR / p)
+        if "stride" in paper:
+            pcfg["dataset"]["stride"] = int(paper["stride"])
+    except ValueError as exc:
+        problems.append(f"paper.config: {exc}")
+    if pcfg is not None and cl is not None and pcfg["dataset"]["window"] != cl.window:
+        problems.append(f"closed_loop.window = {cl.window} differs from the paper config's window "
+                        f"{pcfg['dataset']['window']}")
+    if problems:
+        raise ValueError(f"invalid improved-estimator configuration {str(path)!r}:\n  - " + "\n  - ".join(problems))
+    return {"source": str(path), "paper_config": str(paper_cfg_path), "paper": pcfg, "closed_loop": cl,
+            "model": model, "training": training, "raw": raw}
+
+
+# --------------------------------------------------------------------------------------------------------
+# ONNX with constant input normalisation
+
+
+def normalised_mlp_onnx(weights, biases, activation: str, window: int, mean: np.ndarray, std: np.ndarray,
+                        doc: str = ""):
+    """``(x - mean) / std`` (constant Sub and Div nodes, shape [1, 2P]) in front of the Gemm MLP."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    core = mlp_to_onnx(weights, biases, activation, window, doc)
+    g = core.graph
+    for node in g.node:
+        for i, name in enumerate(node.input):
+            if name == INPUT_NAME:
+                node.input[i] = "x_normalised"
+    norm = [helper.make_node("Sub", [INPUT_NAME, "input_mean"], ["x_centred"], name="normalise_sub"),
+            helper.make_node("Div", ["x_centred", "input_std"], ["x_normalised"], name="normalise_div")]
+    nodes = norm + list(g.node)
+    del g.node[:]
+    g.node.extend(nodes)
+    g.initializer.extend([numpy_helper.from_array(mean.reshape(1, -1).astype(np.float32), "input_mean"),
+                          numpy_helper.from_array(std.reshape(1, -1).astype(np.float32), "input_std")])
+    onnx.checker.check_model(core)
+    return core
+
+
+# --------------------------------------------------------------------------------------------------------
+# Training
+
+
+def build_training_data(cfg: dict[str, Any], log: Callable[[str], None] = print) -> dict[str, Any]:
+    """The paper dataset (its splits) and the closed-loop windows (train, and validation from another seed)."""
+    t0 = time.perf_counter()
+    paper = build_dataset(cfg["paper"], log=log)
+    cl_cfg: ClosedLoopConfig = cfg["closed_loop"]
+    from dataclasses import replace
+
+    tr = cfg["training"]
+    cl_train = cached_closed_loop_windows(cl_cfg, log=log)
+    cl_val = cached_closed_loop_windows(replace(cl_cfg, seed=tr["validation_seed"], runs=tr["validation_runs"]),
+                                        log=None)
+    log(f"training data: paper train {len(paper.splits['train'])} windows, closed-loop train {len(cl_train)}, "
+        f"closed-loop validation {len(cl_val)} ({time.perf_counter() - t0:.0f} s)")
+    return {"paper": paper, "cl_train": cl_train, "cl_val": cl_val}
+
+
+def cached_closed_loop_windows(cfg: ClosedLoopConfig, log: Callable[[str], None] | None = None) -> WindowSet:
+    """:func:`build_closed_loop_windows`, cached under ``$OPTISLIP_DATA_CACHE`` (default
+    ``~/.cache/optislip/windows``) by a hash of the config and of the generator's source (a cache hit returns
+    the same arrays the generator would)."""
+    import hashlib
+    from dataclasses import asdict
+
+    from . import closed_loop_data, reference
+
+    key = hashlib.sha256((json.dumps(asdict(cfg), sort_keys=True, default=list)
+                          + Path(closed_loop_data.__file__).read_text()
+                          + Path(reference.__file__).read_text()).encode()).hexdigest()[:20]
+    root = Path(os.environ.get("OPTISLIP_DATA_CACHE", Path.home() / ".cache" / "optislip" / "windows"))
+    path = root / f"closed_loop_{key}.npz"
+    if path.is_file():
+        with np.load(path) as z:
+            if log:
+                log(f"closed-loop windows from cache {path}")
+            return WindowSet(z["x"], z["y"], z["curve"])
+    ws = build_closed_loop_windows(cfg, log=log)
+    root.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=root, suffix=".npz")
+    os.close(fd)
+    np.savez(tmp, x=ws.x, y=ws.y, curve=ws.curve)
+    os.replace(tmp, path)
+    return ws
+
+
+def _rmse(pred: np.ndarray, y: np.ndarray) -> float:
+    if y.size == 0:
+        return float("nan")
+    e = pred.astype(np.float64) - y.astype(np.float64)
+    return float(np.sqrt(np.mean(e * e)))
+
+
+def train_improved(config_path: str | Path | None = None, out_path: str | Path = "models/candidates/improved.onnx",
+                   log: Callable[[str], None] = print, data: dict[str, Any] | None = None) -> Path:
+    """Train the improved estimator per the config and write ONNX + metadata JSON; returns the ONNX path."""
+    import torch
+
+    from .train import build_mlp, onnx_parity
+
+    cfg = load_improved_config(config_path)
+    out_path = Path(out_path)
+    if out_path.suffix != ".onnx":
+        raise ValueError(f"output path must end in .onnx, got {str(out_path)!r}")
+    tr = cfg["training"]
+    torch.set_num_threads(tr["threads"])
+    torch.manual_seed(tr["seed"])
+    gen = torch.Generator().manual_seed(tr["seed"])
+    if data is None:
+        data = build_training_data(cfg, log)
+    paper, cl_train, cl_val = data["paper"], data["cl_train"], data["cl_val"]
+    P = paper.window
+    xs = np.concatenate([paper.splits["train"].x, cl_train.x])
+    ys = np.concatenate([paper.splits["train"].y, cl_train.y]).astype(np.float32)
+    ws = np.concatenate([np.ones(len(paper.splits["train"]), np.float32),
+                         np.full(len(cl_train), tr["closed_loop_weight"], np.float32)])
+    # Per-kind normalisation constants (one mean/std for every lambda input, one for every mu input).
+    mean = np.empty(2 * P, np.float32)
+    std = np.empty(2 * P, np.float32)
+    for k in (0, 1):
+        mean[k::2] = xs[:, k::2].mean()
+        std[k::2] = xs[:, k::2].std() + 1e-6
+    xt = torch.from_numpy((xs - mean) / std)
+    yt = torch.from_numpy(ys).reshape(-1, 1)
+    wt = torch.from_numpy(ws).reshape(-1, 1)
+    net = build_mlp(P, cfg["model"]["hidden"], cfg["model"]["activation"])
+    if tr["optimizer"] == "adam":
+        opt = torch.optim.Adam(net.parameters(), lr=tr["lr"], weight_decay=tr["weight_decay"])
+    else:
+        opt = torch.optim.SGD(net.parameters(), lr=tr["lr"], momentum=0.9, weight_decay=tr["weight_decay"])
+    n = xt.shape[0]
+    bs = tr["batch_size"]
+    steps = tr["epochs"] * math.ceil(n / bs)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tr["lr"], total_steps=steps, pct_start=0.1)
+    uw = tr["undershoot_weight"]
+
+    def predict(x: np.ndarray) -> np.ndarray:
+        net.eval()
+        with torch.no_grad():
+            return np.concatenate([net(torch.from_numpy((x[i:i + 65536] - mean) / std)).numpy().reshape(-1)
+                                   for i in range(0, x.shape[0], 65536)]) if x.shape[0] else np.zeros(0)
+
+    def scores() -> dict[str, float]:
+        return {"paper_validation": _rmse(predict(paper.splits["validation"].x), paper.splits["validation"].y),
+                "paper_test": _rmse(predict(paper.splits["test"].x), paper.splits["test"].y),
+                "paper_reference": _rmse(predict(paper.splits["reference"].x), paper.splits["reference"].y),
+                "closed_loop_validation": _rmse(predict(cl_val.x), cl_val.y)}
+
+    history = []
+    best = (float("inf"), 0, None)
+    t_start = time.perf_counter()
+    for epoch in range(1, tr["epochs"] + 1):
+        t0 = time.perf_counter()
+        net.train()
+        perm = torch.randperm(n, generator=gen)
+        total = 0.0
+        for i in range(0, n, bs):
+            idx = perm[i:i + bs]
+            pred = net(xt[idx])
+            err = pred - yt[idx]
+            w = wt[idx] * torch.where(err < 0, uw, 1.0)
+            loss = (w * err * err).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            total += float(loss.detach()) * idx.shape[0]
+        sc = scores()
+        # Model selection: the mean of the paper validation and the closed-loop validation MSE.
+        sel = 0.5 * (sc["paper_validation"] ** 2 + sc["closed_loop_validation"] ** 2)
+        history.append({"epoch": epoch, "train_loss": total / n, **sc, "seconds": time.perf_counter() - t0})
+        if sel < best[0]:
+            best = (sel, epoch, {k: v.detach().clone() for k, v in net.state_dict().items()})
+        log(f"epoch {epoch:2d}/{tr['epochs']} loss {total / n:.3e}  paper val {sc['paper_validation']:.4f} "
+            f"test {sc['paper_test']:.4f} ref {sc['paper_reference']:.4f}  closed-loop val "
+            f"{sc['closed_loop_validation']:.4f}  {time.perf_counter() - t0:.0f} s")
+    net.load_state_dict(best[2])
+    net.eval()
+    train_seconds = time.perf_counter() - t_start
+    import torch.nn as nn
+
+    lin = [m for m in net if isinstance(m, nn.Linear)]
+    weights = [m.weight.detach().numpy().astype(np.float32) for m in lin]
+    biases = [m.bias.detach().numpy().astype(np.float32) for m in lin]
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(suffix=".onnx", dir=out_path.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        import onnx
+
+        model = normalised_mlp_onnx(weights, biases, cfg["model"]["activation"], P, mean, std,
+                                    doc=f"optislip improved optimal-slip MLP (issue 7), P = {P}, input x = "
+                                        "(lam_1, mu_1, ..., lam_P, mu_P), normalised inside the graph")
+        onnx.save(model, str(tmp))
+
+        class _Wrapped(nn.Module):
+            def __init__(self) -> None:
+                super().__init__()
+                self.net = net
+                self.register_buffer("m", torch.from_numpy(mean))
+                self.register_buffer("s", torch.from_numpy(std))
+
+            def forward(self, x):
+                return self.net((x - self.m) / self.s)
+
+        parity = onnx_parity(_Wrapped().eval(), tmp, cl_val.x[:20000])
+        if not parity <= PARITY_TOLERANCE:
+            raise RuntimeError(f"ONNX export mismatch: max abs difference {parity:.3e} > {PARITY_TOLERANCE}")
+        os.replace(tmp, out_path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    onnx_model = OnnxSlipModel(out_path)
+    rmse = {name: _rmse(onnx_model.predict(w.x), w.y) for name, w in paper.splits.items()}
+    rmse["closed_loop_validation"] = _rmse(onnx_model.predict(cl_val.x), cl_val.y)
+    lam_all = np.concatenate([paper.splits["train"].x[:, 0::2].ravel(), cl_train.x[:, 0::2].ravel()])
+    mu_all = np.concatenate([paper.splits["train"].x[:, 1::2].ravel(), cl_train.x[:, 1::2].ravel()])
+    from dataclasses import asdict
+
+    meta = {
+        "format": METADATA_FORMAT,
+        "onnx_file": out_path.name,
+        "onnx_sha256": sha256_file(out_path),
+        "input": {"name": INPUT_NAME, "shape": ["N", 2 * P], "dtype": "float32", "window_pairs": P,
+                  "order": ["lambda", "mu"],
+                  "layout": "interleaved: x = (lambda_1, mu_1, lambda_2, mu_2, ..., lambda_P, mu_P), oldest first",
+                  "normalisation": {"mean_lambda": float(mean[0]), "std_lambda": float(std[0]),
+                                    "mean_mu": float(mean[1]), "std_mu": float(std[1]),
+                                    "where": "inside the graph (Sub, Div constants)"}},
+        "output": {"name": OUTPUT_NAME, "shape": ["N", 1], "dtype": "float32", "meaning": "optimal slip lambda*"},
+        "training_input_ranges": {"lambda": [float(lam_all.min()), float(lam_all.max())],
+                                  "mu": [float(mu_all.min()), float(mu_all.max())]},
+        "config_file": cfg["source"],
+        # The paper dataset config (what `optislip evaluate` scores Table I on).
+        "config": cfg["paper"],
+        "improved_config": {"closed_loop": asdict(cfg["closed_loop"]), "model": cfg["model"],
+                            "training": cfg["training"], "paper_config": cfg["paper_config"]},
+        "dataset_seed": cfg["paper"]["dataset"]["seed"],
+        "training_seed": tr["seed"],
+        "dataset_sizes": {**{k: len(v) for k, v in paper.splits.items()}, "closed_loop_train": len(cl_train),
+                          "closed_loop_validation": len(cl_val)},
+        "dataset_curves": int(paper.curves.shape[0]),
+        "metrics": {"rmse": rmse, "best_epoch": best[1], "epochs_run": len(history),
+                    "train_seconds": train_seconds, "history": history},
+        "onnx_parity": {"max_abs_diff": parity, "tolerance": PARITY_TOLERANCE,
+                        "windows": int(min(20000, len(cl_val))), "split": "closed_loop_validation"},
+    }
+    try:
+        from .train import _versions
+
+        meta["versions"] = _versions()
+    except Exception:  # pragma: no cover
+        pass
+    mpath = out_path.with_suffix(".json")
+    tmp_meta = mpath.with_suffix(".json.tmp")
+    tmp_meta.write_text(json.dumps(meta, indent=2, allow_nan=True) + "\n")
+    os.replace(tmp_meta, mpath)
+    log("rmse: " + ", ".join(f"{k} {v:.4f}" for k, v in rmse.items()))
+    log(f"wrote {out_path} and {mpath} (training {train_seconds:.0f} s, best epoch {best[1]})")
+    return out_path
+
+
+# --------------------------------------------------------------------------------------------------------
+# Fast closed-loop check: NumPy reference + this estimator in the loop
+
+
+class BatchEstimator:
+    """B estimator FMUs at once (FMU semantics with sample period = communication step, derivative_tau = 0):
+    inversion, window of P pairs, fallback until full, clip, envelope check of the model's metadata."""
+
+    def __init__(self, model_path: str | Path, B: int, vehicle: Vehicle, step: float, *, min_speed: float = 3.0,
+                 fallback: float = 0.1, lo: float = 0.02, hi: float = 0.4):
+        self.model = OnnxSlipModel(model_path)
+        self.P = self.model.window
+        self.B, self.veh, self.h = B, vehicle, step
+        self.min_speed, self.fallback, self.lo, self.hi = min_speed, fallback, lo, hi
+        meta = Path(model_path).with_suffix(".json")
+        rng = json.loads(meta.read_text()).get("training_input_ranges") if meta.is_file() else None
+        self.env = ((rng["lambda"][0], rng["lambda"][1], rng["mu"][0], rng["mu"][1]) if rng
+                    else (0.0, 1.0, 0.0, math.inf))
+        self.win = np.zeros((B, self.P, 2), np.float32)
+        self.fill = np.zeros(B, np.int64)
+        self.inside = np.zeros((B, self.P), bool)
+        self.prev_ok = np.zeros(B, bool)
+        self.w_prev = np.zeros(B)
+        self.hat = np.full(B, fallback)
+
+    def sample(self, v: np.ndarray, w: np.ndarray, tw_prev: np.ndarray, active: np.ndarray) -> np.ndarray:
+        veh = self.veh
+        ok = np.isfinite(v) & np.isfinite(w) & (v >= 0) & (w >= 0) & active
+        invalid = active & ~ok
+        slow = ok & (v < self.min_speed)
+        use = ok & ~slow
+        pair = use & self.prev_ok
+        with np.errstate(invalid="ignore", divide="ignore"):
+            lam = (v - veh.radius * w) / v
+            mu = (veh.inertia * (w - self.w_prev) / self.h + tw_prev) / (veh.radius * veh.mass * veh.g)
+        if np.any(pair):
+            idx = np.flatnonzero(pair)
+            self.win[idx, :-1] = self.win[idx, 1:]
+            self.win[idx, -1, 0] = lam[idx]
+            self.win[idx, -1, 1] = mu[idx]
+            self.inside[idx, :-1] = self.inside[idx, 1:]
+            l0, l1, m0, m1 = self.env
+            self.inside[idx, -1] = (lam[idx] >= l0) & (lam[idx] <= l1) & (mu[idx] >= m0) & (mu[idx] <= m1)
+            self.fill[idx] = np.minimum(self.fill[idx] + 1, self.P)
+            full = idx[self.fill[idx] == self.P]
+            if full.size:
+                y = self.model.predict(self.win[full].reshape(full.size, -1)).astype(np.float64)
+                y = np.where(np.isfinite(y), np.clip(y, self.lo, self.hi), self.fallback)
+                y = np.where(self.inside[full].all(axis=1), y, self.fallback)
+                self.hat[full] = y
+            notfull = idx[self.fill[idx] < self.P]
+            self.hat[notfull] = self.fallback
+        self.hat[invalid] = self.fallback
+        # Restart after an invalid sample; a usable sample becomes the previous one; slow: nothing changes.
+        self.prev_ok = np.where(invalid, False, np.where(use, True, self.prev_ok))
+        self.w_prev = np.where(use, w, self.w_prev)
+        return self.hat.copy()
+
+
+def closed_loop_eval(model_path: str | Path, scenarios: Sequence[Any], controller: str, *,
+                     log: Callable[[str], None] | None = None, oracle: bool = False) -> list[dict[str, Any]]:
+    """Run ``scenarios`` (objects with ``name``, ``segments`` (``friction``, ``until_time``,
+    ``until_distance``), ``v0``, ``vehicle``, ``step``, ``stop_speed``, ``t_max``, ``brake_torque_request(c)``,
+    e.g. :class:`cosim.scenarios.Scenario`) in the NumPy reference loop with this estimator (or the oracle
+    set-point) and return per-scenario metrics like the campaign's: rmse_slip_opt, stopping_distance_m,
+    braking_time_s. All scenarios must share vehicle and step."""
+    scs = list(scenarios)
+    B = len(scs)
+    veh, step = scs[0].vehicle, scs[0].step
+    if any(s.vehicle != veh or s.step != step for s in scs):
+        raise ValueError("closed_loop_eval needs one vehicle and one step for all scenarios")
+    t_max = max(s.t_max for s in scs)
+    segs = [list(s.segments) for s in scs]
+    max_seg = max(len(s) for s in segs)
+    models = np.array([s[0].friction.model for s in segs])
+    ptab = np.zeros((B, max_seg, 4))
+    for i, s in enumerate(segs):
+        for j, sg in enumerate(s):
+            ptab[i, j] = sg.friction.params
+    seg = np.zeros(B, np.int64)
+
+    def friction(t: float, x: np.ndarray):
+        for i, s in enumerate(segs):
+            while seg[i] < len(s) - 1:
+                sg = s[seg[i]]
+                if (sg.until_time is not None and t >= sg.until_time) or \
+                        (sg.until_distance is not None and x[i] >= sg.until_distance):
+                    seg[i] += 1
+                else:
+                    break
+        return models, ptab[np.arange(B), seg]
+
+    tb = np.array([s.brake_torque_request(controller) for s in scs])
+    mode = {"none": 0, "pi": 1, "smc": 2}[controller]
+    cp = _controller_params(None) if mode else None
+    est = None if oracle else BatchEstimator(model_path, B, veh, step)
+    st = {"integ": np.zeros(B), "sigma": np.zeros(B), "tw_prev": np.zeros(B), "v_prev": None, "k": 0,
+          "tw_log": []}
+
+    def slip_ref(t: float, v: np.ndarray, slip: np.ndarray) -> np.ndarray:
+        active = v >= scs[0].stop_speed
+        if st["v_prev"] is not None:
+            active = active & (st["v_prev"] >= scs[0].stop_speed)
+        w = v * (1.0 - slip) / veh.radius
+        ref = est.sample(v, w, st["tw_prev"], active)
+        # Replicate the controller to know the torque applied over [t, t + h] (checked after the run).
+        e = ref - slip
+        if mode == 0:
+            u = np.ones(B)
+        else:
+            rho = (np.clip(v / cp["schedule_speed"], cp["schedule_min_ratio"], 1.0) if cp["gain_scheduling"]
+                   else np.ones(B))
+            if mode == 1:
+                u_raw = cp["kp"] * rho * e + cp["ki"] * rho * st["integ"]
+                u = np.clip(u_raw, 0, 1)
+                cond = ((u_raw > 0) & (u_raw < 1)) | ((u_raw >= 1) & (e < 0)) | ((u_raw <= 0) & (e > 0))
+                st["integ"] = np.where(cond, st["integ"] + e * step, st["integ"])
+            else:
+                eps_s = cp["smc_eps"] / rho
+                sat = np.clip((e + cp["smc_k0"] * st["sigma"]) / eps_s, -1.0, 1.0)
+                u = np.clip(0.5 + cp["smc_beta"] * sat, 0, 1)
+                st["sigma"] = st["sigma"] + step * (-cp["smc_k0"] * st["sigma"] + eps_s * sat)
+        st["tw_prev"] = tb * u
+        st["tw_log"].append(st["tw_prev"].copy())
+        st["v_prev"] = v.copy()
+        return ref
+
+    t0 = time.perf_counter()
+    out = simulate_batch(friction, controller=controller, brake_request=tb, slip_ref=None if oracle else slip_ref,
+                         v0=np.array([s.v0 for s in scs]), step=step, stop_speed=scs[0].stop_speed, vehicle=veh,
+                         t_max=t_max, batch=B)
+    if not oracle:
+        tw = np.stack(st["tw_log"])
+        for b in range(B):
+            n = out["n_rows"][b]
+            if not np.allclose(tw[:n, b], out["brake_torque"][:n, b], rtol=1e-12, atol=1e-9):
+                raise RuntimeError(f"{scs[b].name}: replicated controller torque differs from the simulator's")
+    res = []
+    for b, s in enumerate(scs):
+        n = int(out["n_rows"][b])
+        stopped = bool(out["stopped"][n - 1, b])
+        m = n - 1 if stopped else n
+        err = out["slip_ref"][:m, b] - out["slip_opt_true"][:m, b]
+        res.append({"scenario": s.name, "controller": controller, "rmse_slip_opt": float(np.sqrt(np.mean(err ** 2))),
+                    "stopping_distance_m": float(out["x"][n - 1, b]) if stopped else math.nan,
+                    "braking_time_s": float(out["t"][n - 1]) if stopped else math.nan})
+    if log:
+        log(f"closed_loop_eval {controller}{' oracle' if oracle else ''}: {B} scenarios in "
+            f"{time.perf_counter() - t0:.0f} s")
+    return res
+
+
+def comparison_table(rows: dict[str, dict[str, Any]], oracle: dict[str, float],
+                     rls: dict[str, dict[str, Any]] | None = None) -> tuple[str, dict[str, int]]:
+    """Markdown: per scenario, our RMSE open loop / PI / SMC beside the paper's MLP and RLS (and our RLS if
+    given), and the stopping-distance gap to the oracle (PI, SMC). ``rows[name][controller]`` and
+    ``rls[name][controller]`` are metric dicts (rmse_slip_opt, stopping_distance_m); ``oracle["name/c"]`` the
+    oracle distance. Bold: below both paper estimators."""
+    from .paper import TABLE2_OPEN_LOOP, TABLE3_CLOSED_LOOP
+
+    head = ["Scenario", "OL ours", "OL MLP", "OL RLS"] + (["OL our RLS"] if rls else []) + \
+        ["PI ours", "PI MLP", "PI RLS"] + (["PI our RLS"] if rls else []) + \
+        ["SMC ours", "SMC MLP", "SMC RLS"] + (["SMC our RLS"] if rls else []) + ["PI gap %", "SMC gap %"]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    wins = {"ol": 0, "pi": 0, "smc": 0, "gap": 0, "n": len(rows)}
+    nan = {"mlp": math.nan, "rls": math.nan}
+    for name, r in rows.items():
+        t2 = TABLE2_OPEN_LOOP.get(name, nan)
+        t3 = TABLE3_CLOSED_LOOP.get(name)
+        paper = {"none": (t2["mlp"], t2["rls"])}
+        for c in ("pi", "smc"):
+            paper[c] = (t3[("mlp", c)]["rmse"], t3[("rls", c)]["rmse"]) if t3 else (math.nan, math.nan)
+        cells = [name]
+        for c, key in (("none", "ol"), ("pi", "pi"), ("smc", "smc")):
+            v = r[c]["rmse_slip_opt"]
+            best = min(paper[c])
+            wins[key] += bool(v < best)
+            cells += [f"**{v:.4f}**" if v < best else f"{v:.4f}", f"{paper[c][0]:.4f}", f"{paper[c][1]:.4f}"]
+            if rls:
+                cells.append(f"{rls[name][c]['rmse_slip_opt']:.4f}")
+        gaps = []
+        for c in ("pi", "smc"):
+            g = 100.0 * (r[c]["stopping_distance_m"] / oracle[f"{name}/{c}"] - 1.0)
+            r[c]["oracle_gap_pct"] = g
+            gaps.append(g)
+            cells.append(f"{g:+.2f}")
+        wins["gap"] += all(abs(g) <= 1.0 for g in gaps)
+        lines.append("| " + " | ".join(cells) + " |")
+    n = len(rows)
+    lines.append(f"\nRows below both paper estimators: open loop {wins['ol']}/{n}, PI {wins['pi']}/{n}, "
+                 f"SMC {wins['smc']}/{n}; PI and SMC both within 1 % of the oracle distance: {wins['gap']}/{n}")
+    return "\n".join(lines), wins
+
+
+def paper_comparison(model_path: str | Path, scenarios: Sequence[Any], *, log: Callable[[str], None] = print,
+                     oracle_cache: str | Path | None = None) -> dict[str, Any]:
+    """The NumPy closed-loop check (:func:`closed_loop_eval`) of ``model_path`` on ``scenarios``, as the
+    Markdown table of :func:`comparison_table`."""
+    oracle: dict[str, Any] = {}
+    if oracle_cache is not None and Path(oracle_cache).is_file():
+        oracle = json.loads(Path(oracle_cache).read_text())
+    for c in ("pi", "smc"):
+        missing = [s for s in scenarios if f"{s.name}/{c}" not in oracle]
+        if missing:
+            for r in closed_loop_eval(model_path, missing, c, oracle=True, log=log):
+                oracle[f"{r['scenario']}/{c}"] = r["stopping_distance_m"]
+    if oracle_cache is not None:
+        Path(oracle_cache).write_text(json.dumps(oracle, indent=1))
+    rows: dict[str, dict[str, Any]] = {s.name: {} for s in scenarios}
+    for c in ("none", "pi", "smc"):
+        for r in closed_loop_eval(model_path, scenarios, c, log=log):
+            rows[r["scenario"]][c] = r
+    text, wins = comparison_table(rows, oracle)
+    log(text)
+    return {"rows": rows, "markdown": text, "wins": wins}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m estimator.improved train [--config FILE] [--out X.onnx]``;
+    ``python -m estimator.improved check MODEL.onnx`` (the NumPy closed-loop check on the paper's scenarios);
+    ``python -m estimator.improved fmu-check MODEL.onnx [--rls]`` (the same through the real FMUs: the model
+    exported with ``cosim.export`` and run with ``cosim.simulate``). The scenario definitions and the FMU
+    tooling come from :mod:`cosim`, imported only inside these two commands (the library part of this
+    module never imports cosim)."""
+    import argparse
+    import importlib
+
+    p = argparse.ArgumentParser(prog="python -m estimator.improved")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train")
+    t.add_argument("--config", default=None)
+    t.add_argument("--out", default="models/candidates/improved.onnx")
+    for name in ("check", "fmu-check"):
+        c = sub.add_parser(name)
+        c.add_argument("model")
+        c.add_argument("--scenarios", default="paper")
+        c.add_argument("--out", default=None, help="write the Markdown table (and a .json of the rows) here")
+        c.add_argument("--oracle-cache", default="/tmp/optislip_oracle_cache.json")
+        c.add_argument("--rls", action="store_true", help="fmu-check: also run our RLS FMU")
+        c.add_argument("--fmi", type=int, default=2)
+    a = p.parse_args(argv)
+    logf = lambda s: print(s, flush=True)  # noqa: E731
+    if a.cmd == "train":
+        train_improved(a.config, a.out, log=logf)
+        return 0
+    scen = importlib.import_module("cosim.scenarios")
+    names = list(scen.PAPER_SCENARIOS) if a.scenarios == "paper" else a.scenarios.split(",")
+    if a.cmd == "check":
+        res = paper_comparison(a.model, [scen.load_scenario(n) for n in names], log=logf,
+                               oracle_cache=a.oracle_cache)
+        text, rows = res["markdown"], res["rows"]
+    else:
+        cosim = importlib.import_module("cosim")
+        export = importlib.import_module("cosim.export")
+        fmu = Path(tempfile.mkdtemp(prefix="optislip_fmu_")) / "slip_estimator.fmu"
+        export.export_estimator_fmu(a.model, fmu, a.fmi, log=None)
+        rows, rls, oracle = {}, {}, {}
+        t0 = time.perf_counter()
+        for n in names:
+            rows[n], rls[n] = {}, {}
+            for c in ("none", "pi", "smc"):
+                m = cosim.simulate(n, controller=c, estimator=str(fmu), fmi_version=a.fmi).metrics
+                rows[n][c] = m
+                if c != "none":
+                    oracle[f"{n}/{c}"] = m["oracle_distance_m"]
+                if a.rls:
+                    rls[n][c] = cosim.simulate(n, controller=c, estimator="rls", fmi_version=a.fmi,
+                                               oracle=False).metrics
+            logf(f"{n}: " + ", ".join(f"{c} rmse {rows[n][c]['rmse_slip_opt']:.4f} d {rows[n][c]['stopping_distance_m']:.1f}"
+                                       for c in ("none", "pi", "smc")) + f"  ({time.perf_counter() - t0:.0f} s)")
+        text, _ = comparison_table(rows, oracle, rls if a.rls else None)
+        logf(text)
+    if a.out:
+        Path(a.out).write_text(text + "\n")
+        Path(a.out).with_suffix(".json").write_text(json.dumps(rows, indent=1, default=float) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

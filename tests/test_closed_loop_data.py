@@ -1,0 +1,173 @@
+"""Closed-loop training windows (estimator/closed_loop_data.py) and the improved estimator's glue
+(estimator/improved.py): inversion parity with the FMU reference, labels, determinism, config errors, the
+normalised ONNX graph (exportable, equal to its NumPy forward), and the batched in-loop estimator against the
+streaming reference estimator."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from estimator.closed_loop_data import (ClosedLoopConfig, build_closed_loop_windows, invert_batch, random_runway,
+                                        simulate_runs, windows_from_runs)
+from estimator.inversion import invert_signals
+from estimator.reference import Vehicle
+
+SMALL = ClosedLoopConfig(runs=8, batch=8, t_max=0.6, window=10, dense_span=20, stride=5)
+
+
+@pytest.fixture(scope="module")
+def noisy_runs():
+    """Open-loop and SMC runs with strong sensor noise (locked wheels then give omega_meas < 0)."""
+    cfg = replace(SMALL, noise_share=1.0, speed_noise_std=(0.05, 0.2), wheel_speed_noise_std=(0.005, 0.05),
+                  v0=(4.0, 30.0), open_loop_torque=(1.5, 2.5), open_loop_exact_share=0.0)
+    rng = np.random.default_rng(3)
+    veh = Vehicle(mass=1200.0, inertia=0.8, radius=0.35)
+    return cfg, veh, [simulate_runs(rng, cfg, c, 8, veh) for c in ("none", "smc")]
+
+
+def test_invert_batch_equals_the_fmu_reference_inversion(noisy_runs):
+    cfg, veh, outs = noisy_runs
+    logging.disable(logging.WARNING)
+    try:
+        n_invalid_seen = 0
+        for out in outs:
+            inv = invert_batch(out["v_meas"], out["omega_meas"], out["brake_torque"], out["n_rows"], vehicle=veh,
+                               step=cfg.step, min_speed=cfg.min_speed)
+            for b in range(out["v"].shape[1]):
+                n = int(out["n_rows"][b])
+                ref = invert_signals(out["t"][:n - 1], out["v_meas"][:n - 1, b], out["omega_meas"][:n - 1, b],
+                                     out["brake_torque"][:n - 1, b], vehicle=veh, sample_period=cfg.step,
+                                     min_speed=cfg.min_speed)
+                slow = np.flatnonzero(out["v_meas"][:n - 1, b] < cfg.min_speed)
+                t_cut = out["t"][slow[0]] if slow.size else np.inf   # documented: nothing after the first slow sample
+                keep = ref["t"] < t_cut - 1e-12
+                rows = np.flatnonzero(inv["pair"][:, b])
+                np.testing.assert_array_equal(rows, np.round(ref["t"][keep] / cfg.step).astype(int))
+                np.testing.assert_allclose(inv["lam"][rows, b], ref["lam"][keep], rtol=1e-12, atol=1e-12)
+                np.testing.assert_allclose(inv["mu"][rows, b], ref["mu"][keep], rtol=1e-12, atol=1e-12)
+                n_invalid_seen += int(np.sum(out["omega_meas"][:n - 1, b] < 0))
+        assert n_invalid_seen > 0, "the fixture should exercise invalid samples (restart of the inversion)"
+    finally:
+        logging.disable(logging.NOTSET)
+
+
+def test_window_labels_are_the_surface_in_force_at_the_newest_pair(noisy_runs):
+    cfg, veh, outs = noisy_runs
+    for out in outs:
+        ws = windows_from_runs(out, cfg, veh, np.random.default_rng(0))
+        assert len(ws) > 0 and ws.x.shape[1] == 2 * cfg.window
+        assert np.all(np.isfinite(ws.x))
+        inv = invert_batch(out["v_meas"], out["omega_meas"], out["brake_torque"], out["n_rows"], vehicle=veh,
+                           step=cfg.step, min_speed=cfg.min_speed)
+        for b in np.unique(ws.curve):
+            rows = np.flatnonzero(inv["pair"][:, b])
+            lam_star = np.array([c.peak()[0] for c in out["runways"][b].curves])
+            newest = ws.x[ws.curve == b][:, -2]
+            labels = ws.y[ws.curve == b]
+            # every window ends on a pair of this run; its label is lambda* of the segment in force there
+            for lam_new, y in zip(newest, labels):
+                k = rows[np.flatnonzero(np.isclose(inv["lam"][rows, b], lam_new, atol=0, rtol=1e-6))]
+                assert k.size >= 1
+                segs = out["segment"][k, b]
+                assert np.any(np.isclose(lam_star[segs], y, rtol=1e-6))
+
+
+def test_same_seed_same_windows_and_other_seed_other_windows():
+    a = build_closed_loop_windows(SMALL)
+    b = build_closed_loop_windows(SMALL)
+    c = build_closed_loop_windows(replace(SMALL, seed=SMALL.seed + 1))
+    np.testing.assert_array_equal(a.x, b.x)
+    np.testing.assert_array_equal(a.y, b.y)
+    assert a.x.shape != c.x.shape or not np.array_equal(a.x, c.x)
+
+
+def test_runways_respect_the_config():
+    cfg = replace(SMALL, max_segments=6, lambda_star_range=(0.05, 0.3), mf_share=0.5)
+    rng = np.random.default_rng(11)
+    kinds = set()
+    for _ in range(60):
+        rw = random_runway(rng, cfg)
+        assert 1 <= len(rw.curves) <= 6
+        assert len({c.model for c in rw.curves}) == 1           # one friction family per runway
+        assert np.all((rw.lam_star >= 0.05 - 1e-9) & (rw.lam_star <= 0.3 + 1e-9))
+        assert rw.end_kind[-1] == 0
+        kinds.update(rw.end_kind[:-1])
+        for kind in (1, 2):                                     # ends increase within each kind
+            e = [x for k, x in zip(rw.end_kind, rw.end) if k == kind]
+            assert e == sorted(e)
+    assert kinds == {1, 2}
+
+
+def test_config_errors_name_every_bad_key():
+    with pytest.raises(ValueError) as exc:
+        ClosedLoopConfig.from_dict({"runz": 3, "t_max": -1.0, "c1": [2.0, 1.0], "controller_shares": [0.5, 0.5, 0.5]})
+    msg = str(exc.value)
+    for key in ("runz", "t_max", "c1"):
+        assert key in msg
+    with pytest.raises(ValueError, match="controller_shares"):
+        ClosedLoopConfig.from_dict({"controller_shares": [0.5, 0.5, 0.5]})
+    assert ClosedLoopConfig.from_dict({"runs": 5}).runs == 5
+
+
+def _random_normalised_model(tmp_path, P=6, hidden=(16, 8), seed=0):
+    from estimator.improved import normalised_mlp_onnx
+
+    rng = np.random.default_rng(seed)
+    widths = [2 * P, *hidden, 1]
+    W = [rng.normal(0, 0.3, (widths[i + 1], widths[i])).astype(np.float32) for i in range(len(widths) - 1)]
+    b = [rng.normal(0, 0.1, widths[i + 1]).astype(np.float32) for i in range(len(widths) - 1)]
+    mean = rng.normal(0.1, 0.05, 2 * P).astype(np.float32)
+    std = rng.uniform(0.05, 0.5, 2 * P).astype(np.float32)
+    import onnx
+
+    path = tmp_path / "norm.onnx"
+    onnx.save(normalised_mlp_onnx(W, b, "relu", P, mean, std), str(path))
+    return path, W, b, mean, std
+
+
+def test_normalised_onnx_matches_numpy_and_is_exportable(tmp_path):
+    import onnx
+
+    from estimator.codegen import validate_model
+    from estimator.onnx_model import OnnxSlipModel
+
+    path, W, b, mean, std = _random_normalised_model(tmp_path)
+    x = np.random.default_rng(1).uniform(0, 1, (500, W[0].shape[1])).astype(np.float32)
+    h = (x - mean) / std
+    for i in range(len(W)):
+        h = h @ W[i].T + b[i]
+        if i < len(W) - 1:
+            h = np.maximum(h, 0)
+    got = OnnxSlipModel(path).predict(x)
+    np.testing.assert_allclose(got, h.reshape(-1), rtol=1e-5, atol=1e-5)
+    model = onnx.load(str(path))
+    assert [n.op_type for n in model.graph.node][:2] == ["Sub", "Div"]
+    assert validate_model(model) == []
+
+
+def test_batch_estimator_equals_the_streaming_estimator(tmp_path):
+    """The in-loop estimator of the fast check (improved.BatchEstimator) gives the outputs of the streaming
+    reference (estimator.streaming.MLPEstimator) on the same signals."""
+    from estimator.improved import BatchEstimator
+    from estimator.streaming import MLPEstimator
+
+    P = 6
+    path, *_ = _random_normalised_model(tmp_path, P=P)
+    cfg = replace(SMALL, window=P, noise_share=0.0, min_mu_at_1_ratio=0.3, v0=(20.0, 40.0))
+    veh = Vehicle()
+    out = simulate_runs(np.random.default_rng(5), cfg, "smc", 4, veh)
+    T = out["v"].shape[0]
+    be = BatchEstimator(path, 4, veh, cfg.step)
+    batch_hat = np.stack([be.sample(out["v_meas"][k], out["omega_meas"][k],
+                                    out["brake_torque"][k - 1] if k else np.zeros(4), np.ones(4, bool))
+                          for k in range(T)])
+    for b in range(4):
+        n = int(out["n_rows"][b]) - 1
+        ref = MLPEstimator(path, veh).run_signals(out["t"][:n], out["v_meas"][:n, b], out["omega_meas"][:n, b],
+                                                 out["brake_torque"][:n, b])
+        np.testing.assert_allclose(batch_hat[:n, b], ref["slip_opt_hat"], rtol=0, atol=1e-6)
+        assert np.any(ref["slip_opt_hat"] != 0.1)   # the model's own output was reached, not only the fallback
