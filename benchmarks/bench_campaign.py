@@ -18,6 +18,17 @@ from cosim.build import ensure_fmus
 from cosim.metrics import json_safe
 
 
+def _cpu_s() -> float:
+    """User + system CPU seconds of this process and its reaped children (less sensitive to machine load)."""
+    import resource
+
+    total = 0.0
+    for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN):
+        ru = resource.getrusage(who)
+        total += ru.ru_utime + ru.ru_stime
+    return total
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", default="paper")
@@ -36,10 +47,12 @@ def main() -> None:
     reference = None
     for w in [int(x) for x in args.workers.split(",")]:
         with tempfile.TemporaryDirectory() as out:
+            cpu0 = _cpu_s()
             t0 = time.perf_counter()
             res = cosim.run_campaign(args.scenarios, workers=w, out_dir=out, fmi_version=args.fmi, progress=True,
                                      fmus=fmus)
             walls[w] = time.perf_counter() - t0
+            cpu = _cpu_s() - cpu0
         # open loop scores both estimators in one run: count its steps once
         seen = set()
         steps = 0
@@ -52,7 +65,7 @@ def main() -> None:
         same = "" if reference is None else f", identical to {min(walls)} worker(s): {runs == reference}"
         reference = reference or runs
         print(f"workers {w}: {len(res.runs)} runs, {steps} steps, wall {walls[w]:.1f} s "
-              f"({steps / walls[w]:.0f} steps/s){same}")
+              f"({steps / walls[w]:.0f} steps/s), CPU {cpu:.1f} s (this process + its workers){same}")
     base = walls[min(walls)]
     for w, t in sorted(walls.items()):
         print(f"speed-up {w} worker(s) vs {min(walls)}: {base / t:.2f}x")

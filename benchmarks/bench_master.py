@@ -103,19 +103,30 @@ def main() -> None:
     t_ref, n_ref = best_of(lambda: len(simulate_reference(
         schedule, controller=ref_ctrl, brake_request=sc.brake_torque_request(ref_ctrl), slip_ref=None, v0=sc.v0,
         step=sc.step, stop_speed=sc.stop_speed, vehicle=sc.vehicle)["t"]) - 1, args.repeat)
+    # the oracle system (plant, runway, controller) runs exactly the reference's physics
+    oracle_sys = braking_system(sc, controller=args.controller, estimator="oracle", fmi_version=args.fmi)
+    oracle_master = Master(oracle_sys)
+
+    def timed_oracle():
+        r = oracle_master.run()
+        return r.steps, r.loop_s
+
+    t_oracle, n_oracle = best_of(timed_oracle, args.repeat)
     n_naive_target = min(n_master, 3000)
     t_naive, n_naive = best_of(lambda: naive_fmpy_loop(system, n_naive_target), args.repeat)
 
-    rate = {k: n / t for k, (t, n) in {"master": (t_master, n_master), "bare": (t_bare, n_bare),
-                                       "reference": (t_ref, n_ref), "naive": (t_naive, n_naive)}.items()}
-    print(f"{'':>28} {'steps':>8} {'wall s':>8} {'steps/s':>10}")
+    timing = {"master": (t_master, n_master), "bare": (t_bare, n_bare), "oracle": (t_oracle, n_oracle),
+              "reference": (t_ref, n_ref), "naive": (t_naive, n_naive)}
+    rate = {k: n / t for k, (t, n) in timing.items()}
+    print(f"{'':>36} {'steps':>8} {'wall s':>8} {'steps/s':>10}")
     for key, label in (("master", "our master (ctypes loop)"), ("bare", "bare FMU calls"),
-                       ("reference", "NumPy reference loop*"), ("naive", "naive fmpy-wrapper master")):
-        t, n = {"master": (t_master, n_master), "bare": (t_bare, n_bare), "reference": (t_ref, n_ref),
-                "naive": (t_naive, n_naive)}[key]
-        print(f"{label:>28} {n:>8} {t:>8.3f} {rate[key]:>10.0f}")
+                       ("oracle", "our master, oracle system (3 FMUs)"), ("reference", "NumPy reference loop*"),
+                       ("naive", "naive fmpy-wrapper master")):
+        t, n = timing[key]
+        print(f"{label:>36} {n:>8} {t:>8.3f} {rate[key]:>10.0f}")
     print("* the reference runs the oracle set-point (no estimator); the FMU system runs the estimator named above")
-    print(f"ratios: master / reference = {rate['master'] / rate['reference']:.2f}x, "
+    print(f"ratios: oracle system / reference (same physics) = {rate['oracle'] / rate['reference']:.2f}x, "
+          f"master / reference = {rate['master'] / rate['reference']:.2f}x, "
           f"master / bare calls = {rate['master'] / rate['bare']:.2f} (1.0 = no master overhead), "
           f"master / naive fmpy = {rate['master'] / rate['naive']:.2f}x")
     print("(master and bare: the step loop only; reference and naive: the whole call, their set-up is negligible)")

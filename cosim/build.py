@@ -646,6 +646,7 @@ def build_fmu(model_dir: str | os.PathLike, out_path: str | os.PathLike, fmi_ver
                         info.compress_type = zipfile.ZIP_DEFLATED
                         info.external_attr = 0o644 << 16
                         zf.writestr(info, p.read_bytes())
+            os.chmod(tmp_zip, 0o644)  # mkstemp creates 0600; an FMU is read by other users and tools
             os.replace(tmp_zip, out_path)
         except BaseException:
             if os.path.exists(tmp_zip):

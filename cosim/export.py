@@ -111,9 +111,9 @@ def _window_and_envelope(program: codegen.NetworkProgram, meta: dict | None, onn
         raise ValueError(f"ONNX model {str(onnx_path)!r} gives {program.n_outputs} outputs; an estimator gives "
                          "exactly one (the optimal slip)")
     window = width // 2
-    import onnx  # the model's own properties (estimator.onnx_model writes "window" and "layout")
+    from estimator.onnx_guard import load_onnx_untrusted  # the model's own properties ("window", "layout")
 
-    props = {p.key: p.value for p in onnx.load(str(onnx_path), load_external_data=False).metadata_props}
+    props = {p.key: p.value for p in load_onnx_untrusted(onnx_path).metadata_props}
     if "window" in props and props["window"].strip() != str(window):
         raise ValueError(f"ONNX model {str(onnx_path)!r} declares window = {props['window']!r} pairs in its "
                          f"metadata_props but takes {width} inputs (P = {window}); expected 2P inputs")
@@ -397,6 +397,34 @@ def build_project_estimators(out_dir: str | os.PathLike, fmi_versions: Iterable[
     return out
 
 
+_COMPILER_ID: str | None = None
+
+
+def _generator_hash(fmi_version: int) -> str:
+    """Hash of everything but the model that goes into an exported FMU: the C sources (framework and
+    estimator folder), the builder, this exporter, the code generator, the compiler. (Not the whole
+    ``estimator`` package: unrelated edits there must not invalidate the cache.)"""
+    global _COMPILER_ID
+    import subprocess
+
+    from cosim import build
+
+    if _COMPILER_ID is None:
+        cc = os.environ.get("CC", "cc")
+        try:
+            _COMPILER_ID = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
+        except OSError:
+            _COMPILER_ID = cc
+    root = Path(__file__).resolve().parent.parent
+    files = sorted(list(build.FRAMEWORK_DIR.glob("*")) + list((root / "fmu_sources" / ESTIMATOR_DIR_NAME).glob("*")))
+    files += [root / "cosim" / "build.py", Path(__file__).resolve(), Path(codegen.__file__).resolve()]
+    h = hashlib.sha256(f"{fmi_version}\0{_COMPILER_ID}\0".encode())
+    for f in files:
+        if f.is_file() and f.suffix not in (".pyc",):
+            h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
 def ensure_estimator_fmu(onnx_path: str | os.PathLike | None = None, fmi_version: int = 2,
                          cache_dir: str | os.PathLike | None = None, *, identifier: str = "slip_estimator",
                          log: Log = None) -> Path:
@@ -412,7 +440,7 @@ def ensure_estimator_fmu(onnx_path: str | os.PathLike | None = None, fmi_version
     if not onnx_path.is_file():
         raise FileNotFoundError(f"ONNX model {str(onnx_path)!r} does not exist")
     h = hashlib.sha256()
-    h.update(build.source_hash(ESTIMATOR_DIR_NAME, fmi_version).encode())
+    h.update(_generator_hash(fmi_version).encode())
     h.update(identifier.encode() + b"\0" + _sha256(onnx_path).encode())
     meta = onnx_path.with_suffix(".json")
     if meta.is_file():

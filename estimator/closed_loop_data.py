@@ -35,6 +35,9 @@ from typing import Any, Callable
 
 import numpy as np
 
+import json
+from pathlib import Path
+
 from .dataset import WindowSet
 from .friction import Burckhardt, MagicFormula, burckhardt_peak, get_surface
 from .reference import Vehicle, simulate_batch
@@ -60,6 +63,10 @@ class ClosedLoopConfig:
     c3: tuple[float, float] = (0.0, 0.70)
     lambda_star_range: tuple[float, float] = (0.03, 0.35)
     min_mu_at_1_ratio: float = 0.3     # mu(1) >= this * mu* (no curve collapsing to zero at lock)
+    diagonal_share: float = 0.5        # share of Burckhardt curves drawn near a "road family" diagonal
+    diagonal_from: tuple[float, float, float] = (0.15, 100.0, 0.05)   # snow-like end (c1, c2, c3)
+    diagonal_to: tuple[float, float, float] = (1.40, 20.0, 0.60)      # dry-like end
+    diagonal_jitter: float = 0.12      # Gaussian offset, as a fraction of the diagonal's extent per axis
     mf_share: float = 0.15             # share of Magic-Formula surfaces
     mf_B: tuple[float, float] = (4.0, 14.0)
     mf_C: tuple[float, float] = (1.3, 2.0)
@@ -86,6 +93,9 @@ class ClosedLoopConfig:
     lag: tuple[float, float] = (0.0, 0.3)   # s the set-point keeps the old surface's lambda* after a switch
     random_ref_share: float = 0.15     # runs with a piecewise-constant random set-point instead
     random_ref: tuple[float, float] = (0.02, 0.35)
+    jitter_share: float = 0.5          # runs whose set-point carries fast coloured noise (an estimator's chatter)
+    jitter_std: tuple[float, float] = (0.0, 0.04)
+    jitter_tau: tuple[float, float] = (0.001, 0.03)   # s, correlation time of that noise
     dither_share: float = 0.3
     dither_amplitude: tuple[float, float] = (0.0, 0.015)
     dither_frequency: tuple[float, float] = (2.0, 10.0)
@@ -96,7 +106,7 @@ class ClosedLoopConfig:
     wheel_speed_noise_std: tuple[float, float] = (0.0, 0.02)  # rad/s
 
     @staticmethod
-    def from_dict(d: dict[str, Any], source: str = "<dict>") -> "ClosedLoopConfig":
+    def from_dict(d: dict[str, Any], source: str = "<dict>") -> "ClosedLoopConfig":  # noqa: C901
         """A config from a table (e.g. ``[closed_loop]`` of a TOML file); one ``ValueError`` lists every
         unknown key or wrong value."""
         known = {f.name: f for f in fields(ClosedLoopConfig)}
@@ -115,7 +125,7 @@ class ClosedLoopConfig:
                     problems.append(f"{key} = {value!r}: expected {len(default)} finite numbers")
                     continue
                 value = tuple(float(x) for x in value)
-                if len(default) == 2 and value[0] > value[1]:
+                if len(default) == 2 and value[0] > value[1] and not key.startswith("diagonal"):
                     problems.append(f"{key} = {list(value)!r}: expected [low, high] with low <= high")
                     continue
             elif isinstance(default, int):
@@ -141,7 +151,7 @@ class ClosedLoopConfig:
         out = []
         if abs(sum(self.controller_shares) - 1.0) > 1e-9 or min(self.controller_shares) < 0:
             out.append(f"controller_shares = {list(self.controller_shares)}: expected 3 shares >= 0 summing to 1")
-        for name in ("mf_share", "distance_share", "nominal_vehicle_share", "open_loop_exact_share", "exact_share",
+        for name in ("mf_share", "diagonal_share", "jitter_share", "distance_share", "nominal_vehicle_share", "open_loop_exact_share", "exact_share",
                      "random_ref_share", "dither_share", "fallback_share", "noise_share"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 out.append(f"{name} = {getattr(self, name)!r}: expected a share in [0, 1]")
@@ -162,8 +172,15 @@ def random_burckhardt(rng: np.random.Generator, cfg: ClosedLoopConfig) -> Burckh
     """A Burckhardt curve uniform in the config's box with an interior peak in ``lambda_star_range`` and
     ``mu(1) >= min_mu_at_1_ratio * mu*`` (rejection sampling)."""
     lo_star, hi_star = cfg.lambda_star_range
+    diag = rng.random() < cfg.diagonal_share
+    a, b = np.asarray(cfg.diagonal_from), np.asarray(cfg.diagonal_to)
     for _ in range(10000):
-        c1, c2, c3 = rng.uniform(cfg.c1[0], cfg.c1[1]), rng.uniform(cfg.c2[0], cfg.c2[1]), rng.uniform(*cfg.c3)
+        if diag:
+            c1, c2, c3 = a + rng.random() * (b - a) + cfg.diagonal_jitter * np.abs(b - a) * rng.standard_normal(3)
+            if c1 <= 0 or c2 <= 1.0 or c3 < 0:
+                continue
+        else:
+            c1, c2, c3 = rng.uniform(cfg.c1[0], cfg.c1[1]), rng.uniform(cfg.c2[0], cfg.c2[1]), rng.uniform(*cfg.c3)
         lam, mu = burckhardt_peak(c1, c2, c3)
         if not (lo_star <= lam <= hi_star) or mu <= 0.03:
             continue
@@ -265,6 +282,100 @@ def invert_batch(v_meas: np.ndarray, omega_meas: np.ndarray, brake_torque: np.nd
 
 
 # --------------------------------------------------------------------------------------------------------
+# The estimator FMU and the controller, batched (for estimators in the loop)
+
+
+class BatchEstimator:
+    """B estimator FMUs at once (FMU semantics with sample period = communication step, derivative_tau = 0):
+    inversion, window of P pairs, fallback until full, clip, envelope check of the model's metadata."""
+
+    def __init__(self, model_path: str | Path, B: int, vehicle: Vehicle, step: float, *, min_speed: float = 3.0,
+                 fallback: float = 0.1, lo: float = 0.02, hi: float = 0.4):
+        from .onnx_model import OnnxSlipModel
+
+        self.model = OnnxSlipModel(model_path)
+        self.P = self.model.window
+        self.B, self.veh, self.h = B, vehicle, step
+        self.min_speed, self.fallback, self.lo, self.hi = min_speed, fallback, lo, hi
+        meta = Path(model_path).with_suffix(".json")
+        rng = json.loads(meta.read_text()).get("training_input_ranges") if meta.is_file() else None
+        self.env = ((rng["lambda"][0], rng["lambda"][1], rng["mu"][0], rng["mu"][1]) if rng
+                    else (0.0, 1.0, 0.0, math.inf))
+        self.win = np.zeros((B, self.P, 2), np.float32)
+        self.fill = np.zeros(B, np.int64)
+        self.inside = np.zeros((B, self.P), bool)
+        self.prev_ok = np.zeros(B, bool)
+        self.w_prev = np.zeros(B)
+        self.hat = np.full(B, fallback)
+
+    def sample(self, v: np.ndarray, w: np.ndarray, tw_prev: np.ndarray, active: np.ndarray) -> np.ndarray:
+        veh = self.veh
+        ok = np.isfinite(v) & np.isfinite(w) & (v >= 0) & (w >= 0) & active
+        invalid = active & ~ok
+        slow = ok & (v < self.min_speed)
+        use = ok & ~slow
+        pair = use & self.prev_ok
+        with np.errstate(invalid="ignore", divide="ignore"):
+            lam = (v - veh.radius * w) / v
+            mu = (veh.inertia * (w - self.w_prev) / self.h + tw_prev) / (veh.radius * veh.mass * veh.g)
+        if np.any(pair):
+            idx = np.flatnonzero(pair)
+            self.win[idx, :-1] = self.win[idx, 1:]
+            self.win[idx, -1, 0] = lam[idx]
+            self.win[idx, -1, 1] = mu[idx]
+            self.inside[idx, :-1] = self.inside[idx, 1:]
+            l0, l1, m0, m1 = self.env
+            self.inside[idx, -1] = (lam[idx] >= l0) & (lam[idx] <= l1) & (mu[idx] >= m0) & (mu[idx] <= m1)
+            self.fill[idx] = np.minimum(self.fill[idx] + 1, self.P)
+            full = idx[self.fill[idx] == self.P]
+            if full.size:
+                y = self.model.predict(self.win[full].reshape(full.size, -1)).astype(np.float64)
+                y = np.where(np.isfinite(y), np.clip(y, self.lo, self.hi), self.fallback)
+                y = np.where(self.inside[full].all(axis=1), y, self.fallback)
+                self.hat[full] = y
+            notfull = idx[self.fill[idx] < self.P]
+            self.hat[notfull] = self.fallback
+        self.hat[invalid] = self.fallback
+        # Restart after an invalid sample; a usable sample becomes the previous one; slow: nothing changes.
+        self.prev_ok = np.where(invalid, False, np.where(use, True, self.prev_ok))
+        self.w_prev = np.where(use, w, self.w_prev)
+        return self.hat.copy()
+
+
+class ControllerMirror:
+    """The slip controller's law (docs/contracts.md), replicated to know the torque an in-loop estimator will
+    be given at the next sample (simulate_batch only exposes it afterwards; callers check it against the
+    simulator's ``brake_torque``)."""
+
+    def __init__(self, controller: str, brake_request: np.ndarray, step: float):
+        from .reference import _controller_params
+
+        self.mode = {"none": 0, "pi": 1, "smc": 2}[controller]
+        self.cp = _controller_params(None) if self.mode else None
+        self.tb = np.asarray(brake_request, dtype=float)
+        self.h = step
+        self.integ = np.zeros(self.tb.shape)
+        self.sigma = np.zeros(self.tb.shape)
+
+    def torque(self, ref: np.ndarray, slip: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Torque applied over [t, t + h] for the inputs at t; advances the controller state."""
+        cp, e = self.cp, ref - slip
+        if self.mode == 0:
+            return self.tb * 1.0
+        rho = (np.clip(v / cp["schedule_speed"], cp["schedule_min_ratio"], 1.0) if cp["gain_scheduling"]
+               else np.ones_like(v))
+        if self.mode == 1:
+            u_raw = cp["kp"] * rho * e + cp["ki"] * rho * self.integ
+            cond = ((u_raw > 0) & (u_raw < 1)) | ((u_raw >= 1) & (e < 0)) | ((u_raw <= 0) & (e > 0))
+            self.integ = np.where(cond, self.integ + e * self.h, self.integ)
+            return self.tb * np.clip(u_raw, 0.0, 1.0)
+        eps_s = cp["smc_eps"] / rho
+        sat = np.clip((e + cp["smc_k0"] * self.sigma) / eps_s, -1.0, 1.0)
+        self.sigma = self.sigma + self.h * (-cp["smc_k0"] * self.sigma + eps_s * sat)
+        return self.tb * np.clip(0.5 + cp["smc_beta"] * sat, 0.0, 1.0)
+
+
+# --------------------------------------------------------------------------------------------------------
 # One batch of runs
 
 
@@ -279,9 +390,15 @@ def _segment_index(rw: Runway, t: float, x: float, idx: int) -> int:
 
 
 def simulate_runs(rng: np.random.Generator, cfg: ClosedLoopConfig, controller: str, n: int,
-                  vehicle: Vehicle) -> dict[str, Any]:
+                  vehicle: Vehicle, *, policy: str | Path | None = None, policy_share: float = 0.0,
+                  policy_rng: np.random.Generator | None = None) -> dict[str, Any]:
     """Simulate ``n`` random runs with one controller and vehicle; returns the batch output of
-    :func:`simulate_batch` plus ``v_meas``, ``omega_meas`` (noisy), ``segment`` (T, B) and the runways."""
+    :func:`simulate_batch` plus ``v_meas``, ``omega_meas`` (noisy), ``segment`` (T, B) and the runways.
+
+    ``policy``: an estimator ONNX model; in closed loop, a share ``policy_share`` of the runs then takes its
+    set-point from that estimator in the loop (:class:`BatchEstimator` on the noisy measurements, as the FMU),
+    so the windows are the ones the estimator itself induces (on-policy data, DAgger-style); its random draws
+    come from ``policy_rng`` so that the other runs are the same as without a policy."""
     runways = [random_runway(rng, cfg) for _ in range(n)]
     seg = np.zeros(n, dtype=np.int64)
     models = np.array([rw.curves[0].model for rw in runways])
@@ -309,6 +426,9 @@ def simulate_runs(rng: np.random.Generator, cfg: ClosedLoopConfig, controller: s
     dither_amp = np.where(rng.random(n) < cfg.dither_share, rng.uniform(*cfg.dither_amplitude, n), 0.0)
     dither_f = rng.uniform(*cfg.dither_frequency, n)
     lag = rng.uniform(*cfg.lag, n)
+    jit_std = np.where(rng.random(n) < cfg.jitter_share, rng.uniform(*cfg.jitter_std, n), 0.0)
+    jit_a = np.exp(-cfg.step / rng.uniform(*cfg.jitter_tau, n))
+    jit = np.zeros(n)
     state = {"a": np.zeros(n), "b": np.zeros(n), "next": np.zeros(n), "ref": rng.uniform(*cfg.random_ref, n),
              "last_seg": np.zeros(n, dtype=np.int64), "switch_t": np.full(n, -1e9), "shown": lstab[:, 0].copy()}
 
@@ -331,6 +451,8 @@ def simulate_runs(rng: np.random.Generator, cfg: ClosedLoopConfig, controller: s
         ref = state["shown"] * (1.0 + state["a"]) + state["b"]
         ref = np.where(random_ref, state["ref"], ref)
         ref = ref + dither_amp * np.sin(2 * np.pi * dither_f * t)
+        jit[:] = jit_a * jit + np.sqrt(1.0 - jit_a ** 2) * jit_std * rng.standard_normal(n)
+        ref = ref + jit
         ref = np.where(fallback & (t < (P + 1) * cfg.step), cfg.fallback_slip_opt, ref)
         return np.clip(ref, 0.01, 0.6)
 
@@ -339,11 +461,33 @@ def simulate_runs(rng: np.random.Generator, cfg: ClosedLoopConfig, controller: s
         base = np.array([steady_peak_torque(rw.curves[0], vehicle) for rw in runways])
         factor = np.where(rng.random(n) < cfg.open_loop_exact_share, 1.0, rng.uniform(*cfg.open_loop_torque, n))
         tb = base * factor
-        ref_arg = None
         ref_arg = 0.1  # unused by the open loop
     else:
         tb = 2.0 * steady_peak_torque(get_surface("dry_asphalt"), vehicle)
         ref_arg = slip_ref
+    mirror = est = None
+    if policy is not None and controller != "none" and policy_share > 0:
+        prng = policy_rng if policy_rng is not None else np.random.default_rng(0)
+        on = prng.random(n) < policy_share
+        T_alloc = int(math.ceil(cfg.t_max / cfg.step)) + 2
+        pv = prng.standard_normal((T_alloc, n))
+        pw = prng.standard_normal((T_alloc, n))
+        psv = prng.uniform(*cfg.speed_noise_std, n) * (prng.random(n) < cfg.noise_share)
+        psw = prng.uniform(*cfg.wheel_speed_noise_std, n) * (prng.random(n) < cfg.noise_share)
+        est = BatchEstimator(policy, n, vehicle, cfg.step, min_speed=cfg.min_speed, fallback=cfg.fallback_slip_opt)
+        mirror = ControllerMirror(controller, np.broadcast_to(tb, (n,)), cfg.step)
+        pst = {"k": 0, "tw": np.zeros(n), "log": []}
+        synthetic = slip_ref
+
+        def ref_arg(t: float, v: np.ndarray, slip: np.ndarray) -> np.ndarray:  # noqa: F811
+            k = pst["k"]
+            w = v * (1.0 - slip) / vehicle.radius
+            hat = est.sample(v + psv * pv[k], w + psw * pw[k], pst["tw"], v >= 1.0)
+            ref = np.where(on, hat, synthetic(t, v, slip))
+            pst["tw"] = mirror.torque(ref, slip, v)
+            pst["log"].append(pst["tw"])
+            pst["k"] = k + 1
+            return ref
     out = simulate_batch(friction, controller=controller, brake_request=tb, slip_ref=ref_arg, v0=v0,
                          step=cfg.step, vehicle=vehicle, t_max=cfg.t_max, batch=n)
     T = out["v"].shape[0]
@@ -352,6 +496,16 @@ def simulate_runs(rng: np.random.Generator, cfg: ClosedLoopConfig, controller: s
     sw = np.where(noisy, rng.uniform(*cfg.wheel_speed_noise_std, n), 0.0)
     out["v_meas"] = out["v"] + sv[None, :] * rng.standard_normal((T, n))
     out["omega_meas"] = out["omega"] + sw[None, :] * rng.standard_normal((T, n))
+    if est is not None:
+        # The on-policy runs' measurements are the ones their estimator saw.
+        out["v_meas"] = np.where(on, out["v"] + psv * pv[:T], out["v_meas"])
+        out["omega_meas"] = np.where(on, out["omega"] + psw * pw[:T], out["omega_meas"])
+        tw = np.stack(pst["log"])[:T]
+        for b in range(n):
+            m = int(out["n_rows"][b])
+            if not np.allclose(tw[:m, b], out["brake_torque"][:m, b], rtol=1e-9, atol=1e-6):
+                raise RuntimeError("the mirrored controller torque differs from the simulator's")
+        out["on_policy"] = on
     out["segment"] = np.stack(seg_log[:T])
     out["runways"] = runways
     return out
@@ -398,9 +552,11 @@ def random_vehicle(rng: np.random.Generator, cfg: ClosedLoopConfig) -> Vehicle:
 
 
 def build_closed_loop_windows(cfg: ClosedLoopConfig = ClosedLoopConfig(), *,
-                              log: Callable[[str], None] | None = None) -> WindowSet:
-    """All windows of ``cfg.runs`` random runs (batches of ``cfg.batch``), deterministic for ``cfg.seed``.
-    ``curve`` of each window is its run index."""
+                              log: Callable[[str], None] | None = None, policy: str | Path | None = None,
+                              policy_share: float = 0.0) -> WindowSet:
+    """All windows of ``cfg.runs`` random runs (batches of ``cfg.batch``), deterministic for ``cfg.seed``
+    (and the policy model). ``curve`` of each window is its run index. ``policy``/``policy_share``: see
+    :func:`simulate_runs`."""
     import time
 
     seqs = np.random.SeedSequence(cfg.seed).spawn(max(1, math.ceil(cfg.runs / cfg.batch)))
@@ -415,7 +571,8 @@ def build_closed_loop_windows(cfg: ClosedLoopConfig = ClosedLoopConfig(), *,
             break
         controller = names[int(rng.choice(3, p=np.asarray(cfg.controller_shares)))]
         vehicle = random_vehicle(rng, cfg)
-        out = simulate_runs(rng, cfg, controller, n, vehicle)
+        out = simulate_runs(rng, cfg, controller, n, vehicle, policy=policy, policy_share=policy_share,
+                            policy_rng=np.random.default_rng([cfg.seed, i, 7919]))
         ws = windows_from_runs(out, cfg, vehicle, rng, curve_offset=done)
         parts.append(ws)
         done += n

@@ -146,10 +146,10 @@ def _load(model: ModelLike) -> onnx.ModelProto:
     path = Path(model)
     if not path.is_file():
         raise FileNotFoundError(f"ONNX model {str(path)!r} does not exist (expected a .onnx file)")
-    try:
-        return onnx.load(str(path))
-    except Exception as exc:  # onnx raises DecodeError and friends
-        raise ValueError(f"cannot read {str(path)!r} as an ONNX model: {exc}") from exc
+    from estimator.onnx_guard import load_onnx_untrusted
+
+    # untrusted input: size, external data, tensor sizes, protobuf and NaN/Inf checks before loading
+    return load_onnx_untrusted(path)
 
 
 def _describe(node: onnx.NodeProto, index: int) -> str:

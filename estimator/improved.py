@@ -43,7 +43,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .closed_loop_data import ClosedLoopConfig, build_closed_loop_windows
+from .closed_loop_data import BatchEstimator, ClosedLoopConfig, ControllerMirror, build_closed_loop_windows
 from .config import CONFIG_DIR, load_config
 from .dataset import WindowSet, build_dataset
 from .onnx_model import INPUT_NAME, OUTPUT_NAME, OnnxSlipModel, mlp_to_onnx, sha256_file
@@ -52,12 +52,14 @@ from .reference import Vehicle, _controller_params, simulate_batch
 IMPROVED_CONFIG = CONFIG_DIR / "improved.toml"
 METADATA_FORMAT = "optislip-slip-mlp/1"
 PARITY_TOLERANCE = 1e-5
+GENERATOR_VERSION = "closed-loop-windows/2"   # bump when estimator/closed_loop_data.py changes its output
 
 _MODEL_KEYS = {"hidden": list, "activation": str}
 _TRAIN_KEYS = {"seed": int, "optimizer": str, "lr": float, "epochs": int, "batch_size": int,
                "undershoot_weight": float, "closed_loop_weight": float, "weight_decay": float, "threads": int,
                "validation_seed": int, "validation_runs": int}
-_TOP_KEYS = {"paper", "closed_loop", "model", "training"}
+_TOP_KEYS = {"paper", "closed_loop", "model", "training", "dagger"}
+_DAGGER_KEYS = ("policy", "runs", "share", "seed")
 
 
 def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
@@ -113,10 +115,24 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
     if pcfg is not None and cl is not None and pcfg["dataset"]["window"] != cl.window:
         problems.append(f"closed_loop.window = {cl.window} differs from the paper config's window "
                         f"{pcfg['dataset']['window']}")
+    dagger = raw.get("dagger")
+    if dagger is not None:
+        dagger = {"policy": "self", "runs": 512, "share": 0.7, "seed": 4242, **dagger}
+        for k in dagger:
+            if k not in _DAGGER_KEYS:
+                problems.append(f"dagger.{k}: unknown key (known: {', '.join(_DAGGER_KEYS)})")
+        if not (isinstance(dagger["runs"], int) and dagger["runs"] >= 1):
+            problems.append(f"dagger.runs = {dagger['runs']!r}: expected an integer >= 1")
+        if not (isinstance(dagger["share"], (int, float)) and 0 < dagger["share"] <= 1):
+            problems.append(f"dagger.share = {dagger['share']!r}: expected a share in (0, 1]")
+        if not isinstance(dagger["policy"], str):
+            problems.append(f"dagger.policy = {dagger['policy']!r}: expected \"self\" or an ONNX path")
+        elif dagger["policy"] != "self" and not Path(dagger["policy"]).is_file():
+            problems.append(f"dagger.policy = {dagger['policy']!r}: no such ONNX file")
     if problems:
         raise ValueError(f"invalid improved-estimator configuration {str(path)!r}:\n  - " + "\n  - ".join(problems))
     return {"source": str(path), "paper_config": str(paper_cfg_path), "paper": pcfg, "closed_loop": cl,
-            "model": model, "training": training, "raw": raw}
+            "model": model, "training": training, "dagger": dagger, "raw": raw}
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -166,18 +182,17 @@ def build_training_data(cfg: dict[str, Any], log: Callable[[str], None] = print)
     return {"paper": paper, "cl_train": cl_train, "cl_val": cl_val}
 
 
-def cached_closed_loop_windows(cfg: ClosedLoopConfig, log: Callable[[str], None] | None = None) -> WindowSet:
+def cached_closed_loop_windows(cfg: ClosedLoopConfig, log: Callable[[str], None] | None = None, *,
+                               policy: str | Path | None = None, policy_share: float = 0.0) -> WindowSet:
     """:func:`build_closed_loop_windows`, cached under ``$OPTISLIP_DATA_CACHE`` (default
-    ``~/.cache/optislip/windows``) by a hash of the config and of the generator's source (a cache hit returns
-    the same arrays the generator would)."""
+    ``~/.cache/optislip/windows``) by a hash of the config, the policy model and ``GENERATOR_VERSION`` (bump
+    it whenever the generator's output changes)."""
     import hashlib
     from dataclasses import asdict
 
-    from . import closed_loop_data, reference
-
-    key = hashlib.sha256((json.dumps(asdict(cfg), sort_keys=True, default=list)
-                          + Path(closed_loop_data.__file__).read_text()
-                          + Path(reference.__file__).read_text()).encode()).hexdigest()[:20]
+    pol = "" if policy is None else sha256_file(policy) + f"/{policy_share}"
+    key = hashlib.sha256((json.dumps(asdict(cfg), sort_keys=True, default=list) + GENERATOR_VERSION + pol)
+                         .encode()).hexdigest()[:20]
     root = Path(os.environ.get("OPTISLIP_DATA_CACHE", Path.home() / ".cache" / "optislip" / "windows"))
     path = root / f"closed_loop_{key}.npz"
     if path.is_file():
@@ -185,7 +200,7 @@ def cached_closed_loop_windows(cfg: ClosedLoopConfig, log: Callable[[str], None]
             if log:
                 log(f"closed-loop windows from cache {path}")
             return WindowSet(z["x"], z["y"], z["curve"])
-    ws = build_closed_loop_windows(cfg, log=log)
+    ws = build_closed_loop_windows(cfg, log=log, policy=policy, policy_share=policy_share)
     root.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=root, suffix=".npz")
     os.close(fd)
@@ -202,8 +217,13 @@ def _rmse(pred: np.ndarray, y: np.ndarray) -> float:
 
 
 def train_improved(config_path: str | Path | None = None, out_path: str | Path = "models/candidates/improved.onnx",
-                   log: Callable[[str], None] = print, data: dict[str, Any] | None = None) -> Path:
-    """Train the improved estimator per the config and write ONNX + metadata JSON; returns the ONNX path."""
+                   log: Callable[[str], None] = print, data: dict[str, Any] | None = None, *,
+                   dagger: bool = True) -> Path:
+    """Train the improved estimator per the config and write ONNX + metadata JSON; returns the ONNX path.
+
+    With a ``[dagger]`` section (and ``dagger`` True) the closed-loop training windows are extended by
+    on-policy windows: runs whose set-point comes from a policy estimator in the loop (``policy = "self"``:
+    first train this config without that section, to ``<out>_round0.onnx``, and use that model)."""
     import torch
 
     from .train import build_mlp, onnx_parity
@@ -213,12 +233,25 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
     if out_path.suffix != ".onnx":
         raise ValueError(f"output path must end in .onnx, got {str(out_path)!r}")
     tr = cfg["training"]
-    torch.set_num_threads(tr["threads"])
-    torch.manual_seed(tr["seed"])
-    gen = torch.Generator().manual_seed(tr["seed"])
     if data is None:
         data = build_training_data(cfg, log)
     paper, cl_train, cl_val = data["paper"], data["cl_train"], data["cl_val"]
+    dg = cfg["dagger"] if dagger else None
+    policy_path = None
+    if dg is not None:
+        from dataclasses import replace
+
+        policy_path = dg["policy"]
+        if policy_path == "self":
+            policy_path = train_improved(config_path, out_path.with_name(out_path.stem + "_round0.onnx"), log,
+                                         data, dagger=False)
+        extra = cached_closed_loop_windows(replace(cfg["closed_loop"], seed=dg["seed"], runs=dg["runs"]), log,
+                                           policy=policy_path, policy_share=dg["share"])
+        log(f"on-policy windows (policy {policy_path}): {len(extra)}")
+        cl_train = WindowSet.concat([cl_train, extra], cl_train.x.shape[1])
+    torch.set_num_threads(tr["threads"])
+    torch.manual_seed(tr["seed"])
+    gen = torch.Generator().manual_seed(tr["seed"])
     P = paper.window
     xs = np.concatenate([paper.splits["train"].x, cl_train.x])
     ys = np.concatenate([paper.splits["train"].y, cl_train.y]).astype(np.float32)
@@ -344,10 +377,12 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
         "config_file": cfg["source"],
         # The paper dataset config (what `optislip evaluate` scores Table I on).
         "config": cfg["paper"],
-        "improved_config": {"closed_loop": asdict(cfg["closed_loop"]), "model": cfg["model"],
+        "improved_config": {"closed_loop": asdict(cfg["closed_loop"]), "model": cfg["model"], "dagger": dg,
                             "training": cfg["training"], "paper_config": cfg["paper_config"]},
         "dataset_seed": cfg["paper"]["dataset"]["seed"],
         "training_seed": tr["seed"],
+        "dagger_policy": None if policy_path is None else {"path": str(policy_path),
+                                                             "sha256": sha256_file(policy_path)},
         "dataset_sizes": {**{k: len(v) for k, v in paper.splits.items()}, "closed_loop_train": len(cl_train),
                           "closed_loop_validation": len(cl_val)},
         "dataset_curves": int(paper.curves.shape[0]),
@@ -373,61 +408,6 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
 
 # --------------------------------------------------------------------------------------------------------
 # Fast closed-loop check: NumPy reference + this estimator in the loop
-
-
-class BatchEstimator:
-    """B estimator FMUs at once (FMU semantics with sample period = communication step, derivative_tau = 0):
-    inversion, window of P pairs, fallback until full, clip, envelope check of the model's metadata."""
-
-    def __init__(self, model_path: str | Path, B: int, vehicle: Vehicle, step: float, *, min_speed: float = 3.0,
-                 fallback: float = 0.1, lo: float = 0.02, hi: float = 0.4):
-        self.model = OnnxSlipModel(model_path)
-        self.P = self.model.window
-        self.B, self.veh, self.h = B, vehicle, step
-        self.min_speed, self.fallback, self.lo, self.hi = min_speed, fallback, lo, hi
-        meta = Path(model_path).with_suffix(".json")
-        rng = json.loads(meta.read_text()).get("training_input_ranges") if meta.is_file() else None
-        self.env = ((rng["lambda"][0], rng["lambda"][1], rng["mu"][0], rng["mu"][1]) if rng
-                    else (0.0, 1.0, 0.0, math.inf))
-        self.win = np.zeros((B, self.P, 2), np.float32)
-        self.fill = np.zeros(B, np.int64)
-        self.inside = np.zeros((B, self.P), bool)
-        self.prev_ok = np.zeros(B, bool)
-        self.w_prev = np.zeros(B)
-        self.hat = np.full(B, fallback)
-
-    def sample(self, v: np.ndarray, w: np.ndarray, tw_prev: np.ndarray, active: np.ndarray) -> np.ndarray:
-        veh = self.veh
-        ok = np.isfinite(v) & np.isfinite(w) & (v >= 0) & (w >= 0) & active
-        invalid = active & ~ok
-        slow = ok & (v < self.min_speed)
-        use = ok & ~slow
-        pair = use & self.prev_ok
-        with np.errstate(invalid="ignore", divide="ignore"):
-            lam = (v - veh.radius * w) / v
-            mu = (veh.inertia * (w - self.w_prev) / self.h + tw_prev) / (veh.radius * veh.mass * veh.g)
-        if np.any(pair):
-            idx = np.flatnonzero(pair)
-            self.win[idx, :-1] = self.win[idx, 1:]
-            self.win[idx, -1, 0] = lam[idx]
-            self.win[idx, -1, 1] = mu[idx]
-            self.inside[idx, :-1] = self.inside[idx, 1:]
-            l0, l1, m0, m1 = self.env
-            self.inside[idx, -1] = (lam[idx] >= l0) & (lam[idx] <= l1) & (mu[idx] >= m0) & (mu[idx] <= m1)
-            self.fill[idx] = np.minimum(self.fill[idx] + 1, self.P)
-            full = idx[self.fill[idx] == self.P]
-            if full.size:
-                y = self.model.predict(self.win[full].reshape(full.size, -1)).astype(np.float64)
-                y = np.where(np.isfinite(y), np.clip(y, self.lo, self.hi), self.fallback)
-                y = np.where(self.inside[full].all(axis=1), y, self.fallback)
-                self.hat[full] = y
-            notfull = idx[self.fill[idx] < self.P]
-            self.hat[notfull] = self.fallback
-        self.hat[invalid] = self.fallback
-        # Restart after an invalid sample; a usable sample becomes the previous one; slow: nothing changes.
-        self.prev_ok = np.where(invalid, False, np.where(use, True, self.prev_ok))
-        self.w_prev = np.where(use, w, self.w_prev)
-        return self.hat.copy()
 
 
 def closed_loop_eval(model_path: str | Path, scenarios: Sequence[Any], controller: str, *,

@@ -171,3 +171,24 @@ def test_batch_estimator_equals_the_streaming_estimator(tmp_path):
                                                  out["brake_torque"][:n, b])
         np.testing.assert_allclose(batch_hat[:n, b], ref["slip_opt_hat"], rtol=0, atol=1e-6)
         assert np.any(ref["slip_opt_hat"] != 0.1)   # the model's own output was reached, not only the fallback
+
+
+def test_on_policy_runs_use_the_estimator_in_the_loop(tmp_path):
+    """With a policy model, the chosen runs take their set-point from the batched estimator FMU (the mirrored
+    controller torque is checked against the simulator inside simulate_runs); the other runs are unchanged."""
+    P = 6
+    path, *_ = _random_normalised_model(tmp_path, P=P)
+    cfg = replace(SMALL, window=P, noise_share=0.0, v0=(20.0, 40.0))
+    veh = Vehicle()
+    plain = simulate_runs(np.random.default_rng(9), cfg, "pi", 6, veh)
+    mixed = simulate_runs(np.random.default_rng(9), cfg, "pi", 6, veh, policy=path, policy_share=0.5,
+                          policy_rng=np.random.default_rng(1))
+    on = mixed["on_policy"]
+    assert on.any() and (~on).any()
+    np.testing.assert_array_equal(plain["slip_ref"][:, ~on], mixed["slip_ref"][:, ~on])
+    assert not np.allclose(plain["slip_ref"][:, on], mixed["slip_ref"][:, on])
+    # an on-policy run's set-point is the estimator's output: fallback first, then the model's clipped values
+    k = int(np.flatnonzero(on)[0])
+    ref = mixed["slip_ref"][:, k]
+    assert np.all(ref[:P] == cfg.fallback_slip_opt)   # t = 0 only initialises; P pairs fill the window by row P
+    assert np.all((ref >= 0.02) & (ref <= 0.4))

@@ -447,7 +447,8 @@ def test_inversion_reference_agrees_with_sampling_rule():
     assert taken == expect
 
 
-def test_shipped_model_closed_loop_parity(closed_loop, tmp_path):
+@pytest.mark.parametrize("version", [2, 3])
+def test_shipped_model_closed_loop_parity(closed_loop, tmp_path, version):
     """The shipped model (when present) through the FMU equals MLPEstimator (onnxruntime) in closed loop."""
     from cosim.export import ensure_estimator_fmu
     from estimator.streaming import MLPEstimator
@@ -458,7 +459,7 @@ def test_shipped_model_closed_loop_parity(closed_loop, tmp_path):
     meta = json.loads(Path(DEFAULT_MODEL).with_suffix(".json").read_text())
     env = meta["training_input_ranges"]
     window = int(meta["input"]["window_pairs"])
-    fmu_path = ensure_estimator_fmu(DEFAULT_MODEL, 2, cache_dir=tmp_path)
+    fmu_path = ensure_estimator_fmu(DEFAULT_MODEL, version, cache_dir=tmp_path)
     r = closed_loop
     fmu = FmuDriver(fmu_path, unzip(fmu_path, tmp_path / "u"))
     out = fmu.run(r["t"], r["v"], r["omega"], r["brake_torque"])
@@ -473,5 +474,40 @@ def test_shipped_model_closed_loop_parity(closed_loop, tmp_path):
     ok = expected_valid
     assert ok.sum() > 1000
     diff = np.abs(out["slip_opt_hat"][ok] - py["slip_opt_hat"][ok])
-    print(f"shipped model: {ok.sum()} closed-loop windows, max |FMU - onnxruntime| = {diff.max():.2e}")
+    print(f"shipped model, FMI {version}: {ok.sum()} closed-loop windows, max |FMU - onnxruntime| = {diff.max():.2e}")
+    assert diff.max() <= 1e-5
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_shipped_model_parity_on_10000_random_windows(tmp_path, version):
+    """The shipped model: >= 10,000 random windows inside its training envelope, FMU vs onnxruntime."""
+    from cosim.export import ensure_estimator_fmu
+    from models import DEFAULT_MODEL
+
+    if not Path(DEFAULT_MODEL).is_file():
+        pytest.skip("the shipped model models/slip_mlp.onnx is not there yet")
+    meta = json.loads(Path(DEFAULT_MODEL).with_suffix(".json").read_text())
+    env = meta["training_input_ranges"]
+    window = int(meta["input"]["window_pairs"])
+    rng = np.random.default_rng(7 + version)
+    n = 10_001 + window
+    lam = rng.uniform(env["lambda"][0], env["lambda"][1], n)
+    mu = rng.uniform(max(env["mu"][0], 0.01), env["mu"][1], n)
+    t, v, w, tw = signals_for_pairs(lam, mu)
+    pairs = invert_signals(t, v, w, tw, vehicle=Vehicle(inertia=1e-6), sample_period=TS)
+    x = np.stack([pairs["lam"], pairs["mu"]], axis=1).reshape(-1)
+    windows = np.lib.stride_tricks.sliding_window_view(x, 2 * window)[::2]
+    inside = np.all((windows[:, 0::2] >= env["lambda"][0]) & (windows[:, 0::2] <= env["lambda"][1])
+                    & (windows[:, 1::2] >= env["mu"][0]) & (windows[:, 1::2] <= env["mu"][1]), axis=1)
+    expected = np.clip(ort_predict(Path(DEFAULT_MODEL), windows), 0.0, 1.0)
+    fmu_path = ensure_estimator_fmu(DEFAULT_MODEL, version, cache_dir=tmp_path)
+    fmu = FmuDriver(fmu_path, unzip(fmu_path, tmp_path / "u"), {"inertia": 1e-6, **WIDE})
+    out = fmu.run(t, v, w, tw)
+    fmu.close()
+    full = out["window_fill"] == window
+    assert full.sum() == windows.shape[0] >= 10_000
+    np.testing.assert_array_equal(out["valid"][full], inside)
+    assert inside.sum() >= 10_000 * 0.99  # the inverted pairs differ from the drawn ones by < 1e-9
+    diff = np.abs(out["slip_opt_hat"][full][inside] - expected[inside])
+    print(f"shipped model, FMI {version}: {inside.sum()} random windows, max |FMU - onnxruntime| = {diff.max():.2e}")
     assert diff.max() <= 1e-5
