@@ -134,7 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("campaign", help="run the paper's experiments (Tables II and III)")
     p.add_argument("--scenarios", default="paper", help="paper, NAME,NAME,... or a folder of TOML files")
     p.add_argument("--workers", type=int, default=1, help="local worker processes")
-    p.add_argument("--scheduler", default=None, help="address of a Dask scheduler")
+    p.add_argument("--scheduler", default=None,
+                   help="address of a Dask scheduler, or local (a loopback-only LocalCluster of --workers processes)")
     p.add_argument("--out", default="results", help="output folder (default results/)")
     p.add_argument("--fmi", type=_fmi_version, default=2)
     p.set_defaults(func=_cmd_campaign)
@@ -156,6 +157,13 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"optislip {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except RuntimeError as exc:
+        from cosim.master import FMUCallError
+
+        if not isinstance(exc, FMUCallError):
+            raise
+        print(f"optislip {args.command}: FMU error: {exc}", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":
