@@ -13,10 +13,11 @@ Imports are lazy so that ``cosim.build`` stays light.
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
+
+from estimator.atomic import atomic_path
 
 if TYPE_CHECKING:  # pragma: no cover
     from cosim.master import RunResult
@@ -169,15 +170,9 @@ def write_outputs(sim: Simulation, out_dir: Path) -> list[Path]:
     names = ["t"] + sorted(sim.signals)
     data = np.column_stack([sim.t] + [sim.signals[n] for n in names[1:]])
     csv_path = out_dir / f"{stem}.csv"
-    fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{stem}.", suffix=".csv.tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(",".join(names) + "\n")
-            np.savetxt(fh, data, delimiter=",", fmt="%.10g")
-        os.replace(tmp, csv_path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(csv_path) as tmp, open(tmp, "w") as fh:
+        fh.write(",".join(names) + "\n")
+        np.savetxt(fh, data, delimiter=",", fmt="%.10g")
     png_path = out_dir / f"{stem}.png"
     plot_simulation(sim, png_path)
     return [csv_path, png_path]

@@ -31,6 +31,7 @@ from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
 import fmu_sources
+from estimator.atomic import atomic_path
 
 Log = Callable[[str], None] | None
 FileData = str | bytes | os.PathLike
@@ -635,23 +636,14 @@ def build_fmu(model_dir: str | os.PathLike, out_path: str | os.PathLike, fmi_ver
             _write(root / rel, data)
         compile_binary(src, c_files, root / "binaries" / PLATFORM_DIR[fmi_version] / f"{identifier}.so")
         out_path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp_zip = tempfile.mkstemp(prefix=f".{out_path.name}.", suffix=".tmp", dir=out_path.parent)
-        os.close(fd)
-        try:
-            with zipfile.ZipFile(tmp_zip, "w", zipfile.ZIP_DEFLATED) as zf:
-                for p in sorted(root.rglob("*")):
-                    if p.is_file():
-                        # fixed timestamps: the same sources give the same archive
-                        info = zipfile.ZipInfo(p.relative_to(root).as_posix(), date_time=(2020, 1, 1, 0, 0, 0))
-                        info.compress_type = zipfile.ZIP_DEFLATED
-                        info.external_attr = 0o644 << 16
-                        zf.writestr(info, p.read_bytes())
-            os.chmod(tmp_zip, 0o644)  # mkstemp creates 0600; an FMU is read by other users and tools
-            os.replace(tmp_zip, out_path)
-        except BaseException:
-            if os.path.exists(tmp_zip):
-                os.unlink(tmp_zip)
-            raise
+        with atomic_path(out_path) as tmp_zip, zipfile.ZipFile(tmp_zip, "w", zipfile.ZIP_DEFLATED) as zf:
+            for p in sorted(root.rglob("*")):
+                if p.is_file():
+                    # fixed timestamps: the same sources give the same archive
+                    info = zipfile.ZipInfo(p.relative_to(root).as_posix(), date_time=(2020, 1, 1, 0, 0, 0))
+                    info.compress_type = zipfile.ZIP_DEFLATED
+                    info.external_attr = 0o644 << 16
+                    zf.writestr(info, p.read_bytes())
     _log(log, f"built {out_path} (FMI {fmi_version}.0 co-simulation, {identifier}, {out_path.stat().st_size // 1024} kB)")
     return out_path
 

@@ -14,15 +14,14 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from cosim.scenarios import PAPER_SCENARIOS, Scenario, load_scenario, scenario_from_file
+from estimator.atomic import write_text_atomic
 
 #: Scenarios of the paper's Fig. 3 (open loop) and Fig. 4 (closed loop, SMC).
 FIG3_SCENARIOS: tuple[str, ...] = ("S", "D-W-S", "S-D-S")
@@ -349,19 +348,6 @@ def _add_paper(runs: list[dict[str, Any]]) -> None:
 # Output
 
 
-def _atomic_text(path: Path, text: str) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def _f(x: Any, digits: int) -> str:
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "–"
@@ -451,10 +437,10 @@ def write_results(out: Path, runs: list[dict[str, Any]], raw: list[dict[str, Any
     from cosim.plots import plot_figure
 
     names = [s.name for s in scenarios]
-    files = [_atomic_text(out / "runs.csv", runs_csv(runs))]
+    files = [write_text_atomic(out / "runs.csv", runs_csv(runs))]
     if open_loop:
-        files.append(_atomic_text(out / "table2.md", table2_md(runs, names)))
-    files.append(_atomic_text(out / "table3.md", table3_md(runs, names, controllers)))
+        files.append(write_text_atomic(out / "table2.md", table2_md(runs, names)))
+    files.append(write_text_atomic(out / "table3.md", table3_md(runs, names, controllers)))
     series: dict[tuple[str, str], dict[str, dict[str, Any]]] = {}
     for task, r in zip(tasks, raw):
         for est, data in r["series"].items():
