@@ -125,10 +125,14 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
             problems.append(f"dagger.runs = {dagger['runs']!r}: expected an integer >= 1")
         if not (isinstance(dagger["share"], (int, float)) and 0 < dagger["share"] <= 1):
             problems.append(f"dagger.share = {dagger['share']!r}: expected a share in (0, 1]")
-        if not isinstance(dagger["policy"], str):
-            problems.append(f"dagger.policy = {dagger['policy']!r}: expected \"self\" or an ONNX path")
-        elif dagger["policy"] != "self" and not Path(dagger["policy"]).is_file():
-            problems.append(f"dagger.policy = {dagger['policy']!r}: no such ONNX file")
+        pol = dagger["policy"]
+        pols = pol if isinstance(pol, list) else [pol]
+        if not pols or not all(isinstance(x, str) for x in pols):
+            problems.append(f"dagger.policy = {pol!r}: expected \"self\", an ONNX path or a list of paths")
+        else:
+            for x in pols:
+                if x != "self" and not Path(x).is_file():
+                    problems.append(f"dagger.policy = {x!r}: no such ONNX file")
     if problems:
         raise ValueError(f"invalid improved-estimator configuration {str(path)!r}:\n  - " + "\n  - ".join(problems))
     return {"source": str(path), "paper_config": str(paper_cfg_path), "paper": pcfg, "closed_loop": cl,
@@ -241,14 +245,20 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
     if dg is not None:
         from dataclasses import replace
 
-        policy_path = dg["policy"]
-        if policy_path == "self":
-            policy_path = train_improved(config_path, out_path.with_name(out_path.stem + "_round0.onnx"), log,
-                                         data, dagger=False)
-        extra = cached_closed_loop_windows(replace(cfg["closed_loop"], seed=dg["seed"], runs=dg["runs"]), log,
-                                           policy=policy_path, policy_share=dg["share"])
-        log(f"on-policy windows (policy {policy_path}): {len(extra)}")
-        cl_train = WindowSet.concat([cl_train, extra], cl_train.x.shape[1])
+        policies = dg["policy"] if isinstance(dg["policy"], list) else [dg["policy"]]
+        policy_path = []
+        extras = [cl_train]
+        for i, pol in enumerate(policies):
+            if pol == "self":
+                pol = train_improved(config_path, out_path.with_name(out_path.stem + "_round0.onnx"), log,
+                                     data, dagger=False)
+            policy_path.append(str(pol))
+            # Policy i: seed + i, so that adding a policy to the list keeps the earlier windows (and cache).
+            extra = cached_closed_loop_windows(replace(cfg["closed_loop"], seed=dg["seed"] + i, runs=dg["runs"]),
+                                               log, policy=pol, policy_share=dg["share"])
+            log(f"on-policy windows (policy {pol}): {len(extra)}")
+            extras.append(extra)
+        cl_train = WindowSet.concat(extras, cl_train.x.shape[1])
     torch.set_num_threads(tr["threads"])
     torch.manual_seed(tr["seed"])
     gen = torch.Generator().manual_seed(tr["seed"])
@@ -381,8 +391,8 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
                             "training": cfg["training"], "paper_config": cfg["paper_config"]},
         "dataset_seed": cfg["paper"]["dataset"]["seed"],
         "training_seed": tr["seed"],
-        "dagger_policy": None if policy_path is None else {"path": str(policy_path),
-                                                             "sha256": sha256_file(policy_path)},
+        "dagger_policies": None if policy_path is None else [{"path": p_, "sha256": sha256_file(p_)}
+                                                             for p_ in policy_path],
         "dataset_sizes": {**{k: len(v) for k, v in paper.splits.items()}, "closed_loop_train": len(cl_train),
                           "closed_loop_validation": len(cl_val)},
         "dataset_curves": int(paper.curves.shape[0]),

@@ -60,13 +60,13 @@ def test_the_fuzzer_catches_and_reports_a_crash(tmp_path):
     assert marker in c
     (model / "model.c").write_text(c.replace(marker, marker + "\n    if (h >= 0.1) *(volatile int *)0 = 1;"))
     fmu = build_fmu(model, tmp_path / "crashy.fmu", 2)
-    res = run_campaign(fmu, range(0, 60), calls=60, chunk=60)
+    res = run_campaign(fmu, range(0, 20), calls=60, chunk=20)
     assert res.crashes, "the planted crash was not found"
     first = res.crashes[0]
     assert first["returncode"] not in (0, None)
     last_step = [line for line in first["sequence"].splitlines() if "'do_step'" in line or "'drive'" in line][-1]
     assert "'drive'" not in last_step and float(last_step.rstrip(")").split(",")[-1]) >= 0.1, last_step
-    assert res.sequences == 60
+    assert res.sequences == 20 and len(res.crashes) < 20  # the crash-free sequences were counted too
 
 
 @pytest.mark.parametrize("model,v", CASES)

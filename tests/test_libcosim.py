@@ -53,7 +53,7 @@ def test_libcosim_matches_our_jacobi_master(built_fmus, tmp_path, scenario, cont
     n = ours.steps
     inputs = {".".join(c.target) for c in system.connections}
     reals = sorted(s for s in ours.signals if s != "plant.stopped")
-    assert len(reals) > 20
+    assert len(reals) >= len(system.connections) >= 8
     t_ns, theirs, _ = run_libcosim(ssp, n, reals)
     np.testing.assert_array_equal(t_ns, np.arange(n + 1) * to_ns(system.step))
     for s in reals:

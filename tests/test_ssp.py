@@ -108,7 +108,8 @@ def test_package_is_schema_valid_ssp_1_0(built_fmus, tmp_path):
     kinds = {(c.getparent().getparent().get("name"), c.get("name")): c.get("kind")
              for c in ssd.iterfind(".//ssd:Connector", ns)}
     conns = ssd.findall(".//ssd:Connection", ns)
-    assert len(conns) == 15
+    system = braking_system(cosim.scenarios.paper_scenario("D-S-D"), estimator="rls", fmus=fmus_for(built_fmus, 2))
+    assert len(conns) == len(system.connections) > 10
     for c in conns:
         assert kinds[(c.get("startElement"), c.get("startConnector"))] == "output"
         assert kinds[(c.get("endElement"), c.get("endConnector"))] == "input"

@@ -500,6 +500,13 @@ static bool core_valid(ModelInstance *inst, const FmuCore *c, const char *functi
                (unsigned)c->machine_state);
         return false;
     }
+    {
+        const char *problem = model_state_problem(&c->v, &c->m);
+        if (problem) {
+            fw_log(inst, FW_ERROR, "logStatusError", "%s: inconsistent FMU state: %s", function, problem);
+            return false;
+        }
+    }
     return true;
 }
 

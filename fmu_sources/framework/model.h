@@ -81,4 +81,9 @@ ModelStatus model_calculate_outputs(ModelInstance *inst);
 /* Advance the state from communication point t to t + h (inputs held over the step). */
 ModelStatus model_do_step(ModelInstance *inst, double t, double h);
 
+/* Before setFMUState / deserializeFMUState accept a state: is it consistent (array indices in range,
+ * ...)? NULL if so, else a short description of the first problem. The framework has already checked
+ * the header (magic, version, size, model token); this guards what only the model knows. */
+const char *model_state_problem(const Variables *v, const ModelState *s);
+
 #endif /* OPTISLIP_MODEL_H */

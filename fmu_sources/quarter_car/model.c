@@ -304,3 +304,9 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
     draw_noise(s);
     return MODEL_OK;
 }
+
+const char *model_state_problem(const Variables *v, const ModelState *s) {
+    (void)v;
+    (void)s;
+    return NULL; /* no index or size in the state: every bit pattern is safe to run on */
+}

@@ -202,3 +202,9 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
     s->fresh_point = true;
     return status;
 }
+
+const char *model_state_problem(const Variables *v, const ModelState *s) {
+    (void)v;
+    (void)s;
+    return NULL; /* no index or size in the state: every bit pattern is safe to run on */
+}

@@ -133,3 +133,9 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
     (void)h;
     return MODEL_OK;
 }
+
+const char *model_state_problem(const Variables *v, const ModelState *s) {
+    if (v->n_segments < 1 || v->n_segments > MAX_SEGMENTS) return "n_segments outside 1..8";
+    if (s->segment < 1 || s->segment > v->n_segments) return "segment index outside 1..n_segments";
+    return NULL;
+}

@@ -208,3 +208,10 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
     s->fresh_point = true;
     return status;
 }
+
+const char *model_state_problem(const Variables *v, const ModelState *s) {
+    (void)v;
+    if (s->head < 0 || s->head >= EST_WINDOW_PAIRS) return "window head outside 0..P-1";
+    if (s->fill < 0 || s->fill > EST_WINDOW_PAIRS) return "window fill outside 0..P";
+    return NULL;
+}

@@ -16,8 +16,9 @@ a NULL instance and states cross instances. ``execute`` runs one sequence in thi
 - no single call takes longer than ``SLOW_CALL_S`` (a hang).
 
 Crashes are caught by running sequences in child processes (``run_campaign``): a child runs a chunk of
-seeds and prints a JSON summary; if it dies (signal, abort) or times out, each seed of the chunk is rerun
-in its own child with tracing on, which names the crashing sequence (every operation up to the crash).
+seeds (announcing each on stderr) and prints a JSON summary; if it dies (signal, abort) or times out, the
+seed it had started last is rerun alone with tracing on, which prints the crashing sequence (every
+operation up to the crash), and the rest of the chunk is run again around it.
 
 CLI (the child): ``python3 -m tests.harness.fuzz --fmu PATH --seeds A:B --calls N`` → one JSON line.
 """
@@ -690,22 +691,33 @@ def run_campaign(fmu: str | Path, seeds: range, calls: int = 60, chunk: int = 20
     def one(rg: range) -> tuple[range, tuple]:
         return rg, _spawn(fmu, f"{rg.start}:{rg.stop}", calls, timeout)
 
-    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-        for rg, (rc, out, err) in pool.map(one, chunks):
+    def settle(rg: range, rc: int | None, out: str, err: str) -> None:
+        """Account for one child's chunk; if it died or hung, the seed it had started last is the culprit:
+        rerun that seed traced (its sequence), the seeds before it and after it in new children."""
+        while True:
             if rc == 0:
                 _merge(res, json.loads(out.strip().splitlines()[-1]))
-                continue
-            # the chunk died or hung: run each of its seeds alone to name the culprits
-            for seed in rg:
-                rc1, out1, err1 = _spawn(fmu, str(seed), calls, timeout, trace=True)
-                if rc1 == 0:
-                    _merge(res, json.loads(out1.strip().splitlines()[-1]))
-                    continue
-                trace = "\n".join(line for line in (err1 or "").splitlines() if line.startswith("  "))
-                entry = {"seed": seed, "returncode": rc1, "sequence": trace[-20000:],
-                         "stderr": "\n".join(l for l in (err1 or "").splitlines() if not l.startswith("  "))[-2000:]}
-                (res.hangs if rc1 is None else res.crashes).append(entry)
-                res.sequences += 1
+                return
+            started = [int(line.split()[1]) for line in (err or "").splitlines() if line.startswith("SEED ")]
+            bad = started[-1] if started else rg.start
+            rc1, _, err1 = _spawn(fmu, str(bad), calls, timeout, trace=True)
+            lines = (err1 or "").splitlines()
+            entry = {"seed": bad, "returncode": rc1 if rc1 != 0 else rc,
+                     "sequence": "\n".join(line for line in lines if line.startswith("  "))[-20000:],
+                     "stderr": "\n".join(line for line in lines if not line.startswith(("  ", "SEED")))[-2000:]}
+            (res.hangs if entry["returncode"] is None else res.crashes).append(entry)
+            res.sequences += 1
+            if bad > rg.start:  # the seeds that ran before the culprit: their statistics were lost
+                before = range(rg.start, bad)
+                settle(before, *_spawn(fmu, f"{before.start}:{before.stop}", calls, timeout))
+            rg = range(bad + 1, rg.stop)
+            if not rg:
+                return
+            rc, out, err = _spawn(fmu, f"{rg.start}:{rg.stop}", calls, timeout)
+
+    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+        for rg, (rc, out, err) in pool.map(one, chunks):
+            settle(rg, rc, out, err)
     res.wall_s = time.perf_counter() - t0
     return res
 
