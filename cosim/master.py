@@ -23,6 +23,11 @@ copies within the bus; each step's bus is copied into a preallocated record arra
 Nothing is allocated per step beyond Python floats. A status above Warning raises ``FMUCallError`` naming
 the instance, the FMU, the call and the time.
 
+Backends (``Master(backend=...)``): ``python`` runs that generated loop; ``native`` runs the same plan, the
+same calls in the same order, in a small C interpreter (``cosim.native``, compiled once with the machine's
+C compiler), so no Python runs per step and the results are bit-identical; ``auto`` (default) is native
+when the kernel builds, else python. Bare runs (benchmarks) always use the Python loop.
+
 FMU archives are extracted with a check of every entry: absolute paths, ``..`` components and links are
 refused, so nothing is written outside the extraction folder.
 """
@@ -154,6 +159,7 @@ class RunResult:
     wall_s: float  # whole run: loading, instantiation, initialisation, the loop, freeing
     loop_s: float = 0.0  # the step loop alone
     messages: list[tuple[str, str, str, str]] = field(default_factory=list)  # (instance, status, category, text)
+    backend: str = "python"  # the step loop that ran: "python" or "native"
 
     def __getitem__(self, key: str) -> np.ndarray:
         return self.signals[key]
@@ -309,10 +315,19 @@ class Master:
 
     ``record``: extra signals ``"instance.variable"`` to record besides every connected output and the
     stop signal (all real-valued outputs connected in the system are always recorded).
+
+    ``backend``: ``"auto"`` (native when the C kernel builds, else python), ``"python"`` or ``"native"``
+    (required: ``cosim.native.NativeBackendError`` when the kernel cannot be built). See the module docstring.
     """
 
+    BACKENDS = ("auto", "python", "native")
+
     def __init__(self, system: System, *, record: Iterable[str] = (), log: Callable[[str], None] | None = None,
-                 jacobi_init_passes: int | None = None, capacity: int | None = None) -> None:
+                 jacobi_init_passes: int | None = None, capacity: int | None = None, backend: str = "auto") -> None:
+        if backend not in self.BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(self.BACKENDS)}, got {backend!r}")
+        self.backend = backend
+        self.backend_used = ""  # the backend of the last run
         self.system = system
         self.capacity = capacity  # initial record rows (default: 60 s of steps); grows by doubling
         self.source = ""  # the generated loop of the last run (for inspection)
@@ -601,15 +616,23 @@ class Master:
             body = init + body
         src = "\n".join(body) + "\n"
         self.source = src
-        exec(compile(src, f"<master loop {sysm.name}>", "exec"), ns)  # noqa: S102 - generated from our own plan
-        loop = ns["loop"]
+        backend = self._resolve_backend(bare)
+        if backend == "native":
+            from cosim.native import NativeProgram
+
+            prog = NativeProgram(sysm, insts, plan, bus, h, self.jacobi_init_passes, failer)
+            loop, init = prog.loop, prog.init
+        else:
+            exec(compile(src, f"<master loop {sysm.name}>", "exec"), ns)  # noqa: S102 - generated from our own plan
+            loop, init = ns["loop"], ns.get("init")
+        self.backend_used = backend
 
         # Preallocate the record for the expected duration, grow geometrically if needed.
         cap = min(kmax, self.capacity if self.capacity else max(1000, int(60.0 / h))) + 1
         rec = np.zeros((cap, n_bus))
         t_loop = time.perf_counter()
         if sysm.coupling == "jacobi":
-            ns["init"]()
+            init()
         k = 0
         while True:
             kend = min(kmax, rec.shape[0] - 1)
@@ -625,7 +648,18 @@ class Master:
         t = np.arange(k + 1) * h
         signals = {name: rows[:, slot] for name, slot in plan["slots"].items()}
         return RunResult(system=sysm.name, t=t, signals=signals, stopped=stopped, steps=k, wall_s=0.0, messages=messages,
-                         loop_s=t_loop)
+                         loop_s=t_loop, backend=backend)
+
+    def _resolve_backend(self, bare: bool) -> str:
+        """The backend of this run: bare runs are Python-only; ``auto`` falls back to python quietly."""
+        if bare or self.backend == "python":
+            return "python"
+        from cosim import native
+
+        if self.backend == "native":
+            native.load_kernel()  # raises NativeBackendError with the reason
+            return "native"
+        return "native" if native.available() else "python"
 
 
 def run_system(system: System, *, record: Sequence[str] = (), log: Callable[[str], None] | None = None) -> RunResult:

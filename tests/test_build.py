@@ -245,6 +245,9 @@ ModelStatus model_calculate_outputs(ModelInstance *inst) {
 ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
     (void)t; (void)h; model_state(inst)->steps++; return MODEL_OK;
 }
+const char *model_state_problem(const Variables *v, const ModelState *s) {
+    (void)v; return s->steps < 0 ? "negative step count" : NULL;
+}
 """
 
 
