@@ -3,12 +3,14 @@
 Both run the closed-loop braking system of one scenario from the same SSP package (``cosim.ssp.write_ssp``,
 FMI 2, the project's FMUs): ours through ``cosim.master.Master`` (Gauss-Seidel, our default, and Jacobi,
 libcosim's scheme), libcosim through libcosimpy's ``CosimExecution.from_ssp_file`` + ``step(n)``. Steps per
-second are measured in the same run, best of ``--repeat``; every figure is printed as a ratio against
+second are measured in the same run, best of ``--repeat`` interleaved rounds; every figure is printed as a ratio against
 libcosim's. Ours records every connected output at every step; libcosim is timed bare (no observer, its
 best case) and with a time-series observer on the same signals (like for like). Loading (instantiation,
 initialisation) is included for ours and excluded for libcosim (its execution is created before the
 clock starts), which favours libcosim. The max deviation between libcosim and our Jacobi master on the
-same run is printed too (see tests/test_libcosim.py for how the two schemes are matched).
+same run is printed too (see tests/test_libcosim.py for how the two schemes are matched). Ours runs with each
+backend of ``Master`` (``python``: the generated ctypes loop; ``native``: the C kernel of ``cosim.native``,
+when it builds here); bare runs are always the Python loop.
 
 Usage: ``PYTHONPATH=. python3 benchmarks/bench_libcosim.py [--scenario D-W-S] [--controller smc]
 [--estimator rls] [--repeat 3]``. Prints; asserts nothing. Goal: ours >= 3x libcosim's steps/s.
@@ -35,13 +37,6 @@ from cosim.system import braking_system  # noqa: E402
 from tests.harness.libcosim_run import execution, run_libcosim, with_consistent_inputs  # noqa: E402
 
 
-def best(fn, repeat: int) -> float:
-    out = float("inf")
-    for _ in range(repeat):
-        out = min(out, fn())
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenario", default="D-W-S")
@@ -63,13 +58,15 @@ def main(argv: list[str] | None = None) -> int:
           f"(FMI 2), step {h:g} s, {n} steps ({n * h:g} s simulated)")
     print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}")
 
-    def ours(coupling: str, bare: bool = False) -> float:
-        m = Master(ours_sys.with_coupling(coupling), jacobi_init_passes=1)
+    def ours(coupling: str, bare: bool = False, backend: str = "python") -> float:
+        m = Master(ours_sys.with_coupling(coupling), jacobi_init_passes=1, backend=backend)
         t0 = time.perf_counter()
         r = m.run(bare=bare)
         wall = time.perf_counter() - t0
         if not bare and r.steps != n and coupling == "jacobi":
             raise RuntimeError(f"our jacobi run took {r.steps} steps, expected {n}")
+        if r.backend != backend:
+            raise RuntimeError(f"asked for backend {backend}, ran {r.backend}")
         return wall / r.steps
 
     def libcosim_bare() -> float:
@@ -84,13 +81,27 @@ def main(argv: list[str] | None = None) -> int:
     def libcosim_observed() -> float:
         return run_libcosim(ssp, n, reals)[2] / n
 
-    rows = [
-        ("libcosim fixed-step, bare (no observer)", best(libcosim_bare, args.repeat)),
-        ("libcosim fixed-step, time-series observer", best(libcosim_observed, args.repeat)),
-        ("ours, Gauss-Seidel (recording)", best(lambda: ours("gauss-seidel"), args.repeat)),
-        ("ours, Jacobi (recording)", best(lambda: ours("jacobi"), args.repeat)),
-        ("ours, Gauss-Seidel bare (no checks/recording)", best(lambda: ours("gauss-seidel", True), args.repeat)),
+    from cosim import native
+
+    backends = ["python"] + (["native"] if native.available() else [])
+    if "native" not in backends:
+        print(f"native backend unavailable: {native.unavailable_reason()}")
+    cases = [
+        ("libcosim fixed-step, bare (no observer)", libcosim_bare),
+        ("libcosim fixed-step, time-series observer", libcosim_observed),
     ]
+    for backend in backends:
+        cases += [
+            (f"ours {backend}, Gauss-Seidel (recording)", lambda b=backend: ours("gauss-seidel", backend=b)),
+            (f"ours {backend}, Jacobi (recording)", lambda b=backend: ours("jacobi", backend=b)),
+        ]
+    cases.append(("ours python, Gauss-Seidel bare (no checks/rec.)", lambda: ours("gauss-seidel", True)))
+    # Interleaved rounds, best per case: on a shared machine a load change then hits every case alike.
+    per_step = {label: float("inf") for label, _ in cases}
+    for _ in range(args.repeat):
+        for label, fn in cases:
+            per_step[label] = min(per_step[label], fn())
+    rows = list(per_step.items())
     base = rows[0][1]
     print(f"{'':48s} {'steps/s':>10s} {'vs libcosim bare':>17s}")
     for label, per_step in rows:

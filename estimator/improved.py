@@ -166,6 +166,92 @@ def normalised_mlp_onnx(weights, biases, activation: str, window: int, mean: np.
     return core
 
 
+def read_normalised_mlp(path: str | Path) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray, np.ndarray, str]:
+    """(weights, biases, mean, std, activation) of an ONNX file written by :func:`normalised_mlp_onnx`
+    (or of a plain :func:`estimator.onnx_model.mlp_to_onnx` file: mean 0, std 1)."""
+    import onnx
+    from onnx import numpy_helper
+
+    m = onnx.load(str(path))
+    init = {t.name: numpy_helper.to_array(t) for t in m.graph.initializer}
+    P2 = None
+    weights, biases, act = [], [], "relu"
+    for node in m.graph.node:
+        if node.op_type == "Gemm":
+            attrs = {a.name: a for a in node.attribute}
+            w = init[node.input[1]]
+            if not ("transB" in attrs and attrs["transB"].i == 1):
+                w = w.T
+            weights.append(w.astype(np.float64))
+            biases.append(init[node.input[2]].astype(np.float64).reshape(-1))
+        elif node.op_type in ("Relu", "Tanh"):
+            act = node.op_type.lower()
+        elif node.op_type not in ("Sub", "Div"):
+            raise ValueError(f"{path}: unexpected node {node.op_type} for a normalised MLP")
+    P2 = weights[0].shape[1]
+    mean = init.get("input_mean", np.zeros((1, P2))).reshape(-1).astype(np.float64)
+    std = init.get("input_std", np.ones((1, P2))).reshape(-1).astype(np.float64)
+    return weights, biases, mean, std, act
+
+
+def ensemble_onnx(paths: Sequence[str | Path], out_path: str | Path) -> Path:
+    """The mean of several MLP estimators as ONE MLP (the FMU exporter's operators only): each member's input
+    normalisation folded into its first layer, hidden layers stacked block-diagonally, the last layer the
+    average. Writes ``out_path`` and a metadata JSON (members, their SHA-256, the union of their training
+    input ranges); returns the path."""
+    import onnx
+
+    members = [read_normalised_mlp(p) for p in paths]
+    depth = {len(m[0]) for m in members}
+    acts = {m[4] for m in members}
+    if len(depth) != 1 or len(acts) != 1:
+        raise ValueError("ensemble members need the same depth and activation")
+    k = len(members)
+    W, B = [], []
+    for layer in range(depth.pop()):
+        ws, bs = [], []
+        for w_, b_, mean, std, _ in members:
+            w, b = w_[layer], b_[layer]
+            if layer == 0:
+                b = b - w @ (mean / std)
+                w = w / std[None, :]
+            ws.append(w)
+            bs.append(b)
+        if layer == 0:
+            W.append(np.concatenate(ws, axis=0))
+        elif layer == len(members[0][0]) - 1:
+            W.append(np.concatenate(ws, axis=1) / k)
+        else:
+            rows = sum(w.shape[0] for w in ws)
+            cols = sum(w.shape[1] for w in ws)
+            blk = np.zeros((rows, cols))
+            r = c = 0
+            for w in ws:
+                blk[r:r + w.shape[0], c:c + w.shape[1]] = w
+                r += w.shape[0]
+                c += w.shape[1]
+            W.append(blk)
+        B.append(np.sum(bs, axis=0) / k if layer == len(members[0][0]) - 1 else np.concatenate(bs))
+    P = W[0].shape[1] // 2
+    out_path = Path(out_path)
+    model = mlp_to_onnx([w.astype(np.float32) for w in W], [b.astype(np.float32) for b in B], acts.pop(), P,
+                        doc=f"optislip ensemble (mean) of {k} optimal-slip MLPs: " + ", ".join(Path(p).name for p in paths))
+    onnx.save(model, str(out_path))
+    metas = [json.loads(Path(p).with_suffix(".json").read_text()) for p in paths]
+    rng = {"lambda": [min(m["training_input_ranges"]["lambda"][0] for m in metas),
+                      max(m["training_input_ranges"]["lambda"][1] for m in metas)],
+           "mu": [min(m["training_input_ranges"]["mu"][0] for m in metas),
+                  max(m["training_input_ranges"]["mu"][1] for m in metas)]}
+    meta = {k_: metas[0][k_] for k_ in ("format", "input", "output", "config", "dataset_seed") if k_ in metas[0]}
+    meta["input"] = {k_: v for k_, v in meta["input"].items() if k_ != "normalisation"}
+    meta.update({"onnx_file": out_path.name, "onnx_sha256": sha256_file(out_path), "training_input_ranges": rng,
+                 "ensemble_members": [{"path": str(p), "sha256": sha256_file(p), "metrics": m.get("metrics", {}).get("rmse")}
+                                      for p, m in zip(paths, metas)],
+                 "config_file": "ensemble of " + ", ".join(str(m.get("config_file")) for m in metas)})
+    out_path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
+    return out_path
+
+
 # --------------------------------------------------------------------------------------------------------
 # Training
 
@@ -189,7 +275,7 @@ def build_training_data(cfg: dict[str, Any], log: Callable[[str], None] = print)
 def cached_closed_loop_windows(cfg: ClosedLoopConfig, log: Callable[[str], None] | None = None, *,
                                policy: str | Path | None = None, policy_share: float = 0.0) -> WindowSet:
     """:func:`build_closed_loop_windows`, cached under ``$OPTISLIP_DATA_CACHE`` (default
-    ``~/.cache/optislip/windows``) by a hash of the config, the policy model and ``GENERATOR_VERSION`` (bump
+    ``~/.cache/optislip_data/windows``, outside the FMU cache ``~/.cache/optislip`` that tools may wipe) by a hash of the config, the policy model and ``GENERATOR_VERSION`` (bump
     it whenever the generator's output changes)."""
     import hashlib
     from dataclasses import asdict
@@ -197,7 +283,7 @@ def cached_closed_loop_windows(cfg: ClosedLoopConfig, log: Callable[[str], None]
     pol = "" if policy is None else sha256_file(policy) + f"/{policy_share}"
     key = hashlib.sha256((json.dumps(asdict(cfg), sort_keys=True, default=list) + GENERATOR_VERSION + pol)
                          .encode()).hexdigest()[:20]
-    root = Path(os.environ.get("OPTISLIP_DATA_CACHE", Path.home() / ".cache" / "optislip" / "windows"))
+    root = Path(os.environ.get("OPTISLIP_DATA_CACHE", Path.home() / ".cache" / "optislip_data" / "windows"))
     path = root / f"closed_loop_{key}.npz"
     if path.is_file():
         with np.load(path) as z:
@@ -578,6 +664,33 @@ def paper_comparison(model_path: str | Path, scenarios: Sequence[Any], *, log: C
     return {"rows": rows, "markdown": text, "wins": wins}
 
 
+#: Robustness scenarios outside the paper's 15 (not used in training; scenario tables of ``cosim.scenarios``).
+ROBUSTNESS_SCENARIOS: tuple[dict[str, Any], ...] = (
+    {"name": "dry_concrete", "segments": [{"surface": "dry_concrete"}]},
+    {"name": "wet_cobblestone", "segments": [{"surface": "wet_cobblestone"}]},
+    {"name": "dry_cobblestone(peak 0.40)", "segments": [{"surface": "dry_cobblestone"}]},
+    {"name": "cube-edge B(0.3,90,0.05)-B(1.35,22,0.58)", "segments": [
+        {"burckhardt": [0.3, 90.0, 0.05], "until_time": 2.5}, {"burckhardt": [1.35, 22.0, 0.58]}]},
+    {"name": "5 segments by distance D-W-S-W-D", "segments": [
+        {"surface": "dry_asphalt", "until_distance": 80.0}, {"surface": "wet_asphalt", "until_distance": 160.0},
+        {"surface": "snow", "until_distance": 240.0}, {"surface": "wet_asphalt", "until_distance": 320.0},
+        {"surface": "dry_asphalt"}]},
+    {"name": "heavy wheel W-S-D, v0 60", "v0": 60.0, "vehicle": {"mass": 3000.0, "inertia": 1.2, "radius": 0.4},
+     "segments": [{"surface": "wet_asphalt", "until_time": 2.0}, {"surface": "snow", "until_time": 4.0},
+                  {"surface": "dry_asphalt"}]},
+    {"name": "light wheel D-S-W, v0 40", "v0": 40.0, "vehicle": {"mass": 900.0, "inertia": 0.3, "radius": 0.28},
+     "segments": [{"surface": "dry_asphalt", "until_time": 1.5}, {"surface": "snow", "until_time": 3.0},
+                  {"surface": "wet_asphalt"}]},
+    {"name": "noisy D-S-D", "sensors": {"speed_noise_std": 0.05, "wheel_speed_noise_std": 0.01, "seed": 3},
+     "segments": [{"surface": "dry_asphalt", "until_time": 2.0}, {"surface": "snow", "until_time": 4.0},
+                  {"surface": "dry_asphalt"}]},
+    {"name": "MF tyres 3 segments", "segments": [
+        {"magic_formula": {"B": 10.0, "C": 1.9, "D": 1.0, "E": 0.97}, "until_time": 2.0},
+        {"magic_formula": {"B": 5.0, "C": 2.0, "D": 0.3, "E": 1.0}, "until_time": 4.0},
+        {"magic_formula": {"B": 12.0, "C": 2.3, "D": 0.82, "E": 1.0}}]},
+)
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m estimator.improved train [--config FILE] [--out X.onnx]``;
     ``python -m estimator.improved check MODEL.onnx`` (the NumPy closed-loop check on the paper's scenarios);
@@ -590,10 +703,13 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m estimator.improved")
     sub = p.add_subparsers(dest="cmd", required=True)
+    en = sub.add_parser("ensemble")
+    en.add_argument("models", nargs="+")
+    en.add_argument("--out", required=True)
     t = sub.add_parser("train")
     t.add_argument("--config", default=None)
     t.add_argument("--out", default="models/candidates/improved.onnx")
-    for name in ("check", "fmu-check"):
+    for name in ("check", "fmu-check", "robustness-check"):
         c = sub.add_parser(name)
         c.add_argument("model")
         c.add_argument("--scenarios", default="paper")
@@ -606,8 +722,40 @@ def main(argv: list[str] | None = None) -> int:
     if a.cmd == "train":
         train_improved(a.config, a.out, log=logf)
         return 0
+    if a.cmd == "ensemble":
+        logf(f"wrote {ensemble_onnx(a.models, a.out)}")
+        return 0
     scen = importlib.import_module("cosim.scenarios")
     names = list(scen.PAPER_SCENARIOS) if a.scenarios == "paper" else a.scenarios.split(",")
+    if a.cmd == "robustness-check":
+        cosim = importlib.import_module("cosim")
+        export = importlib.import_module("cosim.export")
+        models = a.model.split(",")
+        fmus = {}
+        for m in models:
+            fmus[m] = Path(tempfile.mkdtemp(prefix="optislip_fmu_")) / "slip_estimator.fmu"
+            export.export_estimator_fmu(m, fmus[m], a.fmi, log=None)
+        ests = models + (["rls"] if a.rls else [])
+        lines = ["| Scenario | controller | oracle m | " + " | ".join(
+            f"{Path(e).stem} RMSE / gap %" for e in ests) + " |", "|---|---|---:|" + "---:|" * len(ests)]
+        for spec in ROBUSTNESS_SCENARIOS:
+            sc = scen.scenario_from_dict(dict(spec))
+            for c in ("pi", "smc"):
+                cells = []
+                od = None
+                for e in ests:
+                    m = cosim.simulate(sc, controller=c, estimator=str(fmus.get(e, e)), fmi_version=a.fmi,
+                                       oracle=od is None).metrics
+                    od = m["oracle_distance_m"] if od is None else od
+                    gap = 100.0 * (m["stopping_distance_m"] / od - 1.0) if m["stopping_distance_m"] else math.nan
+                    cells.append(f"{m['rmse_slip_opt']:.4f} / {gap:+.2f}")
+                lines.append(f"| {sc.name} | {c} | {od:.1f} | " + " | ".join(cells) + " |")
+                logf(lines[-1])
+        text = "\n".join(lines)
+        logf(text)
+        if a.out:
+            Path(a.out).write_text(text + "\n")
+        return 0
     if a.cmd == "check":
         res = paper_comparison(a.model, [scen.load_scenario(n) for n in names], log=logf,
                                oracle_cache=a.oracle_cache)

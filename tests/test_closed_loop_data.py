@@ -192,3 +192,27 @@ def test_on_policy_runs_use_the_estimator_in_the_loop(tmp_path):
     ref = mixed["slip_ref"][:, k]
     assert np.all(ref[:P] == cfg.fallback_slip_opt)   # t = 0 only initialises; P pairs fill the window by row P
     assert np.all((ref >= 0.02) & (ref <= 0.4))
+
+
+def test_improved_configs_in_the_repository_load():
+    from estimator.config import CONFIG_DIR
+    from estimator.improved import load_improved_config
+
+    names = sorted(p.name for p in CONFIG_DIR.glob("improved*.toml"))
+    assert "improved.toml" in names
+    for name in names:
+        cfg = load_improved_config(CONFIG_DIR / name)
+        assert cfg["closed_loop"].window == cfg["paper"]["dataset"]["window"]
+
+
+def test_improved_config_errors_name_every_bad_key(tmp_path):
+    from estimator.improved import load_improved_config
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[closed_loop]\nrunz = 3\n[training]\nlr = -1.0\nfoo = 1\n[model]\nactivation = "gelu"\n'
+                   '[dagger]\npolicy = "no/such/model.onnx"\n[extra]\nx = 1\n')
+    with pytest.raises(ValueError) as exc:
+        load_improved_config(bad)
+    msg = str(exc.value)
+    for key in ("runz", "training.lr", "training.foo", "model.activation", "dagger.policy", "extra"):
+        assert key in msg, key

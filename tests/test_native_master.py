@@ -32,6 +32,7 @@ def short(v0: float = 20.0, segments: list | None = None):
 
 
 def fmus_of(built_fmus: dict, v: int) -> dict[str, Path]:
+    """{model name: FMU path} of one FMI version from the session's ``built_fmus``."""
     return {name: Path(p) for (name, ver), p in built_fmus.items() if ver == v}
 
 
@@ -46,9 +47,10 @@ def assert_identical(a: RunResult, b: RunResult) -> None:
     assert a.messages == b.messages
 
 
-def both(system: System, **kw) -> tuple[RunResult, RunResult]:
-    py = Master(system, backend="python", **kw).run()
-    nat = Master(system, backend="native", **kw).run()
+def both(system: System, max_steps: int | None = None, **kw) -> tuple[RunResult, RunResult]:
+    """The same system run by the Python loop and by the native kernel (``kw``: Master options)."""
+    py = Master(system, backend="python", **kw).run(max_steps=max_steps)
+    nat = Master(system, backend="native", **kw).run(max_steps=max_steps)
     assert (py.backend, nat.backend) == ("python", "native")
     return py, nat
 
@@ -145,7 +147,7 @@ def test_fmu_error_mid_run_raises_the_same_error(built_fmus, v, coupling):
         errors[backend] = str(info.value)
     call = "fmi3SetFloat64" if v == 3 else "fmi2SetReal"
     msg = errors["native"]
-    assert f"plant (quarter_car" in msg and f"{call} returned Error" in msg and "t = 0.05" in msg, msg
+    assert "plant (quarter_car" in msg and f"{call} returned Error" in msg and "t = 0.05" in msg, msg
     assert errors["native"] == errors["python"]
     # the process and the kernel are fine afterwards
     ok = braking_system(short(), controller="smc", estimator="oracle", fmi_version=v, fmus=fmus)
