@@ -17,6 +17,8 @@
 #define GRID_LO 0.02
 #define GRID_STEP 0.001
 #define GRID_N 281 /* 0.020 ... 0.300 */
+/* the grid tables of ModelState (model.toml, size of grid_phi1/2) hold exactly the grid */
+typedef char grid_tables_fit[(sizeof(((ModelState *)0)->grid_phi1) == GRID_N * sizeof(double)) ? 1 : -1];
 #define TWO_PI 6.283185307179586476925286766559
 
 static double clip_output(const Variables *v, double value) {
@@ -44,6 +46,12 @@ void model_reset(ModelInstance *inst) {
     s->theta[1] = v->theta0_2;
     s->theta[2] = v->theta0_3;
     for (i = 0; i < 9; i++) s->P[i] = (i % 4 == 0) ? v->p0 : 0.0;
+    /* the basis on the grid depends only on the fixed rates: evaluate it once, not at every sample */
+    for (i = 0; i < GRID_N; i++) {
+        const double g = GRID_LO + GRID_STEP * i;
+        s->grid_phi1[i] = 1.0 - exp(-v->rate_a1 * g);
+        s->grid_phi2[i] = 1.0 - exp(-v->rate_a2 * g);
+    }
     s->lam_hat = v->initial_slip_opt;
     s->updates = 0;
     v->slip_opt_hat = clip_output(v, s->lam_hat);
@@ -100,8 +108,7 @@ static void rls_update(Variables *v, ModelState *s, double lam, double mu) {
     /* peak of the fitted curve: the first maximiser on the grid */
     for (i = 0; i < GRID_N; i++) {
         const double g = GRID_LO + GRID_STEP * i;
-        const double f = (1.0 - exp(-v->rate_a1 * g)) * s->theta[0] + (1.0 - exp(-v->rate_a2 * g)) * s->theta[1] +
-                         g * s->theta[2];
+        const double f = s->grid_phi1[i] * s->theta[0] + s->grid_phi2[i] * s->theta[1] + g * s->theta[2];
         if (f > best) {
             best = f;
             best_i = i;
