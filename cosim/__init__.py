@@ -12,7 +12,6 @@ Imports are lazy so that ``cosim.build`` stays light.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
@@ -105,18 +104,11 @@ def simulate(
     (default) or ``jacobi``. Returns a ``Simulation`` whose ``metrics`` hold at least scenario, controller, estimator,
     rmse_slip_opt, stopping_distance_m, braking_time_s, oracle_distance_m, limit_distance_m.
     """
-    from cosim import metrics as M
-    from cosim.master import Master
     from cosim.scenarios import load_scenario
+    from cosim.ssp import is_ssp, simulate_ssp
     from cosim.system import braking_system
 
-    from cosim.ssp import is_ssp, simulate_ssp
-
     if is_ssp(scenario):  # an SSP package defines its own system (controller, estimator, FMI version)
-        return simulate_ssp(scenario, out_dir=out_dir, log=log, oracle=oracle, record=record)
-    if isinstance(scenario, (str, os.PathLike)) and str(scenario).lower().endswith(".ssp"):
-        from cosim.ssp import simulate_ssp
-
         return simulate_ssp(scenario, out_dir=out_dir, log=log, oracle=oracle, record=record, coupling=coupling)
     coupling = coupling or "gauss-seidel"
     sc = load_scenario(scenario)  # validates before anything is built, run or written
@@ -124,25 +116,54 @@ def simulate(
     system = braking_system(sc, controller=controller, estimator=estimator, fmi_version=fmi_version, fmus=fmus,
                             coupling=coupling, controller_params=controller_params,
                             estimator_params=estimator_params, cache_dir=cache_dir, log=log)
-    rec = _optional_record(system, _record_for(system, record))
     if log:
         log(f"simulating {sc.name}: controller {controller}, estimator {est_label}, FMI {fmi_version}, "
             f"Tb = {sc.brake_torque_request(controller):.1f} N m, step {sc.step:g} s")
+    return run_and_score(system, sc, controller=controller, estimator_label=est_label, fmi_version=fmi_version,
+                         record=record, oracle=oracle, controller_params=controller_params, cache_dir=cache_dir,
+                         out_dir=out_dir, log=log)
+
+
+def run_and_score(
+    system: "System",
+    scenario: "Scenario",
+    *,
+    controller: str,
+    estimator_label: str,
+    fmi_version: int,
+    record: Sequence[str] = (),
+    oracle: bool = True,
+    controller_params: Mapping[str, Any] | None = None,
+    cache_dir: Path | None = None,
+    out_dir: str | Path | None = None,
+    log: Callable[[str], None] | None = None,
+) -> Simulation:
+    """Run the braking ``system`` of ``scenario`` with our master, score it, and write its files.
+
+    The shared back end of :func:`simulate` and ``cosim.ssp.simulate_ssp``: the metrics of
+    ``cosim.metrics.run_metrics``, plus ``oracle_distance_m`` from the same system with the oracle
+    set-point when ``oracle`` (for open loop, the SMC closed loop), and the CSV + plot in ``out_dir``.
+    """
+    from cosim import metrics as M
+    from cosim.master import Master
+    from cosim.system import braking_system
+
+    sc = scenario
+    rec = _optional_record(system, _record_for(system, record))
     run = Master(system, record=rec, log=log).run()
     if not run.stopped and log:
         log(f"warning: {sc.name} did not stop within t_max = {sc.t_max:g} s")
-    metrics = M.run_metrics(run, sc, controller=controller, estimator=est_label, fmi_version=fmi_version,
+    metrics = M.run_metrics(run, sc, controller=controller, estimator=estimator_label, fmi_version=fmi_version,
                             brake_request=sc.brake_torque_request(controller))
     oracle_run = None
     if oracle:
-        if controller != "none" and est_label == "oracle":
+        if controller != "none" and estimator_label == "oracle":
             metrics = M.with_oracle(metrics, run)
         else:
             o_ctrl = "smc" if controller == "none" else controller
             o_sys = braking_system(sc, controller=o_ctrl, estimator="oracle", fmi_version=fmi_version,
-                                   fmus=_core_fmus(system),
-                                   coupling=coupling, controller_params=controller_params, cache_dir=cache_dir,
-                                   log=log)
+                                   fmus=_core_fmus(system), coupling=system.coupling,
+                                   controller_params=controller_params, cache_dir=cache_dir, log=log)
             oracle_run = Master(o_sys, record=_optional_record(o_sys, _record_for(o_sys)), log=log).run()
             metrics = M.with_oracle(metrics, oracle_run)
     sim = Simulation(scenario=sc, system=system, metrics=M.json_safe(metrics), run=run, oracle_run=oracle_run)

@@ -696,7 +696,8 @@ def default_cache_dir() -> Path:
 _COMPILER_ID: str | None = None
 
 
-def _compiler_id() -> str:
+def compiler_id() -> str:
+    """The C compiler's version banner (part of every build-cache key)."""
     global _COMPILER_ID
     if _COMPILER_ID is None:
         cc = os.environ.get("CC", "cc")
@@ -718,7 +719,7 @@ def source_hash(name: str, fmi_version: int) -> str:
     """Content hash of everything that goes into one FMU (sources, model.toml, generator, compiler)."""
     h = hashlib.sha256()
     h.update(f"{name}\0{fmi_version}\0".encode())
-    h.update(_compiler_id().encode())
+    h.update(compiler_id().encode())
     _hash_files(h, FRAMEWORK_DIR.iterdir(), SOURCES_ROOT)
     _hash_files(h, (SOURCES_ROOT / name).rglob("*"), SOURCES_ROOT)
     here = Path(__file__).resolve().parent

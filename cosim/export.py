@@ -397,28 +397,16 @@ def build_project_estimators(out_dir: str | os.PathLike, fmi_versions: Iterable[
     return out
 
 
-_COMPILER_ID: str | None = None
-
-
 def _generator_hash(fmi_version: int) -> str:
     """Hash of everything but the model that goes into an exported FMU: the C sources (framework and
     estimator folder), the builder, this exporter, the code generator, the compiler. (Not the whole
     ``estimator`` package: unrelated edits there must not invalidate the cache.)"""
-    global _COMPILER_ID
-    import subprocess
-
     from cosim import build
 
-    if _COMPILER_ID is None:
-        cc = os.environ.get("CC", "cc")
-        try:
-            _COMPILER_ID = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
-        except OSError:
-            _COMPILER_ID = cc
     root = Path(__file__).resolve().parent.parent
     files = sorted(list(build.FRAMEWORK_DIR.glob("*")) + list((root / "fmu_sources" / ESTIMATOR_DIR_NAME).glob("*")))
     files += [root / "cosim" / "build.py", Path(__file__).resolve(), Path(codegen.__file__).resolve()]
-    h = hashlib.sha256(f"{fmi_version}\0{_COMPILER_ID}\0".encode())
+    h = hashlib.sha256(f"{fmi_version}\0{build.compiler_id()}\0".encode())
     for f in files:
         if f.is_file() and f.suffix not in (".pyc",):
             h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")

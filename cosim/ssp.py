@@ -482,9 +482,6 @@ def simulate_ssp(path: str | Path, *, out_dir: str | Path | None = None, log: Ca
     same as ``cosim.simulate`` of that scenario. ``coupling`` overrides the package's coupling scheme.
     """
     import cosim
-    from cosim import metrics as M
-    from cosim.master import Master
-    from cosim.system import braking_system
 
     system = read_ssp(path)
     info = system.metadata.get("ssp", {})
@@ -497,28 +494,12 @@ def simulate_ssp(path: str | Path, *, out_dir: str | Path | None = None, log: Ca
     controller = str(info.get("controller", "smc"))
     est_label = str(info.get("estimator", "mlp"))
     fmi_version = int(info.get("fmi_version", 2))
-    rec = cosim._optional_record(system, cosim._record_for(system, record))
     if log:
         log(f"simulating {path}: scenario {sc.name}, controller {controller}, estimator {est_label}, "
             f"FMI {fmi_version}, step {system.step:g} s")
-    run = Master(system, record=rec, log=log).run()
-    metrics = M.run_metrics(run, sc, controller=controller, estimator=est_label, fmi_version=fmi_version,
-                            brake_request=sc.brake_torque_request(controller))
-    oracle_run = None
-    if oracle:
-        if controller != "none" and est_label == "oracle":
-            metrics = M.with_oracle(metrics, run)
-        else:
-            o_ctrl = "smc" if controller == "none" else controller
-            o_sys = braking_system(sc, controller=o_ctrl, estimator="oracle", fmi_version=fmi_version,
-                                   fmus=cosim._core_fmus(system), coupling=system.coupling,
-                                   controller_params=info.get("controller_params") or None, log=log)
-            oracle_run = Master(o_sys, record=cosim._optional_record(o_sys, cosim._record_for(o_sys)), log=log).run()
-            metrics = M.with_oracle(metrics, oracle_run)
-    sim = cosim.Simulation(scenario=sc, system=system, metrics=M.json_safe(metrics), run=run, oracle_run=oracle_run)
-    if out_dir is not None:
-        sim.files = cosim.write_outputs(sim, Path(out_dir))
-    return sim
+    return cosim.run_and_score(system, sc, controller=controller, estimator_label=est_label,
+                               fmi_version=fmi_version, record=record, oracle=oracle,
+                               controller_params=info.get("controller_params") or None, out_dir=out_dir, log=log)
 
 
 def extract_to(path: str | Path, dest: str | Path) -> Path:

@@ -308,12 +308,14 @@ def _rmse(pred: np.ndarray, y: np.ndarray) -> float:
 
 def train_improved(config_path: str | Path | None = None, out_path: str | Path = "models/candidates/improved.onnx",
                    log: Callable[[str], None] = print, data: dict[str, Any] | None = None, *,
-                   dagger: bool = True) -> Path:
+                   dagger: bool = True, policies: list[str] | None = None) -> Path:
     """Train the improved estimator per the config and write ONNX + metadata JSON; returns the ONNX path.
 
     With a ``[dagger]`` section (and ``dagger`` True) the closed-loop training windows are extended by
-    on-policy windows: runs whose set-point comes from a policy estimator in the loop (``policy = "self"``:
-    first train this config without that section, to ``<out>_round0.onnx``, and use that model)."""
+    on-policy windows, one set per entry of ``dagger.policy``: runs whose set-point comes from that policy
+    estimator in the loop. An entry ``"self"`` at position i is the model this config trains with the first i
+    policies only (written to ``<out>_round<i>.onnx``), so ``["self", "self"]`` is two DAgger rounds started
+    from the config without on-policy data. ``policies`` overrides the list (used for those rounds)."""
     import torch
 
     from .train import build_mlp, onnx_parity
@@ -327,17 +329,18 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
         data = build_training_data(cfg, log)
     paper, cl_train, cl_val = data["paper"], data["cl_train"], data["cl_val"]
     dg = cfg["dagger"] if dagger else None
+    if dg is not None and policies is None:
+        policies = dg["policy"] if isinstance(dg["policy"], list) else [dg["policy"]]
     policy_path = None
-    if dg is not None:
+    if dg is not None and policies:
         from dataclasses import replace
 
-        policies = dg["policy"] if isinstance(dg["policy"], list) else [dg["policy"]]
         policy_path = []
         extras = [cl_train]
         for i, pol in enumerate(policies):
             if pol == "self":
-                pol = train_improved(config_path, out_path.with_name(out_path.stem + "_round0.onnx"), log,
-                                     data, dagger=False)
+                pol = train_improved(config_path, out_path.with_name(out_path.stem + f"_round{i}.onnx"), log,
+                                     data, policies=list(policy_path))
             policy_path.append(str(pol))
             # Policy i: seed + i, so that adding a policy to the list keeps the earlier windows (and cache).
             extra = cached_closed_loop_windows(replace(cfg["closed_loop"], seed=dg["seed"] + i, runs=dg["runs"]),
@@ -447,6 +450,7 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
         if not parity <= PARITY_TOLERANCE:
             raise RuntimeError(f"ONNX export mismatch: max abs difference {parity:.3e} > {PARITY_TOLERANCE}")
         os.replace(tmp, out_path)
+        os.chmod(out_path, 0o644)   # mkstemp made it private
     finally:
         if tmp.exists():
             tmp.unlink()
