@@ -98,6 +98,7 @@ class Model:
     state: list[dict]
     state_header: str | None = None
     generated: bool = False
+    include: tuple[Path, ...] = ()  # sibling folders of fmu_sources whose .c/.h files the model uses
     raw: dict = field(default_factory=dict, repr=False)
 
     def by_name(self, name: str) -> dict:
@@ -240,12 +241,20 @@ def load_model(model_dir: str | os.PathLike) -> Model:
     state_header = m.get("state_header")
     if state_header is not None and (state or not isinstance(state_header, str)):
         problems.append("[model] state_header: give either a header that defines ModelState or [[state]] entries")
+    include = m.get("include", [])
+    if not isinstance(include, list) or not all(isinstance(d, str) and _IDENT.match(d) for d in include):
+        problems.append(f"[model] include = {include!r}: expected a list of folder names of fmu_sources")
+        include = []
+    include_dirs = tuple(SOURCES_ROOT / d for d in include)
+    for d in include_dirs:
+        if not d.is_dir():
+            problems.append(f"[model] include: no shared source folder {d}")
     if problems:
         raise ValueError(f"{path}: invalid model.toml:\n  - " + "\n  - ".join(problems))
     variables = sorted(variables, key=lambda v: v["vr"])
     return Model(directory=model_dir, identifier=identifier, description=str(m.get("description", "")), token=token,
                  default_experiment=de, variables=variables, state=state, state_header=state_header,
-                 generated=bool(m.get("generated", False)), raw=raw)
+                 generated=bool(m.get("generated", False)), include=include_dirs, raw=raw)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -555,11 +564,12 @@ def _source_files(model_dir: Path, fmi_version: int, generated_sources: Mapping[
     files: dict[str, FileData] = {}
     for name in ("framework.c", "framework.h", "model.h", f"fmi{fmi_version}Functions.c"):
         files[name] = FRAMEWORK_DIR / name
-    for p in sorted(model_dir.iterdir()):
-        if p.suffix in (".c", ".h") and p.is_file():
-            if p.name in files:
-                raise ValueError(f"{p}: the file name {p.name} is taken by the framework")
-            files[p.name] = p
+    for folder in (model_dir, *load_model(model_dir).include):
+        for p in sorted(folder.iterdir()):
+            if p.suffix in (".c", ".h") and p.is_file():
+                if p.name in files:
+                    raise ValueError(f"{p}: the file name {p.name} is taken by the framework or another folder")
+                files[p.name] = p
     for name, text in (generated_sources or {}).items():
         if "/" in name or "\\" in name or not name.endswith((".c", ".h")):
             raise ValueError(f"generated source {name!r}: expected a flat .c or .h file name")
@@ -722,6 +732,8 @@ def source_hash(name: str, fmi_version: int) -> str:
     h.update(compiler_id().encode())
     _hash_files(h, FRAMEWORK_DIR.iterdir(), SOURCES_ROOT)
     _hash_files(h, (SOURCES_ROOT / name).rglob("*"), SOURCES_ROOT)
+    for folder in load_model(SOURCES_ROOT / name).include:
+        _hash_files(h, folder.rglob("*"), SOURCES_ROOT)
     here = Path(__file__).resolve().parent
     _hash_files(h, [Path(__file__).resolve()], here)
     try:

@@ -404,7 +404,9 @@ def _generator_hash(fmi_version: int) -> str:
     from cosim import build
 
     root = Path(__file__).resolve().parent.parent
-    files = sorted(list(build.FRAMEWORK_DIR.glob("*")) + list((root / "fmu_sources" / ESTIMATOR_DIR_NAME).glob("*")))
+    model_dir = root / "fmu_sources" / ESTIMATOR_DIR_NAME
+    files = sorted(list(build.FRAMEWORK_DIR.glob("*")) + list(model_dir.glob("*"))
+                   + [f for d in build.load_model(model_dir).include for f in d.glob("*")])
     files += [root / "cosim" / "build.py", Path(__file__).resolve(), Path(codegen.__file__).resolve()]
     h = hashlib.sha256(f"{fmi_version}\0{build.compiler_id()}\0".encode())
     for f in files:

@@ -151,7 +151,8 @@ class ClosedLoopConfig:
         out = []
         if abs(sum(self.controller_shares) - 1.0) > 1e-9 or min(self.controller_shares) < 0:
             out.append(f"controller_shares = {list(self.controller_shares)}: expected 3 shares >= 0 summing to 1")
-        for name in ("mf_share", "diagonal_share", "jitter_share", "distance_share", "nominal_vehicle_share", "open_loop_exact_share", "exact_share",
+        for name in ("mf_share", "diagonal_share", "jitter_share", "distance_share", "nominal_vehicle_share",
+                     "open_loop_exact_share", "exact_share",
                      "random_ref_share", "dither_share", "fallback_share", "noise_share"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 out.append(f"{name} = {getattr(self, name)!r}: expected a share in [0, 1]")
@@ -479,7 +480,7 @@ def simulate_runs(rng: np.random.Generator, cfg: ClosedLoopConfig, controller: s
         pst = {"k": 0, "tw": np.zeros(n), "log": []}
         synthetic = slip_ref
 
-        def ref_arg(t: float, v: np.ndarray, slip: np.ndarray) -> np.ndarray:  # noqa: F811
+        def in_loop_ref(t: float, v: np.ndarray, slip: np.ndarray) -> np.ndarray:
             k = pst["k"]
             w = v * (1.0 - slip) / vehicle.radius
             hat = est.sample(v + psv * pv[k], w + psw * pw[k], pst["tw"], v >= 1.0)
@@ -488,6 +489,7 @@ def simulate_runs(rng: np.random.Generator, cfg: ClosedLoopConfig, controller: s
             pst["log"].append(pst["tw"])
             pst["k"] = k + 1
             return ref
+        ref_arg = in_loop_ref
     out = simulate_batch(friction, controller=controller, brake_request=tb, slip_ref=ref_arg, v0=v0,
                          step=cfg.step, vehicle=vehicle, t_max=cfg.t_max, batch=n)
     T = out["v"].shape[0]

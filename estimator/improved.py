@@ -47,7 +47,7 @@ from .closed_loop_data import BatchEstimator, ClosedLoopConfig, ControllerMirror
 from .config import CONFIG_DIR, load_config
 from .dataset import WindowSet, build_dataset
 from .onnx_model import INPUT_NAME, OUTPUT_NAME, OnnxSlipModel, mlp_to_onnx, sha256_file
-from .reference import Vehicle, _controller_params, simulate_batch
+from .reference import simulate_batch
 
 IMPROVED_CONFIG = CONFIG_DIR / "improved.toml"
 METADATA_FORMAT = "optislip-slip-mlp/1"
@@ -235,7 +235,8 @@ def ensemble_onnx(paths: Sequence[str | Path], out_path: str | Path) -> Path:
     P = W[0].shape[1] // 2
     out_path = Path(out_path)
     model = mlp_to_onnx([w.astype(np.float32) for w in W], [b.astype(np.float32) for b in B], acts.pop(), P,
-                        doc=f"optislip ensemble (mean) of {k} optimal-slip MLPs: " + ", ".join(Path(p).name for p in paths))
+                        doc=f"optislip ensemble (mean) of {k} optimal-slip MLPs: "
+                            + ", ".join(Path(p).name for p in paths))
     onnx.save(model, str(out_path))
     metas = [json.loads(Path(p).with_suffix(".json").read_text()) for p in paths]
     rng = {"lambda": [min(m["training_input_ranges"]["lambda"][0] for m in metas),
@@ -245,8 +246,8 @@ def ensemble_onnx(paths: Sequence[str | Path], out_path: str | Path) -> Path:
     meta = {k_: metas[0][k_] for k_ in ("format", "input", "output", "config", "dataset_seed") if k_ in metas[0]}
     meta["input"] = {k_: v for k_, v in meta["input"].items() if k_ != "normalisation"}
     meta.update({"onnx_file": out_path.name, "onnx_sha256": sha256_file(out_path), "training_input_ranges": rng,
-                 "ensemble_members": [{"path": str(p), "sha256": sha256_file(p), "metrics": m.get("metrics", {}).get("rmse")}
-                                      for p, m in zip(paths, metas)],
+                 "ensemble_members": [{"path": str(p), "sha256": sha256_file(p),
+                                       "metrics": m.get("metrics", {}).get("rmse")} for p, m in zip(paths, metas)],
                  "config_file": "ensemble of " + ", ".join(str(m.get("config_file")) for m in metas)})
     out_path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
     return out_path
@@ -275,8 +276,9 @@ def build_training_data(cfg: dict[str, Any], log: Callable[[str], None] = print)
 def cached_closed_loop_windows(cfg: ClosedLoopConfig, log: Callable[[str], None] | None = None, *,
                                policy: str | Path | None = None, policy_share: float = 0.0) -> WindowSet:
     """:func:`build_closed_loop_windows`, cached under ``$OPTISLIP_DATA_CACHE`` (default
-    ``~/.cache/optislip_data/windows``, outside the FMU cache ``~/.cache/optislip`` that tools may wipe) by a hash of the config, the policy model and ``GENERATOR_VERSION`` (bump
-    it whenever the generator's output changes)."""
+    ``~/.cache/optislip_data/windows``, outside the FMU cache ``~/.cache/optislip`` that tools may wipe) by a
+    hash of the config, the policy model and ``GENERATOR_VERSION`` (bump it whenever the generator's output
+    changes)."""
     import hashlib
     from dataclasses import asdict
 
@@ -544,11 +546,9 @@ def closed_loop_eval(model_path: str | Path, scenarios: Sequence[Any], controlle
         return models, ptab[np.arange(B), seg]
 
     tb = np.array([s.brake_torque_request(controller) for s in scs])
-    mode = {"none": 0, "pi": 1, "smc": 2}[controller]
-    cp = _controller_params(None) if mode else None
     est = None if oracle else BatchEstimator(model_path, B, veh, step)
-    st = {"integ": np.zeros(B), "sigma": np.zeros(B), "tw_prev": np.zeros(B), "v_prev": None, "k": 0,
-          "tw_log": []}
+    mirror = ControllerMirror(controller, tb, step)
+    st = {"tw_prev": np.zeros(B), "v_prev": None, "tw_log": []}
 
     def slip_ref(t: float, v: np.ndarray, slip: np.ndarray) -> np.ndarray:
         active = v >= scs[0].stop_speed
@@ -556,24 +556,8 @@ def closed_loop_eval(model_path: str | Path, scenarios: Sequence[Any], controlle
             active = active & (st["v_prev"] >= scs[0].stop_speed)
         w = v * (1.0 - slip) / veh.radius
         ref = est.sample(v, w, st["tw_prev"], active)
-        # Replicate the controller to know the torque applied over [t, t + h] (checked after the run).
-        e = ref - slip
-        if mode == 0:
-            u = np.ones(B)
-        else:
-            rho = (np.clip(v / cp["schedule_speed"], cp["schedule_min_ratio"], 1.0) if cp["gain_scheduling"]
-                   else np.ones(B))
-            if mode == 1:
-                u_raw = cp["kp"] * rho * e + cp["ki"] * rho * st["integ"]
-                u = np.clip(u_raw, 0, 1)
-                cond = ((u_raw > 0) & (u_raw < 1)) | ((u_raw >= 1) & (e < 0)) | ((u_raw <= 0) & (e > 0))
-                st["integ"] = np.where(cond, st["integ"] + e * step, st["integ"])
-            else:
-                eps_s = cp["smc_eps"] / rho
-                sat = np.clip((e + cp["smc_k0"] * st["sigma"]) / eps_s, -1.0, 1.0)
-                u = np.clip(0.5 + cp["smc_beta"] * sat, 0, 1)
-                st["sigma"] = st["sigma"] + step * (-cp["smc_k0"] * st["sigma"] + eps_s * sat)
-        st["tw_prev"] = tb * u
+        # The torque applied over [t, t + h], for the next sample's inversion (checked after the run).
+        st["tw_prev"] = mirror.torque(ref, slip, v)
         st["tw_log"].append(st["tw_prev"].copy())
         st["v_prev"] = v.copy()
         return ref
@@ -781,8 +765,9 @@ def main(argv: list[str] | None = None) -> int:
                 if a.rls:
                     rls[n][c] = cosim.simulate(n, controller=c, estimator="rls", fmi_version=a.fmi,
                                                oracle=False).metrics
-            logf(f"{n}: " + ", ".join(f"{c} rmse {rows[n][c]['rmse_slip_opt']:.4f} d {rows[n][c]['stopping_distance_m']:.1f}"
-                                       for c in ("none", "pi", "smc")) + f"  ({time.perf_counter() - t0:.0f} s)")
+            logf(f"{n}: " + ", ".join(f"{c} rmse {rows[n][c]['rmse_slip_opt']:.4f} "
+                                       f"d {rows[n][c]['stopping_distance_m']:.1f}" for c in ("none", "pi", "smc"))
+                 + f"  ({time.perf_counter() - t0:.0f} s)")
         text, _ = comparison_table(rows, oracle, rls if a.rls else None)
         logf(text)
     if a.out:

@@ -216,3 +216,28 @@ def test_improved_config_errors_name_every_bad_key(tmp_path):
     msg = str(exc.value)
     for key in ("runz", "training.lr", "training.foo", "model.activation", "dagger.policy", "extra"):
         assert key in msg, key
+
+
+def test_numpy_closed_loop_check_runs_the_estimator_in_the_loop(tmp_path):
+    """improved.closed_loop_eval: the set-point is the estimator's output (fallback during the fill), the
+    mirrored controller torque equals the simulator's (checked inside), the oracle run scores 0 RMSE."""
+    from types import SimpleNamespace
+
+    from estimator.friction import get_surface
+    from estimator.improved import closed_loop_eval
+
+    path, *_ = _random_normalised_model(tmp_path, P=6)
+
+    def scenario(name, surfaces):
+        segs = [SimpleNamespace(friction=get_surface(s), until_time=0.3 if i < len(surfaces) - 1 else None,
+                                until_distance=None) for i, s in enumerate(surfaces)]
+        return SimpleNamespace(name=name, segments=segs, v0=8.0, vehicle=Vehicle(), step=1e-3, stop_speed=1.0,
+                               t_max=5.0, brake_torque_request=lambda c: 11000.0 if c != "none" else 3000.0)
+
+    scs = [scenario("D-S", ["dry_asphalt", "snow"]), scenario("W", ["wet_asphalt"])]
+    for c in ("pi", "smc"):
+        ours = closed_loop_eval(path, scs, c)
+        oracle = closed_loop_eval(path, scs, c, oracle=True)
+        for r, o in zip(ours, oracle):
+            assert np.isfinite(r["stopping_distance_m"]) and r["rmse_slip_opt"] > 0
+            assert o["rmse_slip_opt"] == 0.0

@@ -19,8 +19,8 @@
 #include "model.h"
 #include "network.h"
 #include "estimator_config.h"
+#include "estimator_sampling.h"
 
-#define SCHEDULE_EPS 1e-9 /* same as estimator/inversion.py: tolerance on n Ts, relative to Ts */
 
 #define WINDOW_CAPACITY ((int)(sizeof(((ModelState *)0)->window_lam) / sizeof(double)))
 
@@ -74,10 +74,6 @@ ModelStatus model_initialize(ModelInstance *inst) {
     return MODEL_OK;
 }
 
-static bool sample_due(const Variables *v, const ModelState *s, double t) {
-    return t >= s->next_index * v->sample_period - SCHEDULE_EPS * v->sample_period;
-}
-
 /* Inside the training envelope (or, without one, physically plausible)? */
 static bool pair_in_envelope(double lam, double mu) {
 #if EST_HAS_ENVELOPE
@@ -85,14 +81,6 @@ static bool pair_in_envelope(double lam, double mu) {
 #else
     return lam >= 0.0 && lam <= 1.0 && mu >= 0.0;
 #endif
-}
-
-static void restart_inversion(ModelState *s) {
-    s->have_prev = false;
-    s->have_d = false;
-    s->d = 0.0;
-    s->torque_int = 0.0;
-    s->torque_time = 0.0;
 }
 
 /* The window is full: run the network on it (oldest pair first) and set the outputs. */
@@ -122,91 +110,28 @@ static void estimate(Variables *v, ModelState *s) {
 static ModelStatus take_sample(ModelInstance *inst, double t) {
     Variables *v = model_variables(inst);
     ModelState *s = model_state(inst);
-    const double vm = v->v_meas, wm = v->omega_meas;
-    double tbar, lam;
-
-    s->next_index = floor(t / v->sample_period + SCHEDULE_EPS) + 1.0;
-    tbar = s->torque_time > 0.0 ? s->torque_int / s->torque_time : 0.0;
-
-    if (!isfinite(vm) || !isfinite(wm) || !isfinite(tbar) || vm < 0.0 || wm < 0.0 || tbar < 0.0) {
-        /* never let these values near the window; the inversion restarts from here */
-        s->n_invalid++;
-        model_log_warning(inst,
-                          "estimator inputs at t = %.6g s are not usable (v_meas = %g m/s, omega_meas = %g rad/s, "
-                          "mean brake_torque = %g N.m; expected finite values >= 0): sample dropped, "
-                          "output falls back to %g",
-                          t, vm, wm, tbar, v->fallback_slip_opt);
-        restart_inversion(s);
+    double lam = 0.0, mu = 0.0;
+    switch (invert_sample(inst, t, &lam, &mu)) {
+    case SAMPLE_INVALID:
+        return MODEL_WARNING;
+    case SAMPLE_HELD:
+    case SAMPLE_FIRST: /* slip_opt_hat and valid held: they change with the next pair */
+        return MODEL_OK;
+    case SAMPLE_PAIR:
+        break;
+    }
+    s->window_lam[s->head] = lam;
+    s->window_mu[s->head] = mu;
+    s->head = (s->head + 1) % EST_WINDOW_PAIRS;
+    if (s->fill < EST_WINDOW_PAIRS) s->fill++;
+    v->window_fill = s->fill;
+    if (s->fill < EST_WINDOW_PAIRS) {
         v->valid = false;
         v->slip_opt_hat = v->fallback_slip_opt;
-        return MODEL_WARNING;
-    }
-    if (vm < v->min_speed || vm == 0.0) return MODEL_OK; /* too slow: outputs held */
-
-    lam = (vm - v->radius * wm) / vm;
-    v->slip_meas = lam;
-    if (!s->have_prev) {
-        s->have_prev = true;
-        s->t_prev = t;
-        s->w_prev = wm;
-        s->torque_int = 0.0;
-        s->torque_time = 0.0;
-        return MODEL_OK; /* slip_opt_hat and valid held: they change with the next pair */
-    }
-    {
-        const double dt = t - s->t_prev;
-        const double raw = (wm - s->w_prev) / dt;
-        double mu;
-        if (!s->have_d) {
-            s->d = raw;
-            s->have_d = true;
-        } else {
-            s->d += dt / (v->derivative_tau + dt) * (raw - s->d);
-        }
-        mu = (v->inertia * s->d + tbar) / (v->radius * v->mass * v->g);
-        s->t_prev = t;
-        s->w_prev = wm;
-        s->torque_int = 0.0;
-        s->torque_time = 0.0;
-        v->mu_meas = mu;
-
-        s->window_lam[s->head] = lam;
-        s->window_mu[s->head] = mu;
-        s->head = (s->head + 1) % EST_WINDOW_PAIRS;
-        if (s->fill < EST_WINDOW_PAIRS) s->fill++;
-        v->window_fill = s->fill;
-        if (s->fill < EST_WINDOW_PAIRS) {
-            v->valid = false;
-            v->slip_opt_hat = v->fallback_slip_opt;
-        } else {
-            estimate(v, s);
-        }
+    } else {
+        estimate(v, s);
     }
     return MODEL_OK;
-}
-
-ModelStatus model_calculate_outputs(ModelInstance *inst) {
-    ModelState *s = model_state(inst);
-    const double t = model_time(inst);
-    if (s->fresh_point) { /* the framework's own call at a new point: inputs not set yet */
-        s->fresh_point = false;
-        return MODEL_OK;
-    }
-    if (sample_due(model_variables(inst), s, t)) return take_sample(inst, t);
-    return MODEL_OK;
-}
-
-ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
-    Variables *v = model_variables(inst);
-    ModelState *s = model_state(inst);
-    ModelStatus status = MODEL_OK;
-    s->fresh_point = false;
-    if (sample_due(v, s, t)) status = take_sample(inst, t);
-    /* the mean torque between samples: the input is held over [t, t + h] */
-    s->torque_int += v->brake_torque * h;
-    s->torque_time += h;
-    s->fresh_point = true;
-    return status;
 }
 
 const char *model_state_problem(const Variables *v, const ModelState *s) {
