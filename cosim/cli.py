@@ -103,8 +103,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_build)
 
     p = sub.add_parser("train", help="generate the dataset and train the MLP estimator")
-    p.add_argument("--config", default=None, help="TOML config (default: the paper's configuration)")
-    p.add_argument("--out", default=None, help="output ONNX path (default models/slip_mlp.onnx)")
+    p.add_argument("--config", default=None,
+                   help="TOML config (default: the paper's, estimator/configs/paper.toml; "
+                        "estimator/configs/improved.toml trains the shipped default estimator)")
+    p.add_argument("--out", default=None,
+                   help="output ONNX path (default models/paper_mlp.onnx, or models/slip_mlp.onnx for an improved config)")
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("evaluate", help="Table I: RMSE of a model on the dataset splits")

@@ -191,16 +191,41 @@ def _versions() -> dict[str, str]:
             "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__, "platform": platform.platform()}
 
 
+def _is_improved_config(config_path: str | Path) -> bool:
+    """Whether a TOML config describes the improved estimator (it has a ``[closed_loop]`` table)."""
+    import tomllib
+
+    path = Path(config_path)
+    if not path.is_file():
+        return False  # load_config reports the missing file
+    with open(path, "rb") as fh:
+        try:
+            return "closed_loop" in tomllib.load(fh)
+        except tomllib.TOMLDecodeError:
+            return False  # load_config reports the syntax error
+
+
 def train_from_config(config_path: str | Path | None = None, out_path: str | Path | None = None,
                       log: Callable[[str], None] = print) -> Path:
-    """Train from a config file (None: the paper's), write ``out_path`` (None: ``models.DEFAULT_MODEL``)
-    plus its metadata JSON; return the ONNX path. Raises if the onnxruntime/torch parity exceeds 1e-5."""
+    """Train from a config file, write ``out_path`` plus its metadata JSON; return the ONNX path.
+
+    ``config_path`` None: the paper's configuration (``configs/paper.toml``), written by default to
+    ``models.PAPER_MODEL``. A config of the improved estimator (one with a ``[closed_loop]`` table, e.g.
+    ``configs/improved.toml``) is trained by ``estimator.improved.train_improved``, by default into
+    ``models.DEFAULT_MODEL`` (the shipped default estimator). Raises if the onnxruntime/torch parity
+    exceeds 1e-5."""
     import torch  # noqa: F401  (fail early with a clear message when the extra is missing)
 
-    if out_path is None:
+    if config_path is not None and _is_improved_config(config_path):
         from models import DEFAULT_MODEL
 
-        out_path = DEFAULT_MODEL
+        from .improved import train_improved
+
+        return train_improved(config_path, out_path if out_path is not None else DEFAULT_MODEL, log=log)
+    if out_path is None:
+        from models import PAPER_MODEL
+
+        out_path = PAPER_MODEL
     out_path = Path(out_path)
     if out_path.suffix != ".onnx":
         raise ValueError(f"output path must end in .onnx, got {str(out_path)!r}")
@@ -265,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m estimator.train", description=__doc__.split("\n")[0])
     p.add_argument("--config", default=None, help="TOML config (default: estimator/configs/paper.toml)")
-    p.add_argument("--out", default=None, help="output .onnx (default: models/slip_mlp.onnx)")
+    p.add_argument("--out", default=None, help="output .onnx (default: models/paper_mlp.onnx for the paper's config, models/slip_mlp.onnx for an improved config)")
     args = p.parse_args(argv)
     train_from_config(args.config, args.out, log=lambda s: print(s, flush=True))
     return 0
