@@ -652,42 +652,12 @@ def paper_comparison(model_path: str | Path, scenarios: Sequence[Any], *, log: C
     return {"rows": rows, "markdown": text, "wins": wins}
 
 
-#: Robustness scenarios outside the paper's 15 (not used in training; scenario tables of ``cosim.scenarios``).
-ROBUSTNESS_SCENARIOS: tuple[dict[str, Any], ...] = (
-    {"name": "dry_concrete", "segments": [{"surface": "dry_concrete"}]},
-    {"name": "wet_cobblestone", "segments": [{"surface": "wet_cobblestone"}]},
-    {"name": "dry_cobblestone(peak 0.40)", "segments": [{"surface": "dry_cobblestone"}]},
-    {"name": "cube-edge B(0.3,90,0.05)-B(1.35,22,0.58)", "segments": [
-        {"burckhardt": [0.3, 90.0, 0.05], "until_time": 2.5}, {"burckhardt": [1.35, 22.0, 0.58]}]},
-    {"name": "5 segments by distance D-W-S-W-D", "segments": [
-        {"surface": "dry_asphalt", "until_distance": 80.0}, {"surface": "wet_asphalt", "until_distance": 160.0},
-        {"surface": "snow", "until_distance": 240.0}, {"surface": "wet_asphalt", "until_distance": 320.0},
-        {"surface": "dry_asphalt"}]},
-    {"name": "heavy wheel W-S-D, v0 60", "v0": 60.0, "vehicle": {"mass": 3000.0, "inertia": 1.2, "radius": 0.4},
-     "segments": [{"surface": "wet_asphalt", "until_time": 2.0}, {"surface": "snow", "until_time": 4.0},
-                  {"surface": "dry_asphalt"}]},
-    {"name": "light wheel D-S-W, v0 40", "v0": 40.0, "vehicle": {"mass": 900.0, "inertia": 0.3, "radius": 0.28},
-     "segments": [{"surface": "dry_asphalt", "until_time": 1.5}, {"surface": "snow", "until_time": 3.0},
-                  {"surface": "wet_asphalt"}]},
-    {"name": "noisy D-S-D", "sensors": {"speed_noise_std": 0.05, "wheel_speed_noise_std": 0.01, "seed": 3},
-     "segments": [{"surface": "dry_asphalt", "until_time": 2.0}, {"surface": "snow", "until_time": 4.0},
-                  {"surface": "dry_asphalt"}]},
-    {"name": "MF tyres 3 segments", "segments": [
-        {"magic_formula": {"B": 10.0, "C": 1.9, "D": 1.0, "E": 0.97}, "until_time": 2.0},
-        {"magic_formula": {"B": 5.0, "C": 2.0, "D": 0.3, "E": 1.0}, "until_time": 4.0},
-        {"magic_formula": {"B": 12.0, "C": 2.3, "D": 0.82, "E": 1.0}}]},
-)
-
-
 def main(argv: list[str] | None = None) -> int:
-    """``python -m estimator.improved train [--config FILE] [--out X.onnx]``;
-    ``python -m estimator.improved check MODEL.onnx`` (the NumPy closed-loop check on the paper's scenarios);
-    ``python -m estimator.improved fmu-check MODEL.onnx [--rls]`` (the same through the real FMUs: the model
-    exported with ``cosim.export`` and run with ``cosim.simulate``). The scenario definitions and the FMU
-    tooling come from :mod:`cosim`, imported only inside these two commands (the library part of this
-    module never imports cosim)."""
+    """``python -m estimator.improved train [--config FILE] [--out X.onnx]`` and
+    ``python -m estimator.improved ensemble MODEL.onnx ... --out X.onnx``. The checks on the paper's scenarios
+    (NumPy loop, real FMUs, robustness set) need the co-simulation and live in
+    ``benchmarks/estimator_checks.py``."""
     import argparse
-    import importlib
 
     p = argparse.ArgumentParser(prog="python -m estimator.improved")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -697,82 +667,12 @@ def main(argv: list[str] | None = None) -> int:
     t = sub.add_parser("train")
     t.add_argument("--config", default=None)
     t.add_argument("--out", default="models/candidates/improved.onnx")
-    for name in ("check", "fmu-check", "robustness-check"):
-        c = sub.add_parser(name)
-        c.add_argument("model")
-        c.add_argument("--scenarios", default="paper")
-        c.add_argument("--out", default=None, help="write the Markdown table (and a .json of the rows) here")
-        c.add_argument("--oracle-cache", default="/tmp/optislip_oracle_cache.json")
-        c.add_argument("--rls", action="store_true", help="fmu-check: also run our RLS FMU")
-        c.add_argument("--fmi", type=int, default=2)
     a = p.parse_args(argv)
     logf = lambda s: print(s, flush=True)  # noqa: E731
     if a.cmd == "train":
         train_improved(a.config, a.out, log=logf)
-        return 0
-    if a.cmd == "ensemble":
-        logf(f"wrote {ensemble_onnx(a.models, a.out)}")
-        return 0
-    scen = importlib.import_module("cosim.scenarios")
-    names = list(scen.PAPER_SCENARIOS) if a.scenarios == "paper" else a.scenarios.split(",")
-    if a.cmd == "robustness-check":
-        cosim = importlib.import_module("cosim")
-        export = importlib.import_module("cosim.export")
-        models = a.model.split(",")
-        fmus = {}
-        for m in models:
-            fmus[m] = Path(tempfile.mkdtemp(prefix="optislip_fmu_")) / "slip_estimator.fmu"
-            export.export_estimator_fmu(m, fmus[m], a.fmi, log=None)
-        ests = models + (["rls"] if a.rls else [])
-        lines = ["| Scenario | controller | oracle m | " + " | ".join(
-            f"{Path(e).stem} RMSE / gap %" for e in ests) + " |", "|---|---|---:|" + "---:|" * len(ests)]
-        for spec in ROBUSTNESS_SCENARIOS:
-            sc = scen.scenario_from_dict(dict(spec))
-            for c in ("pi", "smc"):
-                cells = []
-                od = None
-                for e in ests:
-                    m = cosim.simulate(sc, controller=c, estimator=str(fmus.get(e, e)), fmi_version=a.fmi,
-                                       oracle=od is None).metrics
-                    od = m["oracle_distance_m"] if od is None else od
-                    gap = 100.0 * (m["stopping_distance_m"] / od - 1.0) if m["stopping_distance_m"] else math.nan
-                    cells.append(f"{m['rmse_slip_opt']:.4f} / {gap:+.2f}")
-                lines.append(f"| {sc.name} | {c} | {od:.1f} | " + " | ".join(cells) + " |")
-                logf(lines[-1])
-        text = "\n".join(lines)
-        logf(text)
-        if a.out:
-            Path(a.out).write_text(text + "\n")
-        return 0
-    if a.cmd == "check":
-        res = paper_comparison(a.model, [scen.load_scenario(n) for n in names], log=logf,
-                               oracle_cache=a.oracle_cache)
-        text, rows = res["markdown"], res["rows"]
     else:
-        cosim = importlib.import_module("cosim")
-        export = importlib.import_module("cosim.export")
-        fmu = Path(tempfile.mkdtemp(prefix="optislip_fmu_")) / "slip_estimator.fmu"
-        export.export_estimator_fmu(a.model, fmu, a.fmi, log=None)
-        rows, rls, oracle = {}, {}, {}
-        t0 = time.perf_counter()
-        for n in names:
-            rows[n], rls[n] = {}, {}
-            for c in ("none", "pi", "smc"):
-                m = cosim.simulate(n, controller=c, estimator=str(fmu), fmi_version=a.fmi).metrics
-                rows[n][c] = m
-                if c != "none":
-                    oracle[f"{n}/{c}"] = m["oracle_distance_m"]
-                if a.rls:
-                    rls[n][c] = cosim.simulate(n, controller=c, estimator="rls", fmi_version=a.fmi,
-                                               oracle=False).metrics
-            logf(f"{n}: " + ", ".join(f"{c} rmse {rows[n][c]['rmse_slip_opt']:.4f} "
-                                       f"d {rows[n][c]['stopping_distance_m']:.1f}" for c in ("none", "pi", "smc"))
-                 + f"  ({time.perf_counter() - t0:.0f} s)")
-        text, _ = comparison_table(rows, oracle, rls if a.rls else None)
-        logf(text)
-    if a.out:
-        Path(a.out).write_text(text + "\n")
-        Path(a.out).with_suffix(".json").write_text(json.dumps(rows, indent=1, default=float) + "\n")
+        logf(f"wrote {ensemble_onnx(a.models, a.out)}")
     return 0
 
 
