@@ -361,6 +361,30 @@ LOG_CATEGORIES = [("logEvents", "Information about the model"),
                   ("logStatusError", "Errors (always logged)")]
 
 
+def _variable_attrs(v: dict) -> list[str]:
+    """The XML attributes of a variable common to FMI 2 ``ScalarVariable`` and FMI 3 variable elements."""
+    attrs = [f"name={quoteattr(v['name'])}", f'valueReference="{v["vr"]}"',
+             f'causality="{v["causality"]}"', f'variability="{v["variability"]}"']
+    if v["causality"] == "parameter" or (v["causality"] == "output" and "start" in v):
+        attrs.append('initial="exact"')
+    if v.get("description"):
+        attrs.append(f"description={quoteattr(v['description'])}")
+    return attrs
+
+
+def _value_attrs(v: dict) -> list[str]:
+    """start, unit, min, max: on the type element in FMI 2, on the variable element in FMI 3."""
+    attrs = []
+    if "start" in v:
+        attrs.append(f'start="{_xml_value(v["start"], v["type"])}"')
+    if v.get("unit"):
+        attrs.append(f"unit={quoteattr(v['unit'])}")
+    for bound in ("min", "max"):
+        if bound in v:
+            attrs.append(f'{bound}="{_xml_value(v[bound], v["type"])}"')
+    return attrs
+
+
 def generate_model_description(model: Model, fmi_version: int, *, identifier: str | None = None,
                                source_files: Iterable[str] = (), annotations: Mapping[str, str] | None = None,
                                description: str | None = None) -> str:
@@ -402,20 +426,8 @@ def generate_model_description(model: Model, fmi_version: int, *, identifier: st
         lines.append("  <ModelVariables>")
         elem = {"Float64": "Real", "Int32": "Integer", "Boolean": "Boolean"}
         for v in model.variables:
-            attrs = [f"name={quoteattr(v['name'])}", f'valueReference="{v["vr"]}"',
-                     f'causality="{v["causality"]}"', f'variability="{v["variability"]}"']
-            if v["causality"] == "parameter" or (v["causality"] == "output" and "start" in v):
-                attrs.append('initial="exact"')
-            if v.get("description"):
-                attrs.append(f"description={quoteattr(v['description'])}")
-            tattrs = []
-            if "start" in v:
-                tattrs.append(f'start="{_xml_value(v["start"], v["type"])}"')
-            if v.get("unit"):
-                tattrs.append(f"unit={quoteattr(v['unit'])}")
-            for bound in ("min", "max"):
-                if bound in v:
-                    tattrs.append(f'{bound}="{_xml_value(v[bound], v["type"])}"')
+            attrs = _variable_attrs(v)
+            tattrs = _value_attrs(v)
             lines.append(f"    <ScalarVariable {' '.join(attrs)}>")
             lines.append(f"      <{elem[v['type']]}{' ' if tattrs else ''}{' '.join(tattrs)}/>")
             lines.append("    </ScalarVariable>")
@@ -454,19 +466,7 @@ def generate_model_description(model: Model, fmi_version: int, *, identifier: st
         lines.append('    <Float64 name="time" valueReference="0" causality="independent" variability="continuous" '
                      'unit="s" description="Simulation time"/>')
         for v in model.variables:
-            attrs = [f"name={quoteattr(v['name'])}", f'valueReference="{v["vr"]}"',
-                     f'causality="{v["causality"]}"', f'variability="{v["variability"]}"']
-            if v["causality"] == "parameter" or (v["causality"] == "output" and "start" in v):
-                attrs.append('initial="exact"')
-            if v.get("description"):
-                attrs.append(f"description={quoteattr(v['description'])}")
-            if "start" in v:
-                attrs.append(f'start="{_xml_value(v["start"], v["type"])}"')
-            if v.get("unit"):
-                attrs.append(f"unit={quoteattr(v['unit'])}")
-            for bound in ("min", "max"):
-                if bound in v:
-                    attrs.append(f'{bound}="{_xml_value(v[bound], v["type"])}"')
+            attrs = _variable_attrs(v) + _value_attrs(v)  # FMI 3: one element per variable
             lines.append(f"    <{v['type']} {' '.join(attrs)}/>")
         lines.append("  </ModelVariables>")
         lines.append("  <ModelStructure>")

@@ -41,6 +41,19 @@ static void restart_inversion(ModelState *s) {
     s->torque_time = 0.0;
 }
 
+/* The sampling and inversion state at instantiation / reset: first sample due at t = 0. */
+static void reset_sampling(Variables *v, ModelState *s) {
+    restart_inversion(s);
+    s->next_index = 0.0;
+    s->fresh_point = false;
+    s->t_prev = 0.0;
+    s->w_prev = 0.0;
+    s->n_invalid = 0;
+    v->slip_meas = 0.0;
+    v->mu_meas = 0.0;
+    v->window_fill = 0;
+}
+
 /* The sample due at t: schedule the next one, and invert v_meas, omega_meas and the mean torque since
  * the last sample into (lambda, mu) = (*lam, *mu) when the kind is SAMPLE_PAIR. */
 static SampleKind invert_sample(ModelInstance *inst, double t, double *lam, double *mu) {

@@ -32,16 +32,7 @@ void model_reset(ModelInstance *inst) {
     ModelState *s = model_state(inst);
     Variables *v = model_variables(inst);
     int i;
-    s->next_index = 0.0;
-    s->fresh_point = false;
-    s->have_prev = false;
-    s->t_prev = 0.0;
-    s->w_prev = 0.0;
-    s->have_d = false;
-    s->d = 0.0;
-    s->torque_int = 0.0;
-    s->torque_time = 0.0;
-    s->n_invalid = 0;
+    reset_sampling(v, s);
     s->theta[0] = v->theta0_1;
     s->theta[1] = v->theta0_2;
     s->theta[2] = v->theta0_3;
@@ -55,10 +46,7 @@ void model_reset(ModelInstance *inst) {
     s->lam_hat = v->initial_slip_opt;
     s->updates = 0;
     v->slip_opt_hat = clip_output(v, s->lam_hat);
-    v->slip_meas = 0.0;
-    v->mu_meas = 0.0;
     v->valid = true;
-    v->window_fill = 0;
 }
 
 ModelStatus model_initialize(ModelInstance *inst) {

@@ -38,27 +38,15 @@ void model_reset(ModelInstance *inst) {
     ModelState *s = model_state(inst);
     Variables *v = model_variables(inst);
     int i;
-    s->next_index = 0.0;
-    s->fresh_point = false;
-    s->have_prev = false;
-    s->t_prev = 0.0;
-    s->w_prev = 0.0;
-    s->have_d = false;
-    s->d = 0.0;
-    s->torque_int = 0.0;
-    s->torque_time = 0.0;
+    reset_sampling(v, s);
     s->head = 0;
     s->fill = 0;
-    s->n_invalid = 0;
     for (i = 0; i < WINDOW_CAPACITY; i++) {
         s->window_lam[i] = 0.0;
         s->window_mu[i] = 0.0;
     }
     v->slip_opt_hat = v->fallback_slip_opt;
-    v->slip_meas = 0.0;
-    v->mu_meas = 0.0;
     v->valid = false;
-    v->window_fill = 0;
 }
 
 ModelStatus model_initialize(ModelInstance *inst) {
