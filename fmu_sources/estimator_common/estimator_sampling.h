@@ -41,6 +41,17 @@ static void restart_inversion(ModelState *s) {
     s->torque_time = 0.0;
 }
 
+/* Parameters every estimator validates at the end of initialisation (logs the problem). */
+static bool output_range_valid(ModelInstance *inst) {
+    const Variables *v = model_variables(inst);
+    if (v->slip_opt_min > v->slip_opt_max) {
+        model_log_error(inst, "slip_opt_min = %g must not exceed slip_opt_max = %g", v->slip_opt_min,
+                        v->slip_opt_max);
+        return false;
+    }
+    return true;
+}
+
 /* The sampling and inversion state at instantiation / reset: first sample due at t = 0. */
 static void reset_sampling(Variables *v, ModelState *s) {
     restart_inversion(s);

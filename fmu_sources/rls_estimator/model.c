@@ -51,11 +51,7 @@ void model_reset(ModelInstance *inst) {
 
 ModelStatus model_initialize(ModelInstance *inst) {
     Variables *v = model_variables(inst);
-    if (v->slip_opt_min > v->slip_opt_max) {
-        model_log_error(inst, "slip_opt_min = %g must not exceed slip_opt_max = %g", v->slip_opt_min,
-                        v->slip_opt_max);
-        return MODEL_ERROR;
-    }
+    if (!output_range_valid(inst)) return MODEL_ERROR;
     if (!isfinite(v->theta0_1) || !isfinite(v->theta0_2) || !isfinite(v->theta0_3)) {
         model_log_error(inst, "theta0 = (%g, %g, %g): expected finite values", v->theta0_1, v->theta0_2, v->theta0_3);
         return MODEL_ERROR;

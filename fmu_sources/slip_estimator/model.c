@@ -50,12 +50,7 @@ void model_reset(ModelInstance *inst) {
 }
 
 ModelStatus model_initialize(ModelInstance *inst) {
-    Variables *v = model_variables(inst);
-    if (v->slip_opt_min > v->slip_opt_max) {
-        model_log_error(inst, "slip_opt_min = %g must not exceed slip_opt_max = %g", v->slip_opt_min,
-                        v->slip_opt_max);
-        return MODEL_ERROR;
-    }
+    if (!output_range_valid(inst)) return MODEL_ERROR;
     model_reset(inst);
     /* the framework's calculate right after initialization must not take the t0 sample */
     model_state(inst)->fresh_point = true;
