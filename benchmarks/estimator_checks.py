@@ -1,6 +1,8 @@
 """Checks of an estimator model on braking scenarios (issue 7 measurements; prints tables, asserts nothing).
 
 ``check MODEL.onnx``: the NumPy reference loop with the estimator in the loop, on the paper's scenarios;
+``random-check MODEL.onnx[,MODEL2...] [--rls] [--n 40] [--seed 2026]``: seeded random scenarios no training
+run used (generator: :func:`random_scenarios`), summarised as RMSE and stopping-distance gap to the oracle;
 ``fmu-check MODEL.onnx [--rls]``: the same through the real FMUs (the model exported with ``cosim.export``,
 run with ``cosim.simulate``), beside the paper's Tables II/III; ``robustness-check MODEL.onnx[,MODEL2...] [--rls]``:
 scenarios never used in training (other surfaces, vehicles, noise, distance switches, Magic Formula).
@@ -16,7 +18,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -52,6 +54,109 @@ ROBUSTNESS_SCENARIOS: tuple[dict[str, Any], ...] = (
 )
 
 
+def random_scenarios(n: int, seed: int) -> list[dict[str, Any]]:
+    """``n`` random scenario tables, drawn afresh from ``seed`` (a stream no training run uses).
+
+    - runway: 1-4 segments, switching after 0.7-3 s or 30-150 m each (half the scenarios by distance);
+    - surfaces: Burckhardt (c1, c2, c3) uniform in the paper's friction cube, a quarter of them with one
+      coefficient on the cube's edge, kept if plausible (mu(1) >= 0.05, peak mu* >= 0.1) with lambda* in
+      [0.03, 0.35] (the estimator's clamp range with margin); or, in a fifth of the scenarios, Magic-Formula
+      tyres (B 6-14, C 1.5-2.2, D 0.2-1.2, E 0.8-1) with lambda* in the same range;
+    - vehicle: mass 800-3000 kg (log-uniform), radius 0.25-0.5 m, inertia such that the slip loop's gain
+      r^2 M / J lies within 0.5-2x the paper vehicle's (the controller's default gains are tuned for that
+      vehicle; outside this band the oracle itself oscillates, which says nothing about the estimator);
+    - v0 30-90 m/s; sensor noise (v <= 0.05 m/s, omega <= 0.02 rad/s) in 30 % of the scenarios.
+    """
+    import numpy as np
+
+    from estimator.friction import Burckhardt, MagicFormula
+    from estimator.reference import Vehicle
+
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x6F70]))
+    cube = ((0.15, 1.40), (20.0, 100.0), (0.05, 0.60))
+    paper = Vehicle()
+    paper_gain = paper.radius ** 2 * paper.mass / paper.inertia
+
+    def burckhardt() -> dict[str, Any]:
+        while True:
+            c = [float(rng.uniform(lo, hi)) for lo, hi in cube]
+            if rng.random() < 0.25:
+                k = int(rng.integers(3))
+                c[k] = cube[k][int(rng.integers(2))]
+            f = Burckhardt(*c)
+            lam, mu = f.peak()
+            if 0.03 <= lam <= 0.35 and mu >= 0.1 and float(f.mu(1.0)) >= 0.05:
+                return {"burckhardt": c}
+
+    def magic_formula() -> dict[str, Any]:
+        while True:
+            b = {"B": float(rng.uniform(6, 14)), "C": float(rng.uniform(1.5, 2.2)),
+                 "D": float(rng.uniform(0.2, 1.2)), "E": float(rng.uniform(0.8, 1.0))}
+            lam, _ = MagicFormula(**b).peak()
+            if 0.03 <= lam <= 0.35:
+                return {"magic_formula": b}
+
+    out = []
+    for k in range(n):
+        surface = magic_formula if rng.random() < 0.2 else burckhardt
+        by_distance = rng.random() < 0.5
+        segments, end = [], 0.0
+        n_seg = int(rng.integers(1, 5))
+        for i in range(n_seg):
+            seg = surface()
+            if i < n_seg - 1:
+                end += float(rng.uniform(30, 150) if by_distance else rng.uniform(0.7, 3.0))
+                seg["until_distance" if by_distance else "until_time"] = end
+            segments.append(seg)
+        mass = float(np.exp(rng.uniform(np.log(800.0), np.log(3000.0))))
+        radius = float(rng.uniform(0.25, 0.5))
+        inertia = radius ** 2 * mass / (paper_gain * float(np.exp(rng.uniform(np.log(0.5), np.log(2.0)))))
+        sc: dict[str, Any] = {"name": f"random{k}", "v0": float(rng.uniform(30, 90)), "segments": segments,
+                              "vehicle": {"mass": mass, "inertia": inertia, "radius": radius}}
+        if rng.random() < 0.3:
+            sc["sensors"] = {"speed_noise_std": float(rng.uniform(0, 0.05)),
+                             "wheel_speed_noise_std": float(rng.uniform(0, 0.02)), "seed": k}
+        out.append(sc)
+    return out
+
+
+def random_check(models: list[str], *, rls: bool, n: int, seed: int, fmi: int, log: Callable[[str], None]) -> str:
+    """Every model (and our RLS) on :func:`random_scenarios` with PI and SMC; per-run lines, then a summary
+    table: mean RMSE of lambda*, mean / 90th percentile / max stopping-distance gap to the oracle, runs > 1 %."""
+    import numpy as np
+
+    fmus: dict[str, str] = {}
+    for m in models:
+        path = Path(tempfile.mkdtemp(prefix="optislip_fmu_")) / "slip_estimator.fmu"
+        export.export_estimator_fmu(m, path, fmi, log=None)
+        fmus[m] = str(path)
+    ests = models + (["rls"] if rls else [])
+    res: dict[str, list[tuple[float, float]]] = {e: [] for e in ests}
+    t0 = time.perf_counter()
+    for spec in random_scenarios(n, seed):
+        sc = scen.scenario_from_dict(spec)
+        for c in ("pi", "smc"):
+            od = None
+            cells = []
+            for e in ests:
+                m = cosim.simulate(sc, controller=c, estimator=fmus.get(e, e), fmi_version=fmi,
+                                   oracle=od is None).metrics
+                od = m["oracle_distance_m"] if od is None else od
+                d = m["stopping_distance_m"]
+                gap = 100.0 * (d / od - 1.0) if d is not None and od else math.inf  # inf: did not stop
+                res[e].append((m["rmse_slip_opt"], gap))
+                cells.append(f"{m['rmse_slip_opt']:.4f} / {gap:+.2f} %")
+            log(f"{sc.name} ({len(sc.segments)} segments) {c}: " + " | ".join(cells)
+                + f"  ({time.perf_counter() - t0:.0f} s)")
+    lines = [f"Random scenarios: {n} x (PI, SMC), seed {seed}", "",
+             "| estimator | RMSE mean | gap mean % | gap p90 % | gap max % | runs > 1 % |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for e in ests:
+        r = np.array(res[e])
+        lines.append(f"| {Path(e).stem} | {r[:, 0].mean():.4f} | {r[:, 1].mean():+.3f} | "
+                     f"{np.percentile(r[:, 1], 90):+.3f} | {r[:, 1].max():+.2f} | {(r[:, 1] > 1.0).sum()} / {len(r)} |")
+    return "\n".join(lines)
+
 
 def main(argv: list[str] | None = None) -> int:
     """Run one of the checks (see the module docstring)."""
@@ -59,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="benchmarks/estimator_checks.py", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
-    for name in ("check", "fmu-check", "robustness-check"):
+    for name in ("check", "fmu-check", "robustness-check", "random-check"):
         c = sub.add_parser(name)
         c.add_argument("model")
         c.add_argument("--scenarios", default="paper")
@@ -67,9 +172,17 @@ def main(argv: list[str] | None = None) -> int:
         c.add_argument("--oracle-cache", default="/tmp/optislip_oracle_cache.json")
         c.add_argument("--rls", action="store_true", help="fmu-check: also run our RLS FMU")
         c.add_argument("--fmi", type=int, default=2)
+        c.add_argument("--n", type=int, default=40, help="random-check: number of scenarios")
+        c.add_argument("--seed", type=int, default=2026, help="random-check: generator seed")
     a = p.parse_args(argv)
     logf = lambda s: print(s, flush=True)  # noqa: E731
     names = list(scen.PAPER_SCENARIOS) if a.scenarios == "paper" else a.scenarios.split(",")
+    if a.cmd == "random-check":
+        text = random_check(a.model.split(","), rls=a.rls, n=a.n, seed=a.seed, fmi=a.fmi, log=logf)
+        logf(text)
+        if a.out:
+            Path(a.out).write_text(text + "\n")
+        return 0
     if a.cmd == "robustness-check":
         models = a.model.split(",")
         fmus = {}

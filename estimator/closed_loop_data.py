@@ -57,6 +57,9 @@ class ClosedLoopConfig:
     dense_span: int = 80               # pairs after brake onset and after each switch cut with stride 1
     min_speed: float = 3.0             # the estimator's min_speed
     fallback_slip_opt: float = 0.1     # set-point while the estimator's window fills
+    min_window_pairs: int = 0          # > 0: also partial windows at brake onset (k = this .. P-1 pairs, padded
+                                       # with the oldest pair) for a model that estimates before its window is
+                                       # full; the fallback then holds only until k pairs. 0: full windows only
     # surfaces
     c1: tuple[float, float] = (0.10, 1.50)
     c2: tuple[float, float] = (15.0, 120.0)
@@ -129,8 +132,9 @@ class ClosedLoopConfig:
                     problems.append(f"{key} = {list(value)!r}: expected [low, high] with low <= high")
                     continue
             elif isinstance(default, int):
-                if not (isinstance(value, int) and not isinstance(value, bool)) or value < (0 if key == "seed" else 1):
-                    problems.append(f"{key} = {value!r}: expected an integer >= {0 if key == 'seed' else 1}")
+                low = 0 if key in ("seed", "min_window_pairs") else 1
+                if not (isinstance(value, int) and not isinstance(value, bool)) or value < low:
+                    problems.append(f"{key} = {value!r}: expected an integer >= {low}")
                     continue
             else:
                 if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
@@ -162,7 +166,14 @@ class ClosedLoopConfig:
             out.append("c2, mass, inertia, radius and v0 ranges must be > 0")
         if self.step <= 0 or self.t_max <= 0:
             out.append("step and t_max must be > 0")
+        if self.min_window_pairs > self.window:
+            out.append(f"min_window_pairs = {self.min_window_pairs} exceeds window = {self.window}")
         return out
+
+    @property
+    def first_estimate_pairs(self) -> int:
+        """Pairs the estimator needs before its first estimate (``min_window_pairs``, or P when 0)."""
+        return self.min_window_pairs or self.window
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -288,7 +299,8 @@ def invert_batch(v_meas: np.ndarray, omega_meas: np.ndarray, brake_torque: np.nd
 
 class BatchEstimator:
     """B estimator FMUs at once (FMU semantics with sample period = communication step, derivative_tau = 0):
-    inversion, window of P pairs, fallback until full, clip, envelope check of the model's metadata."""
+    inversion, window of P pairs, fallback until the model's minimum fill (partial windows padded with their
+    oldest pair), clip, envelope check of the model's metadata."""
 
     def __init__(self, model_path: str | Path, B: int, vehicle: Vehicle, step: float, *, min_speed: float = 3.0,
                  fallback: float = 0.1, lo: float = 0.02, hi: float = 0.4):
@@ -296,6 +308,7 @@ class BatchEstimator:
 
         self.model = OnnxSlipModel(model_path)
         self.P = self.model.window
+        self.min_pairs = self.model.min_window_pairs
         self.B, self.veh, self.h = B, vehicle, step
         self.min_speed, self.fallback, self.lo, self.hi = min_speed, fallback, lo, hi
         meta = Path(model_path).with_suffix(".json")
@@ -328,13 +341,19 @@ class BatchEstimator:
             l0, l1, m0, m1 = self.env
             self.inside[idx, -1] = (lam[idx] >= l0) & (lam[idx] <= l1) & (mu[idx] >= m0) & (mu[idx] <= m1)
             self.fill[idx] = np.minimum(self.fill[idx] + 1, self.P)
-            full = idx[self.fill[idx] == self.P]
+            full = idx[self.fill[idx] >= self.min_pairs]
             if full.size:
-                y = self.model.predict(self.win[full].reshape(full.size, -1)).astype(np.float64)
+                x = self.win[full].copy()
+                inside = self.inside[full].copy()
+                for r in np.flatnonzero(self.fill[full] < self.P):  # partial: pad with the oldest pair
+                    k = self.P - int(self.fill[full[r]])
+                    x[r, :k] = x[r, k]
+                    inside[r, :k] = inside[r, k]
+                y = self.model.predict(x.reshape(full.size, -1)).astype(np.float64)
                 y = np.where(np.isfinite(y), np.clip(y, self.lo, self.hi), self.fallback)
-                y = np.where(self.inside[full].all(axis=1), y, self.fallback)
+                y = np.where(inside.all(axis=1), y, self.fallback)
                 self.hat[full] = y
-            notfull = idx[self.fill[idx] < self.P]
+            notfull = idx[self.fill[idx] < self.min_pairs]
             self.hat[notfull] = self.fallback
         self.hat[invalid] = self.fallback
         # Restart after an invalid sample; a usable sample becomes the previous one; slow: nothing changes.
@@ -454,7 +473,7 @@ def simulate_runs(rng: np.random.Generator, cfg: ClosedLoopConfig, controller: s
         ref = ref + dither_amp * np.sin(2 * np.pi * dither_f * t)
         jit[:] = jit_a * jit + np.sqrt(1.0 - jit_a ** 2) * jit_std * rng.standard_normal(n)
         ref = ref + jit
-        ref = np.where(fallback & (t < (P + 1) * cfg.step), cfg.fallback_slip_opt, ref)
+        ref = np.where(fallback & (t < (cfg.first_estimate_pairs + 1) * cfg.step), cfg.fallback_slip_opt, ref)
         return np.clip(ref, 0.01, 0.6)
 
     v0 = rng.uniform(*cfg.v0, n)
@@ -517,7 +536,8 @@ def windows_from_runs(out: dict[str, Any], cfg: ClosedLoopConfig, vehicle: Vehic
                       curve_offset: int = 0) -> WindowSet:
     """Windows of P consecutive pairs of every run of :func:`simulate_runs`, labelled with lambda* of the
     surface in force at the newest pair: stride 1 over the first ``dense_span`` windows after brake onset and
-    after each surface switch, ``stride`` elsewhere (random phase)."""
+    after each surface switch, ``stride`` elsewhere (random phase); with ``min_window_pairs`` also the
+    partial windows of the first k = min_window_pairs .. P-1 pairs, padded with the oldest pair."""
     P = cfg.window
     inv = invert_batch(out["v_meas"], out["omega_meas"], out["brake_torque"], out["n_rows"], vehicle=vehicle,
                        step=cfg.step, min_speed=cfg.min_speed)
@@ -537,7 +557,9 @@ def windows_from_runs(out: dict[str, Any], cfg: ClosedLoopConfig, vehicle: Vehic
         for s in switch:
             keep |= (ends >= s) & (ends < s + cfg.dense_span)
         ends = ends[keep]
-        idx = ends[:, None] - (P - 1) + np.arange(P)[None, :]
+        if cfg.min_window_pairs:  # partial windows at brake onset, padded with their oldest pair (pair 0)
+            ends = np.concatenate([np.arange(cfg.min_window_pairs - 1, P - 1), ends])
+        idx = np.maximum(ends[:, None] - (P - 1) + np.arange(P)[None, :], 0)
         x = np.empty((ends.size, 2 * P), dtype=np.float32)
         x[:, 0::2] = lam[idx]
         x[:, 1::2] = mu[idx]

@@ -59,7 +59,8 @@ _TRAIN_KEYS = {"seed": int, "optimizer": str, "lr": float, "epochs": int, "batch
                "undershoot_weight": float, "closed_loop_weight": float, "weight_decay": float, "threads": int,
                "validation_seed": int, "validation_runs": int}
 _TOP_KEYS = {"paper", "closed_loop", "model", "training", "dagger"}
-_DAGGER_KEYS = ("policy", "runs", "share", "seed")
+REPO_ROOT = Path(__file__).resolve().parent.parent
+_DAGGER_KEYS = ("policy", "runs", "share", "seed", "t_max")
 
 
 def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
@@ -130,9 +131,21 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
         if not pols or not all(isinstance(x, str) for x in pols):
             problems.append(f"dagger.policy = {pol!r}: expected \"self\", an ONNX path or a list of paths")
         else:
+            # a relative policy path is taken from the working directory, else from the repository root
+            pols = [x if x == "self" or Path(x).is_file() or Path(x).is_absolute() else str(REPO_ROOT / x)
+                    for x in pols]
+            dagger["policy"] = pols if isinstance(pol, list) else pols[0]
             for x in pols:
                 if x != "self" and not Path(x).is_file():
                     problems.append(f"dagger.policy = {x!r}: no such ONNX file")
+            # horizon of the on-policy runs: one number, or one per policy (a drift that builds up over
+            # seconds of closed loop is only seen by runs that long); default the closed-loop runs' t_max
+            tm = dagger.get("t_max")
+            tms = tm if isinstance(tm, list) else [tm] * len(pols)
+            if tm is not None and (len(tms) != len(pols) or not all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in tms)):
+                problems.append(f"dagger.t_max = {tm!r}: expected a time > 0 s, or a list of {len(pols)} "
+                                f"(one per policy)")
     if problems:
         raise ValueError(f"invalid improved-estimator configuration {str(path)!r}:\n  - " + "\n  - ".join(problems))
     return {"source": str(path), "paper_config": str(paper_cfg_path), "paper": pcfg, "closed_loop": cl,
@@ -144,8 +157,9 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
 
 
 def normalised_mlp_onnx(weights, biases, activation: str, window: int, mean: np.ndarray, std: np.ndarray,
-                        doc: str = ""):
-    """``(x - mean) / std`` (constant Sub and Div nodes, shape [1, 2P]) in front of the Gemm MLP."""
+                        doc: str = "", min_window_pairs: int | None = None):
+    """``(x - mean) / std`` (constant Sub and Div nodes, shape [1, 2P]) in front of the Gemm MLP; a model
+    trained on partial windows declares its minimum fill as the ``min_window_pairs`` metadata property."""
     import onnx
     from onnx import helper, numpy_helper
 
@@ -162,6 +176,9 @@ def normalised_mlp_onnx(weights, biases, activation: str, window: int, mean: np.
     g.node.extend(nodes)
     g.initializer.extend([numpy_helper.from_array(mean.reshape(1, -1).astype(np.float32), "input_mean"),
                           numpy_helper.from_array(std.reshape(1, -1).astype(np.float32), "input_std")])
+    if min_window_pairs is not None and min_window_pairs < window:
+        prop = core.metadata_props.add()
+        prop.key, prop.value = "min_window_pairs", str(int(min_window_pairs))
     onnx.checker.check_model(core)
     return core
 
@@ -237,6 +254,14 @@ def ensemble_onnx(paths: Sequence[str | Path], out_path: str | Path) -> Path:
     model = mlp_to_onnx([w.astype(np.float32) for w in W], [b.astype(np.float32) for b in B], acts.pop(), P,
                         doc=f"optislip ensemble (mean) of {k} optimal-slip MLPs: "
                             + ", ".join(Path(p).name for p in paths))
+    # the mean is only defined once every member estimates: the largest minimum window fill
+    from .onnx_model import min_window_pairs
+
+    min_pairs = max(min_window_pairs({q.key: q.value for q in onnx.load(str(p)).metadata_props}, P, p)
+                    for p in paths)
+    if min_pairs < P:
+        prop = model.metadata_props.add()
+        prop.key, prop.value = "min_window_pairs", str(min_pairs)
     onnx.save(model, str(out_path))
     metas = [json.loads(Path(p).with_suffix(".json").read_text()) for p in paths]
     rng = {"lambda": [min(m["training_input_ranges"]["lambda"][0] for m in metas),
@@ -245,6 +270,7 @@ def ensemble_onnx(paths: Sequence[str | Path], out_path: str | Path) -> Path:
                   max(m["training_input_ranges"]["mu"][1] for m in metas)]}
     meta = {k_: metas[0][k_] for k_ in ("format", "input", "output", "config", "dataset_seed") if k_ in metas[0]}
     meta["input"] = {k_: v for k_, v in meta["input"].items() if k_ != "normalisation"}
+    meta["input"]["min_window_pairs"] = min_pairs
     meta.update({"onnx_file": out_path.name, "onnx_sha256": sha256_file(out_path), "training_input_ranges": rng,
                  "ensemble_members": [{"path": str(p), "sha256": sha256_file(p),
                                        "metrics": m.get("metrics", {}).get("rmse")} for p, m in zip(paths, metas)],
@@ -283,7 +309,10 @@ def cached_closed_loop_windows(cfg: ClosedLoopConfig, log: Callable[[str], None]
     from dataclasses import asdict
 
     pol = "" if policy is None else sha256_file(policy) + f"/{policy_share}"
-    key = hashlib.sha256((json.dumps(asdict(cfg), sort_keys=True, default=list) + GENERATOR_VERSION + pol)
+    fields_ = asdict(cfg)
+    if not fields_["min_window_pairs"]:  # added later: its default keeps the keys of earlier caches
+        del fields_["min_window_pairs"]
+    key = hashlib.sha256((json.dumps(fields_, sort_keys=True, default=list) + GENERATOR_VERSION + pol)
                          .encode()).hexdigest()[:20]
     root = Path(os.environ.get("OPTISLIP_DATA_CACHE", Path.home() / ".cache" / "optislip_data" / "windows"))
     path = root / f"closed_loop_{key}.npz"
@@ -345,7 +374,10 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
                                      data, policies=list(policy_path))
             policy_path.append(str(pol))
             # Policy i: seed + i, so that adding a policy to the list keeps the earlier windows (and cache).
-            extra = cached_closed_loop_windows(replace(cfg["closed_loop"], seed=dg["seed"] + i, runs=dg["runs"]),
+            tm = dg.get("t_max")
+            tm = (tm[i] if isinstance(tm, list) else tm) if tm is not None else cfg["closed_loop"].t_max
+            extra = cached_closed_loop_windows(replace(cfg["closed_loop"], seed=dg["seed"] + i, runs=dg["runs"],
+                                                       t_max=float(tm)),
                                                log, policy=pol, policy_share=dg["share"])
             log(f"on-policy windows (policy {pol}): {len(extra)}")
             extras.append(extra)
@@ -435,7 +467,8 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
 
         model = normalised_mlp_onnx(weights, biases, cfg["model"]["activation"], P, mean, std,
                                     doc=f"optislip improved optimal-slip MLP (issue 7), P = {P}, input x = "
-                                        "(lam_1, mu_1, ..., lam_P, mu_P), normalised inside the graph")
+                                        "(lam_1, mu_1, ..., lam_P, mu_P), normalised inside the graph",
+                                    min_window_pairs=cfg["closed_loop"].first_estimate_pairs)
         onnx.save(model, str(tmp))
 
         class _Wrapped(nn.Module):
@@ -468,6 +501,7 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
         "onnx_file": out_path.name,
         "onnx_sha256": sha256_file(out_path),
         "input": {"name": INPUT_NAME, "shape": ["N", 2 * P], "dtype": "float32", "window_pairs": P,
+                  "min_window_pairs": cfg["closed_loop"].first_estimate_pairs,
                   "order": ["lambda", "mu"],
                   "layout": "interleaved: x = (lambda_1, mu_1, lambda_2, mu_2, ..., lambda_P, mu_P), oldest first",
                   "normalisation": {"mean_lambda": float(mean[0]), "std_lambda": float(std[0]),

@@ -103,6 +103,28 @@ def check_window(path: str | Path, window: int) -> None:
         )
 
 
+def min_window_pairs(props: dict[str, str], window: int, path: str | Path = "<model>") -> int:
+    """The fewest pairs the model estimates from: its ``min_window_pairs`` metadata property (a model trained
+    on partial windows at brake onset, the missing old positions holding the oldest pair), else P."""
+    if "min_window_pairs" not in props:
+        return window
+    raw = str(props["min_window_pairs"]).strip()
+    if not (raw.isdigit() and 1 <= int(raw) <= window):
+        raise ValueError(f"ONNX model {str(path)!r} declares min_window_pairs = {raw!r}; expected an integer "
+                         f"in 1 .. P = {window}")
+    return int(raw)
+
+
+def pad_partial_window(pairs: np.ndarray, window: int) -> np.ndarray:
+    """``pairs`` (k, 2), oldest first, 1 <= k <= P, as a full window (P, 2): the P - k missing old positions
+    hold copies of the oldest pair (what the estimator FMU feeds its network before the window is full)."""
+    pairs = np.asarray(pairs)
+    k = pairs.shape[0]
+    if not 1 <= k <= window:
+        raise ValueError(f"a partial window needs 1 .. {window} pairs, got {k}")
+    return np.concatenate([np.repeat(pairs[:1], window - k, axis=0), pairs])
+
+
 class OnnxSlipModel:
     """An estimator ONNX file on onnxruntime (single-threaded CPU session)."""
 
@@ -119,6 +141,8 @@ class OnnxSlipModel:
         opts.inter_op_num_threads = 1
         self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
         self.input_name = self.session.get_inputs()[0].name
+        self.min_window_pairs = min_window_pairs(self.session.get_modelmeta().custom_metadata_map, self.window,
+                                                 self.path)
 
     def predict(self, x: np.ndarray, batch: int = 65536) -> np.ndarray:
         """lambda* for each row of ``x`` (N, 2P), as a float32 vector (N,)."""

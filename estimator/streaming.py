@@ -33,7 +33,7 @@ from typing import Optional
 import numpy as np
 
 from .inversion import InversionSample, ModelInversion
-from .onnx_model import OnnxSlipModel
+from .onnx_model import OnnxSlipModel, pad_partial_window
 from .reference import Vehicle
 
 
@@ -157,8 +157,9 @@ class StreamingEstimator:
 class MLPEstimator(StreamingEstimator):
     """The paper's estimator: the last P pairs (oldest first, interleaved lambda, mu) through the ONNX MLP.
 
-    Before P pairs have arrived the output is ``fallback_slip_opt``; from then on it is recomputed at every
-    pair. ``model_path`` defaults to ``models.DEFAULT_MODEL``; P is the model's input width / 2.
+    Before the model's ``min_window_pairs`` pairs (P unless it was trained on partial windows; a partial window
+    is padded as :func:`pad_partial_window`) have arrived the output is ``fallback_slip_opt``; from then on it
+    is recomputed at every pair. ``model_path`` defaults to ``models.DEFAULT_MODEL``; P is the model's input width / 2.
     """
 
     def __init__(self, model_path: str | Path | None = None, vehicle: Vehicle = Vehicle(), **kwargs):
@@ -187,8 +188,8 @@ class MLPEstimator(StreamingEstimator):
 
     def _pair(self, lam: float, mu: float, t: float) -> None:
         self._pairs.append((lam, mu))
-        if not self.window_full:
+        if len(self._pairs) < self.model.min_window_pairs:
             self.slip_opt_hat = self.fallback_slip_opt
             return
-        self._x[0, :] = np.asarray(self._pairs, dtype=np.float32).reshape(-1)
+        self._x[0, :] = pad_partial_window(np.asarray(self._pairs), self.window).astype(np.float32).reshape(-1)
         self.slip_opt_hat = self.clip(float(self.model.predict(self._x)[0]))

@@ -113,7 +113,7 @@ def test_config_errors_name_every_bad_key():
     assert ClosedLoopConfig.from_dict({"runs": 5}).runs == 5
 
 
-def _random_normalised_model(tmp_path, P=6, hidden=(16, 8), seed=0):
+def _random_normalised_model(tmp_path, P=6, hidden=(16, 8), seed=0, min_window_pairs=None):
     from estimator.improved import normalised_mlp_onnx
 
     rng = np.random.default_rng(seed)
@@ -125,7 +125,7 @@ def _random_normalised_model(tmp_path, P=6, hidden=(16, 8), seed=0):
     import onnx
 
     path = tmp_path / "norm.onnx"
-    onnx.save(normalised_mlp_onnx(W, b, "relu", P, mean, std), str(path))
+    onnx.save(normalised_mlp_onnx(W, b, "relu", P, mean, std, min_window_pairs=min_window_pairs), str(path))
     return path, W, b, mean, std
 
 
@@ -149,14 +149,16 @@ def test_normalised_onnx_matches_numpy_and_is_exportable(tmp_path):
     assert validate_model(model) == []
 
 
-def test_batch_estimator_equals_the_streaming_estimator(tmp_path):
+@pytest.mark.parametrize("min_pairs", [None, 2])
+def test_batch_estimator_equals_the_streaming_estimator(tmp_path, min_pairs):
     """The in-loop estimator of the fast check (improved.BatchEstimator) gives the outputs of the streaming
-    reference (estimator.streaming.MLPEstimator) on the same signals."""
+    reference (estimator.streaming.MLPEstimator) on the same signals, also for a model that estimates from
+    a partial window (min_window_pairs)."""
     from estimator.improved import BatchEstimator
     from estimator.streaming import MLPEstimator
 
     P = 6
-    path, *_ = _random_normalised_model(tmp_path, P=P)
+    path, *_ = _random_normalised_model(tmp_path, P=P, min_window_pairs=min_pairs)
     cfg = replace(SMALL, window=P, noise_share=0.0, min_mu_at_1_ratio=0.3, v0=(20.0, 40.0))
     veh = Vehicle()
     out = simulate_runs(np.random.default_rng(5), cfg, "smc", 4, veh)
@@ -171,6 +173,37 @@ def test_batch_estimator_equals_the_streaming_estimator(tmp_path):
                                                  out["brake_torque"][:n, b])
         np.testing.assert_allclose(batch_hat[:n, b], ref["slip_opt_hat"], rtol=0, atol=1e-6)
         assert np.any(ref["slip_opt_hat"] != 0.1)   # the model's own output was reached, not only the fallback
+        first = int(np.flatnonzero(ref["window_fill"] >= (min_pairs or P))[0])
+        assert ref["window_fill"][first] == (min_pairs or P) and ref["slip_opt_hat"][first] != 0.1
+
+
+def test_partial_onset_windows_are_padded_with_the_oldest_pair(noisy_runs):
+    """min_window_pairs = k adds, per run, the windows of its first k .. P-1 pairs, the missing old positions
+    holding pair 0 (what the FMU feeds its network), labelled like any window; full windows are unchanged."""
+    cfg, veh, outs = noisy_runs
+    k = 3
+    P = cfg.window
+    part = replace(cfg, min_window_pairs=k)
+    full = windows_from_runs(outs[1], cfg, veh, np.random.default_rng(0))
+    with_partial = windows_from_runs(outs[1], part, veh, np.random.default_rng(0))
+    runs = np.unique(full.curve)
+    assert len(with_partial) == len(full) + (P - k) * runs.size
+    for c in runs:
+        mine = with_partial.x[with_partial.curve == c]
+        onset = mine[: P - k].reshape(P - k, P, 2)
+        first_full = mine[P - k].reshape(P, 2)
+        for j, w in enumerate(onset):     # j + k pairs: pairs 0 .. j+k-1 at the end, pair 0 repeated before
+            n_real = j + k
+            np.testing.assert_array_equal(w[P - n_real:], first_full[:n_real])
+            np.testing.assert_array_equal(w[:P - n_real], np.repeat(first_full[:1], P - n_real, axis=0))
+        np.testing.assert_array_equal(mine[P - k:], full.x[full.curve == c])
+
+
+def test_min_window_pairs_must_fit_the_window():
+    with pytest.raises(ValueError, match="min_window_pairs = 60 exceeds window = 50"):
+        ClosedLoopConfig.from_dict({"min_window_pairs": 60})
+    assert ClosedLoopConfig.from_dict({"min_window_pairs": 0}).first_estimate_pairs == 50
+    assert ClosedLoopConfig.from_dict({"min_window_pairs": 10}).first_estimate_pairs == 10
 
 
 def test_on_policy_runs_use_the_estimator_in_the_loop(tmp_path):
@@ -216,6 +249,20 @@ def test_improved_config_errors_name_every_bad_key(tmp_path):
     msg = str(exc.value)
     for key in ("runz", "training.lr", "training.foo", "model.activation", "dagger.policy", "extra"):
         assert key in msg, key
+
+
+@pytest.mark.parametrize("t_max, ok", [("8.0", True), ("[3.0, 8.0]", True), ("[3.0]", False), ("-1.0", False),
+                                       ("[3.0, true]", False)])
+def test_dagger_horizon_is_one_time_or_one_per_policy(tmp_path, t_max, ok):
+    from estimator.improved import load_improved_config
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[dagger]\npolicy = ["self", "self"]\nt_max = {t_max}\n')
+    if ok:
+        assert load_improved_config(cfg)["dagger"]["t_max"] is not None
+    else:
+        with pytest.raises(ValueError, match=r"dagger\.t_max"):
+            load_improved_config(cfg)
 
 
 def test_numpy_closed_loop_check_runs_the_estimator_in_the_loop(tmp_path):

@@ -511,3 +511,68 @@ def test_shipped_model_parity_on_10000_random_windows(tmp_path, version):
     diff = np.abs(out["slip_opt_hat"][full][inside] - expected[inside])
     print(f"shipped model, FMI {version}: {inside.sum()} random windows, max |FMU - onnxruntime| = {diff.max():.2e}")
     assert diff.max() <= 1e-5
+
+
+# ---------------------------------------------------------------------------------- partial windows at onset
+
+
+def partial_window_mlp(path: Path, window: int, min_pairs: int) -> Path:
+    """A random paper-shaped MLP declaring ``min_window_pairs`` (estimates from a partial window)."""
+    import onnx
+
+    random_paper_mlp(path, seed=7, window=window)
+    model = onnx.load(str(path))
+    prop = model.metadata_props.add()
+    prop.key, prop.value = "min_window_pairs", str(min_pairs)
+    onnx.save(model, str(path))
+    path.with_suffix(".json").unlink()  # the SHA in it no longer matches; the ONNX property is what counts
+    return path
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_partial_window_estimates_equal_onnxruntime_on_padded_windows(tmp_path, version):
+    """A model with min_window_pairs = k estimates from k pairs on; until the window is full its missing old
+    positions hold the oldest pair. FMU = onnxruntime on windows padded in Python = the streaming estimator."""
+    from cosim.export import export_estimator_fmu
+    from estimator.onnx_model import pad_partial_window
+    from estimator.streaming import MLPEstimator
+
+    Pw, k = 12, 4
+    model = partial_window_mlp(tmp_path / "partial.onnx", Pw, k)
+    fmu_path = export_estimator_fmu(model, tmp_path / f"partial{version}.fmu", version, log=None)
+    rng = np.random.default_rng(11)
+    n = 40
+    lam, mu = rng.uniform(0.0, 1.0, n), rng.uniform(0.01, 1.3, n)
+    t, v, w, tw = signals_for_pairs(lam, mu)
+    fmu = FmuDriver(fmu_path, unzip(fmu_path, tmp_path / f"u{version}"), {"inertia": 1e-6, **WIDE})
+    out = fmu.run(t, v, w, tw)
+    fmu.close()
+    pairs = np.stack([lam[1:], mu[1:]], axis=1)   # pair j arrives at point j + 1
+    windows = np.stack([pad_partial_window(pairs[max(0, j - Pw + 1):j + 1], Pw).reshape(-1)
+                        for j in range(n - 1)])
+    expected = ort_predict(model, windows)
+    fill = out["window_fill"][1:]
+    np.testing.assert_array_equal(fill, np.minimum(np.arange(1, n), Pw))
+    est = fill >= k
+    np.testing.assert_array_equal(out["valid"][1:], est)
+    assert np.all(out["slip_opt_hat"][1:][~est] == 0.1) and out["slip_opt_hat"][0] == 0.1
+    assert np.abs(out["slip_opt_hat"][1:][est] - expected[est]).max() <= 1e-5
+    assert np.any(est & (fill < Pw))   # partial windows were exercised
+    py = MLPEstimator(model, Vehicle(inertia=1e-6), **WIDE).run_signals(t, v, w, tw)
+    np.testing.assert_allclose(out["slip_opt_hat"], py["slip_opt_hat"], rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("bad", ["0", "13", "four", "-2"])
+def test_export_refuses_a_minimum_fill_outside_one_to_p(tmp_path, bad):
+    import onnx
+
+    from cosim.export import export_estimator_fmu
+
+    model = random_paper_mlp(tmp_path / "m.onnx", window=12)
+    m = onnx.load(str(model))
+    prop = m.metadata_props.add()
+    prop.key, prop.value = "min_window_pairs", bad
+    onnx.save(m, str(model))
+    model.with_suffix(".json").unlink()
+    with pytest.raises(ValueError, match=rf"min_window_pairs = '{bad}'.*1 \.\. P = 12"):
+        export_estimator_fmu(model, tmp_path / "m.fmu", 2, log=None)

@@ -4,9 +4,11 @@
  * At each sample (docs/contracts.md "Estimator FMU interface"; estimator/inversion.py is the Python
  * reference of exactly this):
  *   lambda = (v - r omega) / v,  mu = (J domega/dt + mean Tw) / (r M g)
- * and the pair goes into a window of the last P pairs; once the window is full the generated MLP
- * (network.h, from the ONNX file) maps x = (lambda_1, mu_1, ..., lambda_P, mu_P), oldest first, to the
- * optimal slip. estimator_config.h (written by cosim/export.py) gives P and the training envelope.
+ * and the pair goes into a window of the last P pairs; once it holds EST_MIN_WINDOW_PAIRS pairs (P, unless
+ * the model was trained on partial windows) the generated MLP (network.h, from the ONNX file) maps
+ * x = (lambda_1, mu_1, ..., lambda_P, mu_P), oldest first, to the optimal slip; a partial window is padded
+ * at its old end with copies of its oldest pair. estimator_config.h (written by cosim/export.py) gives P,
+ * the minimum fill and the training envelope.
  *
  * Sampling: a sample is due at the first communication point t >= n Ts (n = 0, 1, ...). It is taken by
  * the first model_calculate_outputs after the importer set inputs at that point, or at the start of
@@ -21,6 +23,13 @@
 #include "estimator_config.h"
 #include "estimator_sampling.h"
 
+
+#ifndef EST_MIN_WINDOW_PAIRS
+#define EST_MIN_WINDOW_PAIRS EST_WINDOW_PAIRS
+#endif
+#if EST_MIN_WINDOW_PAIRS < 1 || EST_MIN_WINDOW_PAIRS > EST_WINDOW_PAIRS
+#error "EST_MIN_WINDOW_PAIRS must lie in 1 .. EST_WINDOW_PAIRS"
+#endif
 
 #define WINDOW_CAPACITY ((int)(sizeof(((ModelState *)0)->window_lam) / sizeof(double)))
 
@@ -66,13 +75,17 @@ static bool pair_in_envelope(double lam, double mu) {
 #endif
 }
 
-/* The window is full: run the network on it (oldest pair first) and set the outputs. */
+/* The window holds at least EST_MIN_WINDOW_PAIRS pairs: run the network on it (oldest pair first; the
+ * positions a partial window lacks hold its oldest pair) and set the outputs. */
 static void estimate(Variables *v, ModelState *s) {
     network_real_t x[NETWORK_INPUTS], y[NETWORK_OUTPUTS];
     bool inside = true;
+    /* until the ring is full its pairs sit at 0 .. fill-1 (oldest at 0); then head is the oldest */
+    const int oldest = s->fill < EST_WINDOW_PAIRS ? 0 : s->head;
+    const int missing = EST_WINDOW_PAIRS - s->fill;
     int i;
     for (i = 0; i < EST_WINDOW_PAIRS; i++) {
-        int j = (s->head + i) % EST_WINDOW_PAIRS; /* head is the oldest entry once the ring is full */
+        int j = (oldest + (i < missing ? 0 : i - missing)) % EST_WINDOW_PAIRS;
         x[2 * i] = (network_real_t)s->window_lam[j];
         x[2 * i + 1] = (network_real_t)s->window_mu[j];
         if (!pair_in_envelope(s->window_lam[j], s->window_mu[j])) inside = false;
@@ -108,7 +121,7 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
     s->head = (s->head + 1) % EST_WINDOW_PAIRS;
     if (s->fill < EST_WINDOW_PAIRS) s->fill++;
     v->window_fill = s->fill;
-    if (s->fill < EST_WINDOW_PAIRS) {
+    if (s->fill < EST_MIN_WINDOW_PAIRS) {
         v->valid = false;
         v->slip_opt_hat = v->fallback_slip_opt;
     } else {
@@ -121,5 +134,6 @@ const char *model_state_problem(const Variables *v, const ModelState *s) {
     (void)v;
     if (s->head < 0 || s->head >= EST_WINDOW_PAIRS) return "window head outside 0..P-1";
     if (s->fill < 0 || s->fill > EST_WINDOW_PAIRS) return "window fill outside 0..P";
+    if (s->fill < EST_WINDOW_PAIRS && s->head != s->fill) return "window head differs from fill before the window is full";
     return NULL;
 }
