@@ -120,7 +120,8 @@ def random_scenarios(n: int, seed: int) -> list[dict[str, Any]]:
     return out
 
 
-def random_check(models: list[str], *, rls: bool, n: int, seed: int, fmi: int, log: Callable[[str], None]) -> str:
+def random_check(models: list[str], *, rls: bool, n: int, seed: int, fmi: int, log: Callable[[str], None],
+                 params: dict[str, float] | None = None) -> str:
     """Every model (and our RLS) on :func:`random_scenarios` with PI and SMC; per-run lines, then a summary
     table: mean RMSE of lambda*, mean / 90th percentile / max stopping-distance gap to the oracle, runs > 1 %."""
     import numpy as np
@@ -140,7 +141,7 @@ def random_check(models: list[str], *, rls: bool, n: int, seed: int, fmi: int, l
             cells = []
             for e in ests:
                 m = cosim.simulate(sc, controller=c, estimator=fmus.get(e, e), fmi_version=fmi,
-                                   oracle=od is None).metrics
+                                   oracle=od is None, estimator_params=params if e in fmus else None).metrics
                 od = m["oracle_distance_m"] if od is None else od
                 d = m["stopping_distance_m"]
                 gap = 100.0 * (d / od - 1.0) if d is not None and od else math.inf  # inf: did not stop
@@ -174,11 +175,20 @@ def main(argv: list[str] | None = None) -> int:
         c.add_argument("--fmi", type=int, default=2)
         c.add_argument("--n", type=int, default=40, help="random-check: number of scenarios")
         c.add_argument("--seed", type=int, default=2026, help="random-check: generator seed")
+        c.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                       help="a start value for the model's estimator FMU (e.g. min_speed=5); repeatable")
     a = p.parse_args(argv)
     logf = lambda s: print(s, flush=True)  # noqa: E731
+    params = {}
+    for item in a.param:
+        name, _, value = item.partition("=")
+        try:
+            params[name] = float(value)
+        except ValueError:
+            p.error(f"--param {item!r}: expected NAME=VALUE with a number, e.g. min_speed=5")
     names = list(scen.PAPER_SCENARIOS) if a.scenarios == "paper" else a.scenarios.split(",")
     if a.cmd == "random-check":
-        text = random_check(a.model.split(","), rls=a.rls, n=a.n, seed=a.seed, fmi=a.fmi, log=logf)
+        text = random_check(a.model.split(","), rls=a.rls, n=a.n, seed=a.seed, fmi=a.fmi, log=logf, params=params)
         logf(text)
         if a.out:
             Path(a.out).write_text(text + "\n")
@@ -199,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
                 od = None
                 for e in ests:
                     m = cosim.simulate(sc, controller=c, estimator=str(fmus.get(e, e)), fmi_version=a.fmi,
-                                       oracle=od is None).metrics
+                                       oracle=od is None, estimator_params=params if e in fmus else None).metrics
                     od = m["oracle_distance_m"] if od is None else od
                     gap = 100.0 * (m["stopping_distance_m"] / od - 1.0) if m["stopping_distance_m"] else math.nan
                     cells.append(f"{m['rmse_slip_opt']:.4f} / {gap:+.2f}")
@@ -222,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
         for n in names:
             rows[n], rls[n] = {}, {}
             for c in ("none", "pi", "smc"):
-                m = cosim.simulate(n, controller=c, estimator=str(fmu), fmi_version=a.fmi).metrics
+                m = cosim.simulate(n, controller=c, estimator=str(fmu), fmi_version=a.fmi,
+                                   estimator_params=params).metrics
                 rows[n][c] = m
                 if c != "none":
                     oracle[f"{n}/{c}"] = m["oracle_distance_m"]

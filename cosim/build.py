@@ -17,6 +17,7 @@ import html
 import importlib
 import importlib.util
 import keyword
+import math
 import os
 import re
 import shutil
@@ -592,11 +593,34 @@ def compile_binary(sources_dir: Path, c_files: Iterable[str], out_so: Path) -> N
         raise RuntimeError(f"compiling {out_so.name} failed ({' '.join(cmd)}):\n{proc.stderr}")
 
 
+def with_start_values(model: Model, start_values: Mapping[str, float]) -> Model:
+    """``model`` with other start values for some Float64 parameters; ``ValueError`` naming each unknown
+    name, non-parameter or value outside the variable's min/max."""
+    import dataclasses
+
+    by_name = {v["name"]: v for v in model.variables}
+    problems = []
+    for name, value in start_values.items():
+        var = by_name.get(name)
+        if var is None or var["causality"] != "parameter" or var["type"] != "Float64":
+            problems.append(f"{name}: not a Float64 parameter of {model.identifier}")
+        elif not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)):
+            problems.append(f"{name} = {value!r}: expected a finite number")
+        elif ("min" in var and value < var["min"]) or ("max" in var and value > var["max"]):
+            problems.append(f"{name} = {value!r}: outside [{var.get('min', '-inf')}, {var.get('max', 'inf')}]")
+    if problems:
+        raise ValueError("start values: " + "; ".join(problems))
+    variables = [dict(v, start=float(start_values[v["name"]])) if v["name"] in start_values else v
+                 for v in model.variables]
+    return dataclasses.replace(model, variables=variables)
+
+
 def build_fmu(model_dir: str | os.PathLike, out_path: str | os.PathLike, fmi_version: int, *,
               identifier: str | None = None, generated_sources: Mapping[str, str] | None = None,
               resources: Mapping[str, FileData] | None = None, documentation: Mapping[str, FileData] | None = None,
               extra_files: Mapping[str, FileData] | None = None, annotations: Mapping[str, str] | None = None,
-              description: str | None = None, log: Log = None) -> Path:
+              description: str | None = None, start_values: Mapping[str, float] | None = None,
+              log: Log = None) -> Path:
     """Build one co-simulation FMU from a model folder and return its path.
 
     Parameters:
@@ -612,10 +636,14 @@ def build_fmu(model_dir: str | os.PathLike, out_path: str | os.PathLike, fmi_ver
         extra_files: ``{path inside the FMU: data or file}`` (for example ``extra/...``).
         annotations: ``{tool name: XML fragment}`` for the model description's tool annotations.
         description: model description text (default: model.toml's).
+        start_values: ``{parameter name: value}`` replacing model.toml's start values of Float64 parameters
+            (checked against their min/max), e.g. a default the packaged model was validated with.
         log: called with one line per built FMU (None: silent).
     """
     _check_version(fmi_version)
     model = load_model(model_dir)
+    if start_values:
+        model = with_start_values(model, start_values)
     identifier = identifier or model.identifier
     if not _IDENT.match(identifier):
         raise ValueError(f"identifier = {identifier!r}: expected a C identifier")

@@ -163,6 +163,27 @@ def _window_and_envelope(program: codegen.NetworkProgram, meta: dict | None, onn
     return window, envelope, min_pairs
 
 
+START_PREFIX = "fmu_start."
+
+
+def model_start_values(onnx_path: str | os.PathLike) -> dict[str, float]:
+    """FMU parameter defaults the model declares, as ONNX metadata_props ``fmu_start.<parameter> = value``
+    (e.g. ``fmu_start.min_speed = 5.0``: the speed down to which the model was validated). Names and ranges
+    are checked against the estimator's variable table when the FMU is built."""
+    from estimator.onnx_guard import load_onnx_untrusted
+
+    out = {}
+    for prop in load_onnx_untrusted(Path(onnx_path)).metadata_props:
+        if prop.key.startswith(START_PREFIX):
+            name = prop.key[len(START_PREFIX):]
+            try:
+                out[name] = float(prop.value)
+            except ValueError:
+                raise ValueError(f"ONNX model {str(onnx_path)!r} declares {prop.key} = {prop.value!r}; expected a "
+                                 "number") from None
+    return out
+
+
 def estimator_config_h(window: int, envelope: Mapping[str, list[float]] | None,
                        min_window_pairs: int | None = None) -> str:
     """``estimator_config.h``: P, the minimum window fill (default P) and the training envelope the FMU
@@ -359,6 +380,7 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
     program = codegen.lower_model(onnx_path)
     meta = read_estimator_metadata(onnx_path, metadata_path)
     window, envelope, min_pairs = _window_and_envelope(program, meta, onnx_path)
+    start_values = model_start_values(onnx_path)
     sha = _sha256(onnx_path)
     network_h = codegen.generate_c(onnx_path, prefix="network")
     _log(log, f"export: {'; '.join(program.summary())}; P = {window}, {program.c_type}, "
@@ -366,6 +388,8 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
 
     model_dir = Path(__file__).resolve().parent.parent / "fmu_sources" / ESTIMATOR_DIR_NAME
     model = build.load_model(model_dir)
+    if start_values:
+        model = build.with_start_values(model, start_values)   # checked here, before anything is built
     manifest = {
         "format": MANIFEST_FORMAT,
         "identifier": identifier,
@@ -375,6 +399,7 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
         "onnx_sha256": sha,
         "window_pairs": window,
         "min_window_pairs": min_pairs,
+        "start_values": start_values,
         "input_width": program.n_inputs,
         "input_layout": LAYOUT,
         "input_order": ["lambda", "mu"],
@@ -400,7 +425,7 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
                            generated_sources={"network.h": network_h,
                                               "estimator_config.h": estimator_config_h(window, envelope, min_pairs)},
                            resources=resources, documentation=docs, annotations={"optislip": annotation},
-                           description=description, log=log)
+                           description=description, start_values=start_values, log=log)
     return path
 
 

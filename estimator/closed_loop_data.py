@@ -302,11 +302,13 @@ class BatchEstimator:
     inversion, window of P pairs, fallback until the model's minimum fill (partial windows padded with their
     oldest pair), clip, envelope check of the model's metadata."""
 
-    def __init__(self, model_path: str | Path, B: int, vehicle: Vehicle, step: float, *, min_speed: float = 3.0,
-                 fallback: float = 0.1, lo: float = 0.02, hi: float = 0.4):
+    def __init__(self, model_path: str | Path, B: int, vehicle: Vehicle, step: float, *,
+                 min_speed: float | None = None, fallback: float = 0.1, lo: float = 0.02, hi: float = 0.4):
         from .onnx_model import OnnxSlipModel
 
         self.model = OnnxSlipModel(model_path)
+        if min_speed is None:  # as the FMU: the model's declared default, else the FMU's 3 m/s
+            min_speed = self.model.start_values.get("min_speed", 3.0)
         self.P = self.model.window
         self.min_pairs = self.model.min_window_pairs
         self.B, self.veh, self.h = B, vehicle, step
@@ -494,7 +496,8 @@ def simulate_runs(rng: np.random.Generator, cfg: ClosedLoopConfig, controller: s
         pw = prng.standard_normal((T_alloc, n))
         psv = prng.uniform(*cfg.speed_noise_std, n) * (prng.random(n) < cfg.noise_share)
         psw = prng.uniform(*cfg.wheel_speed_noise_std, n) * (prng.random(n) < cfg.noise_share)
-        est = BatchEstimator(policy, n, vehicle, cfg.step, min_speed=cfg.min_speed, fallback=cfg.fallback_slip_opt)
+        est = BatchEstimator(policy, n, vehicle, cfg.step, fallback=cfg.fallback_slip_opt)
+        est.min_speed = est.model.start_values.get("min_speed", cfg.min_speed)  # the policy's FMU default
         mirror = ControllerMirror(controller, np.broadcast_to(tb, (n,)), cfg.step)
         pst = {"k": 0, "tw": np.zeros(n), "log": []}
         synthetic = slip_ref

@@ -58,7 +58,7 @@ _MODEL_KEYS = {"hidden": list, "activation": str}
 _TRAIN_KEYS = {"seed": int, "optimizer": str, "lr": float, "epochs": int, "batch_size": int,
                "undershoot_weight": float, "closed_loop_weight": float, "weight_decay": float, "threads": int,
                "validation_seed": int, "validation_runs": int}
-_TOP_KEYS = {"paper", "closed_loop", "model", "training", "dagger"}
+_TOP_KEYS = {"paper", "closed_loop", "model", "training", "dagger", "fmu"}
 REPO_ROOT = Path(__file__).resolve().parent.parent
 _DAGGER_KEYS = ("policy", "runs", "share", "seed", "t_max")
 
@@ -146,10 +146,17 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
                     isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in tms)):
                 problems.append(f"dagger.t_max = {tm!r}: expected a time > 0 s, or a list of {len(pols)} "
                                 f"(one per policy)")
+    # [fmu]: start values of the estimator FMU's parameters this model was validated with (ONNX metadata
+    # props "fmu_start.<name>"; cosim.export checks the names against the FMU's variable table)
+    fmu = raw.get("fmu", {})
+    for k, v in fmu.items():
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)):
+            problems.append(f"fmu.{k} = {v!r}: expected a finite number (an estimator FMU parameter's start value)")
     if problems:
         raise ValueError(f"invalid improved-estimator configuration {str(path)!r}:\n  - " + "\n  - ".join(problems))
     return {"source": str(path), "paper_config": str(paper_cfg_path), "paper": pcfg, "closed_loop": cl,
-            "model": model, "training": training, "dagger": dagger, "raw": raw}
+            "model": model, "training": training, "dagger": dagger, "fmu": {k: float(v) for k, v in fmu.items()},
+            "raw": raw}
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -157,7 +164,8 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
 
 
 def normalised_mlp_onnx(weights, biases, activation: str, window: int, mean: np.ndarray, std: np.ndarray,
-                        doc: str = "", min_window_pairs: int | None = None):
+                        doc: str = "", min_window_pairs: int | None = None,
+                        fmu_start_values: dict[str, float] | None = None):
     """``(x - mean) / std`` (constant Sub and Div nodes, shape [1, 2P]) in front of the Gemm MLP; a model
     trained on partial windows declares its minimum fill as the ``min_window_pairs`` metadata property."""
     import onnx
@@ -179,6 +187,9 @@ def normalised_mlp_onnx(weights, biases, activation: str, window: int, mean: np.
     if min_window_pairs is not None and min_window_pairs < window:
         prop = core.metadata_props.add()
         prop.key, prop.value = "min_window_pairs", str(int(min_window_pairs))
+    for name, value in (fmu_start_values or {}).items():
+        prop = core.metadata_props.add()
+        prop.key, prop.value = f"fmu_start.{name}", repr(float(value))
     onnx.checker.check_model(core)
     return core
 
@@ -468,7 +479,8 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
         model = normalised_mlp_onnx(weights, biases, cfg["model"]["activation"], P, mean, std,
                                     doc=f"optislip improved optimal-slip MLP (issue 7), P = {P}, input x = "
                                         "(lam_1, mu_1, ..., lam_P, mu_P), normalised inside the graph",
-                                    min_window_pairs=cfg["closed_loop"].first_estimate_pairs)
+                                    min_window_pairs=cfg["closed_loop"].first_estimate_pairs,
+                                    fmu_start_values=cfg["fmu"])
         onnx.save(model, str(tmp))
 
         class _Wrapped(nn.Module):
@@ -508,6 +520,7 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
                                     "mean_mu": float(mean[1]), "std_mu": float(std[1]),
                                     "where": "inside the graph (Sub, Div constants)"}},
         "output": {"name": OUTPUT_NAME, "shape": ["N", 1], "dtype": "float32", "meaning": "optimal slip lambda*"},
+        "fmu_start_values": cfg["fmu"],
         "training_input_ranges": {"lambda": [float(lam_all.min()), float(lam_all.max())],
                                   "mu": [float(mu_all.min()), float(mu_all.max())]},
         "config_file": cfg["source"],

@@ -141,8 +141,10 @@ class OnnxSlipModel:
         opts.inter_op_num_threads = 1
         self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
         self.input_name = self.session.get_inputs()[0].name
-        self.min_window_pairs = min_window_pairs(self.session.get_modelmeta().custom_metadata_map, self.window,
-                                                 self.path)
+        props = self.session.get_modelmeta().custom_metadata_map
+        self.min_window_pairs = min_window_pairs(props, self.window, self.path)
+        #: estimator FMU parameter defaults the model declares (metadata props ``fmu_start.<name>``)
+        self.start_values = {k[len("fmu_start."):]: float(v) for k, v in props.items() if k.startswith("fmu_start.")}
 
     def predict(self, x: np.ndarray, batch: int = 65536) -> np.ndarray:
         """lambda* for each row of ``x`` (N, 2P), as a float32 vector (N,)."""

@@ -170,6 +170,10 @@ class MLPEstimator(StreamingEstimator):
         self.model = OnnxSlipModel(model_path)
         self.window = self.model.window
         self._x = np.zeros((1, 2 * self.window), dtype=np.float32)
+        for name, value in self.model.start_values.items():  # the defaults the model declares, as the FMU
+            if name in ("sample_period", "min_speed", "fallback_slip_opt", "slip_opt_min", "slip_opt_max",
+                        "derivative_tau"):
+                kwargs.setdefault(name, value)
         super().__init__(vehicle, **kwargs)
 
     def _reset_estimator(self) -> None:

@@ -243,11 +243,12 @@ def test_improved_config_errors_name_every_bad_key(tmp_path):
 
     bad = tmp_path / "bad.toml"
     bad.write_text('[closed_loop]\nrunz = 3\n[training]\nlr = -1.0\nfoo = 1\n[model]\nactivation = "gelu"\n'
-                   '[dagger]\npolicy = "no/such/model.onnx"\n[extra]\nx = 1\n')
+                   '[dagger]\npolicy = "no/such/model.onnx"\n[extra]\nx = 1\n[fmu]\nmin_speed = "fast"\n')
     with pytest.raises(ValueError) as exc:
         load_improved_config(bad)
     msg = str(exc.value)
-    for key in ("runz", "training.lr", "training.foo", "model.activation", "dagger.policy", "extra"):
+    for key in ("runz", "training.lr", "training.foo", "model.activation", "dagger.policy", "extra",
+                "fmu.min_speed"):
         assert key in msg, key
 
 

@@ -184,3 +184,54 @@ def test_shipped_model_builds_as_slip_estimator(tmp_path):
         manifest = json.loads(z.read(f"resources/{export.MANIFEST_NAME}"))
     assert manifest["onnx_sha256"] == hashlib.sha256(Path(DEFAULT_MODEL).read_bytes()).hexdigest()
     assert manifest["envelope"] is not None  # the shipped metadata gives the training ranges
+
+
+def _with_props(src: Path, dst: Path, props: dict[str, str]) -> Path:
+    m = onnx.load(str(src))
+    for k, v in props.items():
+        p = m.metadata_props.add()
+        p.key, p.value = k, v
+    onnx.save(m, str(dst))
+    return dst
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_model_declared_start_values_become_the_fmu_defaults(paper_model, tmp_path, version):
+    """ONNX metadata ``fmu_start.min_speed = 5`` → the FMU's min_speed starts at 5 (model description,
+    documentation, manifest, behaviour: no sample below 5 m/s) and the Python estimator defaults to it."""
+    from fmpy import read_model_description
+
+    from estimator.reference import Vehicle
+    from estimator.streaming import MLPEstimator
+
+    model = _with_props(paper_model, tmp_path / "slow.onnx", {"fmu_start.min_speed": "5.0"})
+    fmu = export.export_estimator_fmu(model, tmp_path / "slow.fmu", version, log=None)
+    md = read_model_description(str(fmu))
+    assert {v.name: v.start for v in md.modelVariables}["min_speed"] in ("5.0", 5.0)
+    with zipfile.ZipFile(fmu) as z:
+        manifest = json.loads(z.read(f"resources/{export.MANIFEST_NAME}"))
+        assert manifest["start_values"] == {"min_speed": 5.0}
+    n = 120
+    t = np.arange(n) * 1e-3
+    v = np.linspace(6.0, 4.0, n)            # crosses 5 m/s half way
+    w = v * 0.9 / 0.3
+    tw = np.full(n, 500.0)
+    drv = FmuDriver(fmu, unzip(fmu, tmp_path / "u"))
+    out = drv.run(t, v, w, tw)
+    drv.close()
+    below = v < 5.0
+    assert np.all(np.diff(out["window_fill"][below]) == 0)      # nothing sampled below 5 m/s
+    assert np.any(np.diff(out["window_fill"][~below]) > 0)
+    py = MLPEstimator(model, Vehicle())
+    assert py.inversion.min_speed == 5.0
+    np.testing.assert_array_equal(py.run_signals(t, v, w, tw)["window_fill"], out["window_fill"])
+
+
+@pytest.mark.parametrize("props, match", [({"fmu_start.no_such": "1"}, "no_such: not a Float64 parameter"),
+                                          ({"fmu_start.v_meas": "1"}, "v_meas: not a Float64 parameter"),
+                                          ({"fmu_start.min_speed": "-1"}, r"min_speed = -1.0: outside"),
+                                          ({"fmu_start.min_speed": "fast"}, "fmu_start.min_speed = 'fast'")])
+def test_bad_declared_start_values_are_refused_by_name(paper_model, tmp_path, props, match):
+    model = _with_props(paper_model, tmp_path / "bad.onnx", props)
+    with pytest.raises(ValueError, match=match):
+        export.export_estimator_fmu(model, tmp_path / "bad.fmu", 2, log=None)

@@ -459,17 +459,20 @@ def test_shipped_model_closed_loop_parity(closed_loop, tmp_path, version):
     meta = json.loads(Path(DEFAULT_MODEL).with_suffix(".json").read_text())
     env = meta["training_input_ranges"]
     window = int(meta["input"]["window_pairs"])
+    first = int(meta["input"].get("min_window_pairs", window))   # estimates from this many pairs on
+    min_speed = meta.get("fmu_start_values", {}).get("min_speed", 3.0)  # the model's FMU default
     fmu_path = ensure_estimator_fmu(DEFAULT_MODEL, version, cache_dir=tmp_path)
     r = closed_loop
     fmu = FmuDriver(fmu_path, unzip(fmu_path, tmp_path / "u"))
     out = fmu.run(r["t"], r["v"], r["omega"], r["brake_torque"])
     fmu.close()
     py = MLPEstimator(DEFAULT_MODEL).run_signals(r["t"], r["v"], r["omega"], r["brake_torque"])
-    pairs = invert_signals(r["t"], r["v"], r["omega"], r["brake_torque"])
+    pairs = invert_signals(r["t"], r["v"], r["omega"], r["brake_torque"], min_speed=min_speed)
     inside = ((pairs["lam"] >= env["lambda"][0]) & (pairs["lam"] <= env["lambda"][1])
               & (pairs["mu"] >= env["mu"][0]) & (pairs["mu"] <= env["mu"][1]))
     n_pairs = np.cumsum(np.isin(r["t"], pairs["t"]))
-    expected_valid = np.array([bool(k >= window and inside[k - window:k].all()) for k in n_pairs]) & py["valid"]
+    expected_valid = np.array([bool(k >= first and inside[max(0, k - window):k].all()) for k in n_pairs]) \
+        & py["valid"]
     np.testing.assert_array_equal(out["valid"], expected_valid)
     ok = expected_valid
     assert ok.sum() > 1000
