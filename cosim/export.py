@@ -24,6 +24,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
 from estimator import codegen
+from estimator.onnx_guard import load_onnx_untrusted
+from estimator.onnx_model import declared_start_values, min_window_pairs
 
 Log = Callable[[str], None] | None
 
@@ -100,11 +102,11 @@ def read_estimator_metadata(onnx_path: str | os.PathLike, metadata_path: str | o
     return meta
 
 
-def _window_and_envelope(program: codegen.NetworkProgram, meta: dict | None, onnx_path: Path
-                         ) -> tuple[int, dict[str, list[float]] | None, int]:
-    """P from the ONNX input width (checked against the metadata), the training envelope (or None) and the
-    minimum window fill the model estimates from (``min_window_pairs`` of the ONNX metadata_props; P if
-    absent)."""
+def _window_and_envelope(program: codegen.NetworkProgram, meta: dict | None, onnx_path: Path,
+                         props: Mapping[str, str]) -> tuple[int, dict[str, list[float]] | None, int]:
+    """P from the ONNX input width (checked against the metadata and the model's metadata_props ``props``),
+    the training envelope (or None) and the minimum window fill the model estimates from
+    (``estimator.onnx_model.min_window_pairs``)."""
     width = program.n_inputs
     if width % 2 or width < 2:
         raise ValueError(f"ONNX model {str(onnx_path)!r} takes {width} inputs; an estimator takes 2P inputs "
@@ -113,22 +115,13 @@ def _window_and_envelope(program: codegen.NetworkProgram, meta: dict | None, onn
         raise ValueError(f"ONNX model {str(onnx_path)!r} gives {program.n_outputs} outputs; an estimator gives "
                          "exactly one (the optimal slip)")
     window = width // 2
-    from estimator.onnx_guard import load_onnx_untrusted  # the model's own properties ("window", "layout")
-
-    props = {p.key: p.value for p in load_onnx_untrusted(onnx_path).metadata_props}
     if "window" in props and props["window"].strip() != str(window):
         raise ValueError(f"ONNX model {str(onnx_path)!r} declares window = {props['window']!r} pairs in its "
                          f"metadata_props but takes {width} inputs (P = {window}); expected 2P inputs")
     if "layout" in props and not props["layout"].replace(" ", "").startswith("lam_1,mu_1"):
         raise ValueError(f"ONNX model {str(onnx_path)!r} declares input layout {props['layout']!r}; the FMU "
                          f"feeds {LAYOUT!r}")
-    min_pairs = window
-    if "min_window_pairs" in props:
-        raw = props["min_window_pairs"].strip()
-        if not (raw.isdigit() and 1 <= int(raw) <= window):
-            raise ValueError(f"ONNX model {str(onnx_path)!r} declares min_window_pairs = {raw!r} in its "
-                             f"metadata_props; expected an integer in 1 .. P = {window}")
-        min_pairs = int(raw)
+    min_pairs = min_window_pairs(props, window, onnx_path)
     if window > 512:
         raise ValueError(f"ONNX model {str(onnx_path)!r} needs a window of P = {window} pairs; the estimator FMU "
                          "holds at most 512 (fmu_sources/slip_estimator/model.toml, window_lam size)")
@@ -161,27 +154,6 @@ def _window_and_envelope(program: codegen.NetworkProgram, meta: dict | None, onn
                     raise ValueError(f"metadata training_input_ranges[{k!r}] = {[lo, hi]}: expected finite "
                                      "min <= max")
     return window, envelope, min_pairs
-
-
-START_PREFIX = "fmu_start."
-
-
-def model_start_values(onnx_path: str | os.PathLike) -> dict[str, float]:
-    """FMU parameter defaults the model declares, as ONNX metadata_props ``fmu_start.<parameter> = value``
-    (e.g. ``fmu_start.min_speed = 5.0``: the speed down to which the model was validated). Names and ranges
-    are checked against the estimator's variable table when the FMU is built."""
-    from estimator.onnx_guard import load_onnx_untrusted
-
-    out = {}
-    for prop in load_onnx_untrusted(Path(onnx_path)).metadata_props:
-        if prop.key.startswith(START_PREFIX):
-            name = prop.key[len(START_PREFIX):]
-            try:
-                out[name] = float(prop.value)
-            except ValueError:
-                raise ValueError(f"ONNX model {str(onnx_path)!r} declares {prop.key} = {prop.value!r}; expected a "
-                                 "number") from None
-    return out
 
 
 def estimator_config_h(window: int, envelope: Mapping[str, list[float]] | None,
@@ -228,15 +200,9 @@ def _training_summary(meta: dict | None) -> dict[str, Any] | None:
 
 def _documentation(identifier: str, fmi_version: int, manifest: dict, model: Any, program: codegen.NetworkProgram
                    ) -> str:
+    from cosim.build import variables_table_html
+
     esc = html.escape
-    rows = []
-    for v in model.variables:
-        rng = ""
-        if "min" in v or "max" in v:
-            rng = f"[{v.get('min', '-inf')}, {v.get('max', 'inf')}]"
-        rows.append("<tr>" + "".join(f"<td>{esc(str(c))}</td>" for c in (
-            v["name"], v["vr"], v["type"], v["causality"], v["variability"], v.get("start", ""), v.get("unit", ""),
-            rng, v.get("description", ""))) + "</tr>")
     env = manifest["envelope"]
     if env is None:
         env_text = ("No training ranges were given with the model, so only physical checks apply: "
@@ -329,10 +295,7 @@ inputs.</p>
 also across processes.</p>
 
 <h2>Variables</h2>
-<table><tr><th>name</th><th>vr</th><th>type</th><th>causality</th><th>variability</th><th>start</th>
-<th>unit</th><th>range</th><th>description</th></tr>
-{chr(10).join(rows)}
-</table>
+{variables_table_html(model)}
 
 <h2>Provenance</h2>
 <table>
@@ -379,8 +342,9 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
     _log(log, f"export: reading {onnx_path}")
     program = codegen.lower_model(onnx_path)
     meta = read_estimator_metadata(onnx_path, metadata_path)
-    window, envelope, min_pairs = _window_and_envelope(program, meta, onnx_path)
-    start_values = model_start_values(onnx_path)
+    props = {p.key: p.value for p in load_onnx_untrusted(onnx_path).metadata_props}  # "window", "layout", ...
+    window, envelope, min_pairs = _window_and_envelope(program, meta, onnx_path, props)
+    start_values = declared_start_values(props, onnx_path)
     sha = _sha256(onnx_path)
     network_h = codegen.generate_c(onnx_path, prefix="network")
     _log(log, f"export: {'; '.join(program.summary())}; P = {window}, {program.c_type}, "

@@ -41,6 +41,7 @@ from pathlib import Path
 from .dataset import WindowSet
 from .friction import Burckhardt, MagicFormula, burckhardt_peak, get_surface
 from .reference import Vehicle, simulate_batch
+from .onnx_model import pad_partial_window
 
 
 @dataclass(frozen=True)
@@ -303,12 +304,13 @@ class BatchEstimator:
     oldest pair), clip, envelope check of the model's metadata."""
 
     def __init__(self, model_path: str | Path, B: int, vehicle: Vehicle, step: float, *,
-                 min_speed: float | None = None, fallback: float = 0.1, lo: float = 0.02, hi: float = 0.4):
+                 min_speed: float | None = None, default_min_speed: float = 3.0, fallback: float = 0.1,
+                 lo: float = 0.02, hi: float = 0.4):
         from .onnx_model import OnnxSlipModel
 
         self.model = OnnxSlipModel(model_path)
-        if min_speed is None:  # as the FMU: the model's declared default, else the FMU's 3 m/s
-            min_speed = self.model.start_values.get("min_speed", 3.0)
+        if min_speed is None:  # as the FMU: the model's declared default, else default_min_speed (FMU: 3 m/s)
+            min_speed = self.model.start_values.get("min_speed", default_min_speed)
         self.P = self.model.window
         self.min_pairs = self.model.min_window_pairs
         self.B, self.veh, self.h = B, vehicle, step
@@ -347,9 +349,9 @@ class BatchEstimator:
             if full.size:
                 x = self.win[full].copy()
                 inside = self.inside[full].copy()
-                for r in np.flatnonzero(self.fill[full] < self.P):  # partial: pad with the oldest pair
+                for r in np.flatnonzero(self.fill[full] < self.P):  # partial: its real pairs are the newest
                     k = self.P - int(self.fill[full[r]])
-                    x[r, :k] = x[r, k]
+                    x[r] = pad_partial_window(x[r, k:], self.P)
                     inside[r, :k] = inside[r, k]
                 y = self.model.predict(x.reshape(full.size, -1)).astype(np.float64)
                 y = np.where(np.isfinite(y), np.clip(y, self.lo, self.hi), self.fallback)
@@ -496,8 +498,8 @@ def simulate_runs(rng: np.random.Generator, cfg: ClosedLoopConfig, controller: s
         pw = prng.standard_normal((T_alloc, n))
         psv = prng.uniform(*cfg.speed_noise_std, n) * (prng.random(n) < cfg.noise_share)
         psw = prng.uniform(*cfg.wheel_speed_noise_std, n) * (prng.random(n) < cfg.noise_share)
-        est = BatchEstimator(policy, n, vehicle, cfg.step, fallback=cfg.fallback_slip_opt)
-        est.min_speed = est.model.start_values.get("min_speed", cfg.min_speed)  # the policy's FMU default
+        est = BatchEstimator(policy, n, vehicle, cfg.step, default_min_speed=cfg.min_speed,
+                             fallback=cfg.fallback_slip_opt)
         mirror = ControllerMirror(controller, np.broadcast_to(tb, (n,)), cfg.step)
         pst = {"k": 0, "tw": np.zeros(n), "log": []}
         synthetic = slip_ref

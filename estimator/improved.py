@@ -46,7 +46,7 @@ import numpy as np
 from .closed_loop_data import BatchEstimator, ClosedLoopConfig, ControllerMirror, build_closed_loop_windows
 from .config import CONFIG_DIR, load_config
 from .dataset import WindowSet, build_dataset
-from .onnx_model import INPUT_NAME, OUTPUT_NAME, OnnxSlipModel, mlp_to_onnx, sha256_file
+from .onnx_model import INPUT_NAME, OUTPUT_NAME, START_PREFIX, OnnxSlipModel, mlp_to_onnx, sha256_file
 from .reference import simulate_batch
 
 IMPROVED_CONFIG = CONFIG_DIR / "improved.toml"
@@ -189,7 +189,7 @@ def normalised_mlp_onnx(weights, biases, activation: str, window: int, mean: np.
         prop.key, prop.value = "min_window_pairs", str(int(min_window_pairs))
     for name, value in (fmu_start_values or {}).items():
         prop = core.metadata_props.add()
-        prop.key, prop.value = f"fmu_start.{name}", repr(float(value))
+        prop.key, prop.value = START_PREFIX + name, repr(float(value))
     onnx.checker.check_model(core)
     return core
 

@@ -115,6 +115,24 @@ def min_window_pairs(props: dict[str, str], window: int, path: str | Path = "<mo
     return int(raw)
 
 
+#: ONNX metadata property prefix of the estimator FMU parameter defaults a model declares
+START_PREFIX = "fmu_start."
+
+
+def declared_start_values(props: dict[str, str], path: str | Path = "<model>") -> dict[str, float]:
+    """FMU parameter defaults the model declares, metadata props ``fmu_start.<parameter> = value`` (e.g.
+    ``fmu_start.min_speed = 5.0``: the speed down to which it was validated); names are checked against the
+    estimator's variable table when an FMU is built."""
+    out = {}
+    for key, value in props.items():
+        if key.startswith(START_PREFIX):
+            try:
+                out[key[len(START_PREFIX):]] = float(value)
+            except ValueError:
+                raise ValueError(f"ONNX model {str(path)!r} declares {key} = {value!r}; expected a number") from None
+    return out
+
+
 def pad_partial_window(pairs: np.ndarray, window: int) -> np.ndarray:
     """``pairs`` (k, 2), oldest first, 1 <= k <= P, as a full window (P, 2): the P - k missing old positions
     hold copies of the oldest pair (what the estimator FMU feeds its network before the window is full)."""
@@ -144,7 +162,7 @@ class OnnxSlipModel:
         props = self.session.get_modelmeta().custom_metadata_map
         self.min_window_pairs = min_window_pairs(props, self.window, self.path)
         #: estimator FMU parameter defaults the model declares (metadata props ``fmu_start.<name>``)
-        self.start_values = {k[len("fmu_start."):]: float(v) for k, v in props.items() if k.startswith("fmu_start.")}
+        self.start_values = declared_start_values(props, self.path)
 
     def predict(self, x: np.ndarray, batch: int = 65536) -> np.ndarray:
         """lambda* for each row of ``x`` (N, 2P), as a float32 vector (N,)."""
