@@ -62,34 +62,35 @@ def torch_network(program):
     """The lowered program (estimator.codegen) as a torch module: an independent implementation."""
     import torch
 
-    layers = []
+    steps = []
     for s in program.steps:
-        if s.kind == "dense":
-            lin = torch.nn.Linear(s.n_in, s.n_out, bias=s.bias is not None)
-            with torch.no_grad():
-                lin.weight.copy_(torch.from_numpy(np.ascontiguousarray(s.weight.T)))
-                if s.bias is not None:
-                    lin.bias.copy_(torch.from_numpy(s.bias))
-            layers.append(lin)
-        elif s.kind == "relu":
-            layers.append(torch.nn.ReLU())
-        elif s.kind == "tanh":
-            layers.append(torch.nn.Tanh())
-        elif s.kind == "sigmoid":
-            layers.append(torch.nn.Sigmoid())
-        elif s.kind == "leaky_relu":
-            layers.append(torch.nn.LeakyReLU(s.alpha))
-        else:
-            c = torch.from_numpy(s.const)
-            op = s.op
+        w = torch.from_numpy(s.weight.copy()) if s.weight is not None else None
+        b = torch.from_numpy(s.bias.copy()) if s.bias is not None else None
+        c = torch.from_numpy(s.const.copy()) if s.const is not None else None
+        steps.append((s, w, b, c))
+    unary = {"relu": torch.relu, "tanh": torch.tanh, "sigmoid": torch.sigmoid}
+    binary = {"add": torch.add, "sub": torch.sub, "mul": torch.mul, "div": torch.div,
+              "rsub": lambda x, c: c - x, "rdiv": lambda x, c: c / x}
 
-            class Binary(torch.nn.Module):
-                def forward(self, x, c=c, op=op):
-                    return {"add": lambda: x + c, "sub": lambda: x - c, "rsub": lambda: c - x,
-                            "mul": lambda: x * c, "div": lambda: x / c, "rdiv": lambda: c / x}[op]()
+    class Program(torch.nn.Module):
+        def forward(self, x):
+            t = {0: x}
+            for s, w, b, c in steps:
+                h = t[s.src]
+                if s.kind == "dense":
+                    h = h @ w + (b if b is not None else 0)
+                elif s.kind == "binary":
+                    h = binary[s.op](h, c)
+                elif s.kind == "binary2":   # a single-element operand is (n, 1) and broadcasts per row
+                    h = binary[s.op](h, t[s.src2])
+                elif s.kind == "leaky_relu":
+                    h = torch.nn.functional.leaky_relu(h, s.alpha)
+                else:
+                    h = unary[s.kind](h)
+                t[s.dst] = h
+            return t[program.output_tensor]
 
-            layers.append(Binary())
-    return torch.nn.Sequential(*layers).eval()
+    return Program().eval()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,7 +5,9 @@
 run used (generator: :func:`random_scenarios`), summarised as RMSE and stopping-distance gap to the oracle;
 ``fmu-check MODEL.onnx [--rls]``: the same through the real FMUs (the model exported with ``cosim.export``,
 run with ``cosim.simulate``), beside the paper's Tables II/III; ``robustness-check MODEL.onnx[,MODEL2...] [--rls]``:
-scenarios never used in training (other surfaces, vehicles, noise, distance switches, Magic Formula).
+scenarios never used in training (other surfaces, vehicles, noise, distance switches, Magic Formula);
+``lock-check any``: the open-loop rows where the wheel locks, and the estimates (of any estimator) that could
+beat the paper there (:func:`lock_check`; the model argument is ignored).
 
 Usage: ``PYTHONPATH=. python3 benchmarks/estimator_checks.py fmu-check models/slip_mlp.onnx --rls``.
 """
@@ -28,6 +30,8 @@ import cosim.scenarios as scen  # noqa: E402
 from estimator.improved import comparison_table, paper_comparison  # noqa: E402
 
 #: Robustness scenarios outside the paper's 15 (not used in training; scenario tables of ``cosim.scenarios``).
+P_SETTLE = 50   # samples after the lock before the window holds only locked pairs
+
 ROBUSTNESS_SCENARIOS: tuple[dict[str, Any], ...] = (
     {"name": "dry_concrete", "segments": [{"surface": "dry_concrete"}]},
     {"name": "wet_cobblestone", "segments": [{"surface": "wet_cobblestone"}]},
@@ -159,13 +163,59 @@ def random_check(models: list[str], *, rls: bool, n: int, seed: int, fmi: int, l
     return "\n".join(lines)
 
 
+def lock_check(names: list[str], *, log: Callable[[str], None]) -> str:
+    """Open loop: where the wheel is locked, is there ANY estimate that beats the paper's numbers?
+
+    With the wheel locked (omega = 0) every pair the estimator inverts is (1, Tb / (r M g)): the same window
+    on every surface, so every estimator fed these windows (MLP, RLS, any) gives one value c for the whole
+    locked phase, whatever surface is in force. The RMSE over the run is then at least
+    sqrt(sum over locked samples of (c - lambda*)^2 / samples). Per row: the range of c that keeps this bound
+    below the better paper estimator; per group of rows with the same initial surface (same Tb, so the same
+    locked window): the c that would do so in every row of the group."""
+    import numpy as np
+
+    from estimator.paper import TABLE2_OPEN_LOOP
+
+    cs = np.linspace(0.0, 0.5, 50001)
+    groups: dict[float, list[str]] = {}
+    feasible: dict[float, np.ndarray] = {}
+    lines = ["| Scenario | locked share | locked window (lambda, mu) | lambda* while locked | paper best | "
+             "estimates that could beat it |", "|---|---:|---|---|---:|---|"]
+    for name in names:
+        r = cosim.simulate(name, controller="none", estimator="rls", oracle=False, record=["plant.slip"])
+        n = len(r.t) - 1
+        locked = r.signals["plant.slip"][:n] >= 1.0 - 1e-9
+        if not locked.any():
+            continue
+        lam, mu = r.signals["estimator.slip_meas"][:n][locked], r.signals["estimator.mu_meas"][:n][locked]
+        truth = r.signals["plant.slip_opt_true"][:n][locked]
+        if np.ptp(lam[P_SETTLE:]) != 0.0 or np.ptp(mu[P_SETTLE:]) != 0.0:
+            raise RuntimeError(f"{name}: the locked window is not constant; the bound does not apply")
+        ref = min(TABLE2_OPEN_LOOP[name]["mlp"], TABLE2_OPEN_LOOP[name]["rls"])
+        bound = np.sqrt(((cs[:, None] - truth[None, :]) ** 2).sum(axis=1) / n)
+        ok = bound < ref
+        key = round(float(mu[-1]), 9)
+        groups.setdefault(key, []).append(name)
+        feasible[key] = feasible.get(key, np.ones_like(ok)) & ok
+        span = f"[{cs[ok].min():.3f}, {cs[ok].max():.3f}]" if ok.any() else "none"
+        lines.append(f"| {name} | {100 * locked.mean():.0f} % | ({lam[-1]:.3f}, {mu[-1]:.4f}) | "
+                     f"{', '.join(f'{v:.3f}' for v in sorted(set(np.round(truth, 3))))} | {ref:.4f} | {span} |")
+        log(lines[-1])
+    lines.append("")
+    for key, rows in groups.items():
+        ok = feasible[key]
+        lines.append(f"Rows sharing the locked window mu = {key:.4f} ({', '.join(rows)}): one estimate beating the "
+                     f"paper in all of them: {f'[{cs[ok].min():.3f}, {cs[ok].max():.3f}]' if ok.any() else 'none exists'}")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one of the checks (see the module docstring)."""
     import argparse
 
     p = argparse.ArgumentParser(prog="benchmarks/estimator_checks.py", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
-    for name in ("check", "fmu-check", "robustness-check", "random-check"):
+    for name in ("check", "fmu-check", "robustness-check", "random-check", "lock-check"):
         c = sub.add_parser(name)
         c.add_argument("model")
         c.add_argument("--scenarios", default="paper")
@@ -187,6 +237,12 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError:
             p.error(f"--param {item!r}: expected NAME=VALUE with a number, e.g. min_speed=5")
     names = list(scen.PAPER_SCENARIOS) if a.scenarios == "paper" else a.scenarios.split(",")
+    if a.cmd == "lock-check":
+        text = lock_check(names, log=logf)
+        logf(text)
+        if a.out:
+            Path(a.out).write_text(text + "\n")
+        return 0
     if a.cmd == "random-check":
         text = random_check(a.model.split(","), rls=a.rls, n=a.n, seed=a.seed, fmi=a.fmi, log=logf, params=params)
         logf(text)

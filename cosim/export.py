@@ -322,7 +322,8 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
         metadata_path: the training metadata JSON (default: ``<onnx name>.json`` beside the model, if any);
             it gives the training input ranges (the validity envelope) and the provenance.
 
-    Raises ``codegen.UnsupportedModelError`` (naming node and operator) for graphs other than MLPs,
+    Raises ``codegen.UnsupportedModelError`` (naming node and operator) for graphs the generator cannot lower
+    (operators outside ``codegen.SUPPORTED_OPS``, computed weights, unsupported broadcasts),
     ``ValueError`` for a wrong input width or metadata that contradicts the model.
     """
     from cosim import build

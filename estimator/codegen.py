@@ -1,16 +1,18 @@
-"""ONNX graph → self-contained C inference code for MLP-shaped networks.
+"""ONNX graph → self-contained C inference code for MLP-shaped networks (and small DAGs feeding them).
 
 The estimator FMU runs the network as generated C (no ONNX Runtime, no heap, no I/O): this module reads
-an ONNX file with the ``onnx`` package, lowers its graph to a short list of dense / element-wise steps
-and prints them as one header, ``network.h``, holding the weights as ``static const`` arrays in the
-model's precision and the function ``network_forward(in, out)``.
+an ONNX file with the ``onnx`` package, lowers its graph (a DAG: a tensor may feed several nodes) to a
+short list of dense / element-wise steps and prints them as one header, ``network.h``, holding the
+weights as ``static const`` arrays in the model's precision and the function ``network_forward(in, out)``.
 
-Supported operators (what an MLP export produces): Gemm (transA, transB, alpha, beta), MatMul, Add,
-Sub, Mul, Div (one operand a constant: input normalisation, biases), Relu, LeakyRelu, Tanh, Sigmoid,
-Identity, Flatten and Reshape (only when they keep the batch axis apart). Anything else, a weight that
-is not an initializer / Constant, more than one graph input or output, or a non-float type is refused
-with an error naming the node and its operator. ``validate_model`` returns the same findings as a list
-of readable problems instead of raising.
+Supported operators (what an MLP export or a small feature front-end produces): Gemm (transA, transB,
+alpha, beta), MatMul, Add, Sub, Mul, Div (with a constant operand: input normalisation, biases; or with
+two run-time operands of the same shape, or one of them a single element per batch row), Relu,
+LeakyRelu, Tanh, Sigmoid, Identity, Flatten and Reshape (only when they keep the batch axis apart).
+Anything else, a weight that is not an initializer / Constant, more than one graph input or output, or a
+non-float type is refused with an error naming the node and its operator. Nodes the graph output does
+not depend on are dropped. ``validate_model`` returns the same findings as a list of readable problems
+instead of raising.
 
 Only ``onnx`` and ``numpy`` are imported (the estimator package never depends on the co-simulation side).
 """
@@ -18,7 +20,7 @@ Only ``onnx`` and ``numpy`` are imported (the estimator package never depends on
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Union
 
@@ -68,11 +70,17 @@ class _NodeError(Exception):
 
 @dataclass(frozen=True)
 class Step:
-    """One step of the lowered program, acting on the flat batch-1 activation vector.
+    """One step of the lowered program, acting on flat batch-1 activation vectors ("tensors").
+
+    Tensors are numbered: 0 is the graph input, every step writes a new tensor ``dst`` (each tensor is
+    written once) from tensor ``src`` (and ``src2``). Steps are in an order that computes every operand
+    before its use.
 
     kind: "dense" (y = x @ weight + bias, weight shaped (n_in, n_out)), "binary" (element-wise with a
     constant vector ``const``; ``op`` in add/sub/rsub/mul/div/rdiv, where rsub = c - x and rdiv = c / x),
-    "relu", "leaky_relu" (slope ``alpha``), "tanh", "sigmoid".
+    "binary2" (element-wise between two tensors, y = src op src2 with ``op`` in add/sub/mul/div;
+    ``bcast`` is "" when both have ``n_out`` elements, "a" / "b" when ``src`` / ``src2`` has a single
+    element used for all of them), "relu", "leaky_relu" (slope ``alpha``), "tanh", "sigmoid".
     """
 
     kind: str
@@ -84,11 +92,20 @@ class Step:
     op: str = ""
     const: np.ndarray | None = None
     alpha: float = 0.0
+    src: int = 0
+    dst: int = 0
+    src2: int = -1
+    bcast: str = ""
+
+    @property
+    def inputs(self) -> tuple[int, ...]:
+        """The tensors this step reads."""
+        return (self.src, self.src2) if self.kind == "binary2" else (self.src,)
 
 
 @dataclass
 class NetworkProgram:
-    """A lowered network: a chain of :class:`Step` from the graph input to the graph output."""
+    """A lowered network: steps (:class:`Step`) from the graph input (tensor 0) to ``output_tensor``."""
 
     dtype: type  # np.float32 or np.float64
     n_inputs: int
@@ -100,10 +117,12 @@ class NetworkProgram:
     steps: list[Step] = field(default_factory=list)
     opset: int = 0
     producer: str = ""
+    tensor_sizes: list[int] = field(default_factory=list)  # elements of each tensor (batch 1), by id
+    output_tensor: int = 0
 
     @property
     def max_width(self) -> int:
-        """The widest activation vector (size of each scratch buffer)."""
+        """The widest activation vector."""
         return max([self.n_inputs, self.n_outputs] + [s.n_out for s in self.steps])
 
     @property
@@ -121,16 +140,33 @@ class NetworkProgram:
         """The C type of every weight and activation."""
         return "double" if self.dtype == np.float64 else "float"
 
+    @property
+    def is_chain(self) -> bool:
+        """True when every step reads only the previous step's result (a plain MLP-like chain)."""
+        prev = 0
+        for s in self.steps:
+            if s.inputs != (prev,):
+                return False
+            prev = s.dst
+        return prev == self.output_tensor
+
     def summary(self) -> list[str]:
-        """One human-readable line per step."""
+        """One human-readable line per step (a DAG's lines also name the tensors, ``t<id>``)."""
+        chain = self.is_chain
         lines = []
         for s in self.steps:
             if s.kind == "dense":
-                lines.append(f"dense {s.n_in}->{s.n_out} ({s.node})")
+                line = f"dense {s.n_in}->{s.n_out} ({s.node})"
             elif s.kind == "binary":
-                lines.append(f"{s.op} const[{s.const.size}] ({s.node})")
+                line = f"{s.op} const[{s.const.size}] ({s.node})"
+            elif s.kind == "binary2":
+                shape = {"": "", "a": " (first operand broadcast)", "b": " (second operand broadcast)"}[s.bcast]
+                line = f"{s.op} [{s.n_out}]{shape} ({s.node})"
             else:
-                lines.append(f"{s.kind} [{s.n_out}] ({s.node})")
+                line = f"{s.kind} [{s.n_out}] ({s.node})"
+            if not chain:
+                line += f" {','.join(f't{v}' for v in s.inputs)}->t{s.dst}"
+            lines.append(line)
         return lines
 
 
@@ -283,26 +319,35 @@ def _lower(model: onnx.ModelProto) -> tuple[NetworkProgram | None, list[str]]:
 
     opset = max([o.version for o in model.opset_import if o.domain in ("", "ai.onnx")] or [0])
     consts: dict[str, np.ndarray] = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
-    dyn: dict[str, tuple] = {inputs[0].name: in_shape}  # dynamic tensor name -> symbolic shape
-    producer: dict[str, Step | None] = {}
-    chain: dict[str, tuple[str | None, list[Step]]] = {inputs[0].name: (None, [])}
-    problems = []
+    st = _Lowering(dyn={inputs[0].name: in_shape}, tid={inputs[0].name: 0}, sizes=[_size(in_shape)])
+    made_by: dict[str, int] = {}  # tensor name -> index of the node that writes it
+    failed: dict[int, str] = {}  # node index -> problem
+    poisoned: set[str] = set()  # outputs of failed nodes and of everything computed from them
 
     for i, node in enumerate(graph.node):
+        for o in node.output:
+            if o:
+                made_by[o] = i
+        if any(n in poisoned for n in node.input):
+            poisoned.update(o for o in node.output if o)
+            continue
         where = _describe(node, i)
         try:
-            _lower_node(node, where, consts, dyn, chain, dtype, opset)
+            _lower_node(node, where, consts, st, dtype, opset)
         except _NodeError as exc:
-            problems.append(f"{where}: {exc}")
-            return None, problems
+            # only a problem if the graph output depends on this node (checked below)
+            failed[i] = f"{where}: {exc}"
+            poisoned.update(o for o in node.output if o)
 
     out_name = graph.output[0].name
+    if out_name in poisoned:
+        return None, [failed[j] for j in sorted(_ancestors(graph, made_by, out_name)) if j in failed]
     if out_name in consts:
         return None, [f"graph output {out_name!r} does not depend on the input"]
-    if out_name not in dyn:
-        return None, [f"graph output {out_name!r} is not produced by any node"]
-    steps = _collect(chain, out_name)
-    out_shape = dyn[out_name]
+    if out_name not in st.dyn:
+        return None, [failed[j] for j in sorted(failed)] + [f"graph output {out_name!r} is not produced by any node"]
+    steps, sizes, out_tid = _prune(st.steps, st.sizes, st.tid[out_name])
+    out_shape = st.dyn[out_name]
     declared = _shape_of(graph.output[0])
     if declared is not None and len(declared) == len(out_shape):
         for d, o in zip(declared, out_shape):
@@ -312,8 +357,10 @@ def _lower(model: onnx.ModelProto) -> tuple[NetworkProgram | None, list[str]]:
     program = NetworkProgram(
         dtype=dtype, n_inputs=_size(in_shape), n_outputs=_size(out_shape), input_name=inputs[0].name,
         output_name=out_name, input_shape=in_shape, output_shape=out_shape, steps=steps, opset=opset,
-        producer=f"{model.producer_name} {model.producer_version}".strip(),
+        producer=f"{model.producer_name} {model.producer_version}".strip(), tensor_sizes=sizes,
+        output_tensor=out_tid,
     )
+    problems = []
     for s in steps:
         for arr, what in ((s.weight, "weight"), (s.bias, "bias"), (s.const, "constant")):
             if arr is not None and not np.all(np.isfinite(arr)):
@@ -321,16 +368,84 @@ def _lower(model: onnx.ModelProto) -> tuple[NetworkProgram | None, list[str]]:
     return (None, problems) if problems else (program, [])
 
 
-def _collect(chain: dict, name: str) -> list[Step]:
-    steps: list[Step] = []
-    while name is not None:
-        parent, own = chain[name]
-        steps[:0] = own
-        name = parent
-    return steps
+@dataclass
+class _Lowering:
+    """Internal: the run-time tensors lowered so far."""
+
+    dyn: dict  # tensor name -> symbolic shape
+    tid: dict  # tensor name -> tensor id (Identity / Reshape / Flatten share their input's id)
+    sizes: list  # tensor id -> elements at batch 1
+    steps: list = field(default_factory=list)
 
 
-def _lower_node(node, where, consts, dyn, chain, dtype, opset) -> None:
+def _ancestors(graph: onnx.GraphProto, made_by: dict[str, int], name: str) -> set[int]:
+    """Indices of the nodes that ``name`` is computed from (itself included)."""
+    seen: set[int] = set()
+    todo = [name]
+    while todo:
+        j = made_by.get(todo.pop())
+        if j is not None and j not in seen:
+            seen.add(j)
+            todo.extend(n for n in graph.node[j].input if n)
+    return seen
+
+
+def _prune(steps: list[Step], sizes: list[int], out: int) -> tuple[list[Step], list[int], int]:
+    """Drop the steps the output does not depend on and renumber the tensors densely (input stays 0)."""
+    live = {out}
+    kept: list[Step] = []
+    for s in reversed(steps):
+        if s.dst in live:
+            kept.append(s)
+            live.update(s.inputs)
+    kept.reverse()
+    new_id = {0: 0}
+    for s in kept:
+        new_id[s.dst] = len(new_id)
+    renumbered = [replace(s, src=new_id[s.src], dst=new_id[s.dst],
+                          src2=new_id[s.src2] if s.kind == "binary2" else -1) for s in kept]
+    new_sizes = [0] * len(new_id)
+    for old, new in new_id.items():
+        new_sizes[new] = sizes[old]
+    return renumbered, new_sizes, new_id[out]
+
+
+def _symbolic_broadcast(sa: tuple, sb: tuple) -> tuple | None:
+    """NumPy broadcasting of two symbolic shapes ("N" matches only "N"); None if they do not broadcast."""
+    n = max(len(sa), len(sb))
+    pa, pb = (1,) * (n - len(sa)) + tuple(sa), (1,) * (n - len(sb)) + tuple(sb)
+    out: list = []
+    for da, db in zip(pa, pb):
+        if da == db or db == 1 and da != "N":
+            out.append(da)
+        elif da == 1 and db != "N":
+            out.append(db)
+        else:
+            return None
+    return tuple(out)
+
+
+def _lower_dynamic_binary(op: str, ins: list[str], shapes: tuple[tuple, tuple], label: str) -> tuple[Step, tuple]:
+    """Add / Sub / Mul / Div of two run-time tensors: same shape, or one with a single element per batch row."""
+    (a, b), (sa, sb) = ins, shapes
+    code = {"Add": "add", "Sub": "sub", "Mul": "mul", "Div": "div"}[op]
+    out = _symbolic_broadcast(sa, sb)
+    if tuple(sa) == tuple(sb):
+        bcast, shape = "", tuple(sa)
+    elif out == tuple(sa) and _size(sb) == 1:
+        bcast, shape = "b", tuple(sa)
+    elif out == tuple(sb) and _size(sa) == 1:
+        bcast, shape = "a", tuple(sb)
+    else:
+        raise _NodeError(f"run-time operands {a!r} of shape {list(sa)} and {b!r} of shape {list(sb)} are not "
+                         "supported: two computed operands must have the same shape, or one of them a single "
+                         "element per batch row (e.g. [N, 1]) that broadcasts onto the other")
+    n = _size(shape)
+    return Step("binary2", n, n, label, op=code, bcast=bcast), shape
+
+
+def _lower_node(node, where, consts, st: _Lowering, dtype, opset) -> None:
+    dyn = st.dyn
     op = node.op_type
     outs = [o for o in node.output if o]
     if op == "Constant":
@@ -347,6 +462,17 @@ def _lower_node(node, where, consts, dyn, chain, dtype, opset) -> None:
 
     if not dynamic:  # constant folding (e.g. a normalisation constant computed from two constants)
         consts[outs[0]] = _fold(op, node, ins, consts, attrs, where)
+        return
+    if len(dynamic) > 1 and op in _ELEMENTWISE_BINARY:
+        if len(ins) != 2:
+            raise _NodeError(f"expected 2 inputs, got {len(ins)}")
+        step, new_shape = _lower_dynamic_binary(op, ins, (dyn[ins[0]], dyn[ins[1]]), label)
+        if len(outs) > 1:
+            raise _NodeError(f"{len(outs)} outputs; only single-output nodes are supported")
+        dyn[outs[0]] = new_shape
+        st.tid[outs[0]] = len(st.sizes)
+        st.sizes.append(step.n_out)
+        st.steps.append(replace(step, src=st.tid[ins[0]], src2=st.tid[ins[1]], dst=st.tid[outs[0]]))
         return
     if len(dynamic) > 1 and op not in ("Reshape",):
         if op in ("Gemm", "MatMul"):
@@ -440,7 +566,13 @@ def _lower_node(node, where, consts, dyn, chain, dtype, opset) -> None:
 
     for o in outs[:1]:
         dyn[o] = new_shape
-        chain[o] = (x, steps)
+        if steps:
+            (step,) = steps
+            st.tid[o] = len(st.sizes)
+            st.sizes.append(step.n_out)
+            st.steps.append(replace(step, src=st.tid[x], dst=st.tid[o]))
+        else:  # a view of its input (Identity, Flatten, Reshape)
+            st.tid[o] = st.tid[x]
     if len(outs) > 1:
         raise _NodeError(f"{len(outs)} outputs; only single-output nodes are supported")
 
@@ -558,14 +690,18 @@ def _fold(op, node, ins, consts, attrs, where) -> np.ndarray:
 
 def run_program(program: NetworkProgram, x: np.ndarray) -> np.ndarray:
     """Evaluate the lowered program on a batch ``x`` of shape (n, n_inputs) with NumPy."""
-    h = np.asarray(x, dtype=program.dtype).reshape(-1, program.n_inputs)
+    t = {0: np.asarray(x, dtype=program.dtype).reshape(-1, program.n_inputs)}
     for s in program.steps:
+        h = t[s.src]
         if s.kind == "dense":
             h = h @ s.weight + (s.bias if s.bias is not None else 0)
         elif s.kind == "binary":
             c = s.const
             h = {"add": lambda: h + c, "sub": lambda: h - c, "rsub": lambda: c - h, "mul": lambda: h * c,
                  "div": lambda: h / c, "rdiv": lambda: c / h}[s.op]()
+        elif s.kind == "binary2":  # a single-element operand is (n, 1): NumPy broadcasts it per row
+            a, b = h, t[s.src2]
+            h = {"add": np.add, "sub": np.subtract, "mul": np.multiply, "div": np.divide}[s.op](a, b)
         elif s.kind == "relu":
             h = np.maximum(h, 0)
         elif s.kind == "leaky_relu":
@@ -574,8 +710,8 @@ def run_program(program: NetworkProgram, x: np.ndarray) -> np.ndarray:
             h = np.tanh(h)
         elif s.kind == "sigmoid":
             h = 1 / (1 + np.exp(-h))
-        h = h.astype(program.dtype)
-    return h
+        t[s.dst] = h.astype(program.dtype)
+    return t[program.output_tensor]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -604,8 +740,8 @@ def generate_c(model: ModelLike, *, prefix: str = "network", source_name: str | 
 
     T is ``float`` for float32 models and ``double`` for float64 models (typedef ``<prefix>_real_t``).
     Macros: ``<PREFIX>_INPUTS``, ``<PREFIX>_OUTPUTS``, ``<PREFIX>_MAX_WIDTH``, ``<PREFIX>_IS_DOUBLE``,
-    ``<PREFIX>_SHA256`` (of the serialized model). The function uses two fixed-size stack buffers,
-    no heap and no I/O; it includes only <math.h>.
+    ``<PREFIX>_SHA256`` (of the serialized model). The function uses fixed-size stack buffers (one
+    per tensor alive at the same time), no heap and no I/O; it includes only <math.h>.
     """
     if not prefix.isidentifier():
         raise ValueError(f"prefix {prefix!r} is not a C identifier")
@@ -645,9 +781,7 @@ def _emit(p: NetworkProgram, prefix: str, source_name: str, digest: str) -> str:
     is_double = ct == "double"
     tile = _tile(is_double)
     safe_name = source_name.replace("*/", "* /")
-    # scratch buffers: the widest activation, rounded up to whole tiles (a tile writes all its lanes)
-    width = max([p.max_width] + [-(-s.n_out // tile) * tile for s in p.steps
-                                  if s.kind == "dense" and not _dot_form(s)])
+    buffers = _buffers(p, tile)
     out: list[str] = [
         f"/* {prefix}.h: generated by optislip estimator.codegen from {safe_name}; do not edit.\n"
         f" * ONNX SHA-256 {digest}, opset {p.opset}, producer {p.producer or 'unknown'}.\n"
@@ -693,10 +827,10 @@ def _emit(p: NetworkProgram, prefix: str, source_name: str, digest: str) -> str:
                f"!defined({P}_NO_DISPATCH)\n#define {P}_AVX2 1\n"
                f"typedef {T} {prefix}_vec_t __attribute__((vector_size(32), aligned(sizeof({T}))));\n"
                f"static {P}_O3 __attribute__((target(\"avx2\"))) void {prefix}_forward_avx2(const {T} *in, {T} *out)\n"
-               "{\n" + _forward_body(p, prefix, width, tile, vector=True) + "}\n"
+               "{\n" + _forward_body(p, prefix, buffers, tile, vector=True) + "}\n"
                f"#else\n#define {P}_AVX2 0\n#endif\n\n")
     out.append(f"static {P}_O3 void {prefix}_forward_portable(const {T} *in, {T} *out)\n{{\n"
-               + _forward_body(p, prefix, width, tile, vector=False) + "}\n\n")
+               + _forward_body(p, prefix, buffers, tile, vector=False) + "}\n\n")
     out.append(f"/* Evaluate the network on one input vector (batch 1). in: {P}_INPUTS values, "
                f"out: {P}_OUTPUTS values. */\n")
     out.append(f"static void {prefix}_forward(const {T} *in, {T} *out)\n{{\n"
@@ -707,21 +841,65 @@ def _emit(p: NetworkProgram, prefix: str, source_name: str, digest: str) -> str:
     return "".join(out)
 
 
-def _forward_body(p: NetworkProgram, prefix: str, width: int, tile: int, *, vector: bool) -> str:
+def _buffers(p: NetworkProgram, tile: int) -> tuple[dict[int, int], list[int]]:
+    """Stack buffer of every tensor and the size of every buffer.
+
+    A buffer is reused once the tensor in it has no later reader; an element-wise step writes over an
+    operand of its own size that it reads last (for a chain this gives the two ping-pong buffers).
+    A tiled dense step writes whole tiles, so its buffer is rounded up to whole tiles.
+    """
+    end = len(p.steps)
+    last: dict[int, int] = {p.output_tensor: end}  # tensor -> index of its last reader
+    for j, s in enumerate(p.steps):
+        for v in s.inputs:
+            if last.get(v, -1) < end:
+                last[v] = j
+    need = {0: p.n_inputs}
+    for s in p.steps:
+        tiled = s.kind == "dense" and not _dot_form(s)
+        need[s.dst] = -(-s.n_out // tile) * tile if tiled else s.n_out
+    buf = {0: 0}
+    sizes = [need[0]]
+    free: list[int] = []
+    for j, s in enumerate(p.steps):
+        dying = [v for v in dict.fromkeys(s.inputs) if last.get(v) == j]
+        target = None
+        if s.kind != "dense":  # same-index read then write: safe in place
+            full = [v for v, scalar in zip(s.inputs, ("a", "b")) if s.bcast != scalar]
+            target = next((v for v in full if v in dying), None)
+        if target is not None:
+            buf[s.dst] = buf[target]
+        else:  # never an input's buffer: a dense step reads all of its input while writing
+            fits = sorted((b for b in free if sizes[b] >= need[s.dst]), key=lambda b: sizes[b])
+            b = fits[0] if fits else (max(free, key=lambda b: sizes[b]) if free else len(sizes))
+            if b == len(sizes):
+                sizes.append(0)
+            else:
+                free.remove(b)
+            sizes[b] = max(sizes[b], need[s.dst])
+            buf[s.dst] = b
+        free.extend(buf[v] for v in dying if buf[v] != buf[s.dst])
+    return buf, sizes
+
+
+def _forward_body(p: NetworkProgram, prefix: str, buffers: tuple[dict[int, int], list[int]], tile: int, *,
+                  vector: bool) -> str:
     """The statements of one forward function (``vector``: GNU vector extension for the dense tiles)."""
     T = f"{prefix}_real_t"
     is_double = p.c_type == "double"
     fn = {"tanh": "tanh" if is_double else "tanhf", "exp": "exp" if is_double else "expf"}
     one = "1.0" if is_double else "1.0f"
     zero = "0.0" if is_double else "0.0f"
+    buf, sizes = buffers
     out: list[str] = []
-    out.append(f"    {T} buf_a[{width}], buf_b[{width}];\n")
-    out.append(f"    {T} *x = buf_a, *y = buf_b, *t;\n    int i, k, j;\n")
-    out.append(f"    for (i = 0; i < {p.n_inputs}; ++i) x[i] = in[i];\n")
-    out.append("    (void)k; (void)t; (void)y; (void)j;\n")
+    out.append(f"    {T} " + ", ".join(f"buf{b}[{n}]" for b, n in enumerate(sizes)) + ";\n")
+    out.append("    int i, k, j;\n")
+    out.append(f"    for (i = 0; i < {p.n_inputs}; ++i) buf0[i] = in[i];\n")
+    out.append("    (void)k; (void)j;\n")
     for j, s in enumerate(p.steps):
         out.append(f"    /* step {j}: {s.kind}{' ' + s.op if s.op else ''} ({s.node.replace('*/', '* /')}) */\n")
         n = s.n_out
+        x, y = f"buf{buf[s.src]}", f"buf{buf[s.dst]}"
         if s.kind == "dense":
             w = f"{prefix}_w{j}"
             if _dot_form(s):  # few outputs: one contiguous dot product per output
@@ -729,8 +907,8 @@ def _forward_body(p: NetworkProgram, prefix: str, width: int, tile: int, *, vect
                 out.append(f"    for (i = 0; i < {n}; ++i) {{\n"
                            f"        const {T} *wi = {w} + (long)i * {s.n_in};\n"
                            f"        {T} acc = {init};\n"
-                           f"        for (k = 0; k < {s.n_in}; ++k) acc += wi[k] * x[k];\n"
-                           f"        y[i] = acc;\n    }}\n")
+                           f"        for (k = 0; k < {s.n_in}; ++k) acc += wi[k] * {x}[k];\n"
+                           f"        {y}[i] = acc;\n    }}\n")
             elif vector:  # 4 accumulator vectors per tile of outputs
                 nt = -(-n // tile)
                 bcast = ", ".join(["xk"] * (tile // 4))
@@ -739,9 +917,9 @@ def _forward_body(p: NetworkProgram, prefix: str, width: int, tile: int, *, vect
                            f"        const {vec} *wt = (const {vec} *)({w} + (long)j * {s.n_in * tile});\n"
                            f"        const {prefix}_vec_t *b = (const {prefix}_vec_t *)({prefix}_b{j} + j * {tile});\n"
                            f"        {prefix}_vec_t a0 = b[0], a1 = b[1], a2 = b[2], a3 = b[3];\n"
-                           f"        {prefix}_vec_t *yt = ({prefix}_vec_t *)(y + j * {tile});\n"
+                           f"        {prefix}_vec_t *yt = ({prefix}_vec_t *)({y} + j * {tile});\n"
                            f"        for (k = 0; k < {s.n_in}; ++k) {{\n"
-                           f"            const {T} xk = x[k];\n"
+                           f"            const {T} xk = {x}[k];\n"
                            f"            const {prefix}_vec_t xv = {{{bcast}}};\n"
                            f"            const {prefix}_vec_t *wk = wt + 4 * k;\n"
                            f"            a0 += xv * wk[0]; a1 += xv * wk[1]; a2 += xv * wk[2]; a3 += xv * wk[3];\n"
@@ -754,26 +932,30 @@ def _forward_body(p: NetworkProgram, prefix: str, width: int, tile: int, *, vect
                            f"        {T} acc[{tile}];\n"
                            f"        for (i = 0; i < {tile}; ++i) acc[i] = {prefix}_b{j}[j * {tile} + i];\n"
                            f"        for (k = 0; k < {s.n_in}; ++k) {{\n"
-                           f"            const {T} xk = x[k];\n"
+                           f"            const {T} xk = {x}[k];\n"
                            f"            const {T} *wk = wt + (long)k * {tile};\n"
                            f"            for (i = 0; i < {tile}; ++i) acc[i] += xk * wk[i];\n"
                            f"        }}\n"
-                           f"        for (i = 0; i < {tile}; ++i) y[j * {tile} + i] = acc[i];\n    }}\n")
-            out.append("    t = x; x = y; y = t;\n")
+                           f"        for (i = 0; i < {tile}; ++i) {y}[j * {tile} + i] = acc[i];\n    }}\n")
         elif s.kind == "binary":
             scalar = bool(np.all(s.const == s.const[0]))
             c = _c_literal(s.const[0], is_double) if scalar else f"{prefix}_c{j}[i]"
-            expr = {"add": f"x[i] + {c}", "sub": f"x[i] - {c}", "rsub": f"{c} - x[i]",
-                    "mul": f"x[i] * {c}", "div": f"x[i] / {c}", "rdiv": f"{c} / x[i]"}[s.op]
-            out.append(f"    for (i = 0; i < {n}; ++i) x[i] = {expr};\n")
+            expr = {"add": f"{x}[i] + {c}", "sub": f"{x}[i] - {c}", "rsub": f"{c} - {x}[i]",
+                    "mul": f"{x}[i] * {c}", "div": f"{x}[i] / {c}", "rdiv": f"{c} / {x}[i]"}[s.op]
+            out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {expr};\n")
+        elif s.kind == "binary2":
+            a = f"{x}[0]" if s.bcast == "a" else f"{x}[i]"
+            b = f"buf{buf[s.src2]}[0]" if s.bcast == "b" else f"buf{buf[s.src2]}[i]"
+            sym = {"add": "+", "sub": "-", "mul": "*", "div": "/"}[s.op]
+            out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {a} {sym} {b};\n")
         elif s.kind == "relu":
-            out.append(f"    for (i = 0; i < {n}; ++i) x[i] = x[i] > {zero} ? x[i] : {zero};\n")
+            out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {x}[i] > {zero} ? {x}[i] : {zero};\n")
         elif s.kind == "leaky_relu":
             a = _c_literal(s.alpha, is_double)
-            out.append(f"    for (i = 0; i < {n}; ++i) x[i] = x[i] >= {zero} ? x[i] : {a} * x[i];\n")
+            out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {x}[i] >= {zero} ? {x}[i] : {a} * {x}[i];\n")
         elif s.kind == "tanh":
-            out.append(f"    for (i = 0; i < {n}; ++i) x[i] = {fn['tanh']}(x[i]);\n")
+            out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {fn['tanh']}({x}[i]);\n")
         elif s.kind == "sigmoid":
-            out.append(f"    for (i = 0; i < {n}; ++i) x[i] = {one} / ({one} + {fn['exp']}(-x[i]));\n")
-    out.append(f"    for (i = 0; i < {p.n_outputs}; ++i) out[i] = x[i];\n")
+            out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {one} / ({one} + {fn['exp']}(-{x}[i]));\n")
+    out.append(f"    for (i = 0; i < {p.n_outputs}; ++i) out[i] = buf{buf[p.output_tensor]}[i];\n")
     return "".join(out)

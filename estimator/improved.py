@@ -7,13 +7,15 @@
 * ``[closed_loop]``: :class:`estimator.closed_loop_data.ClosedLoopConfig` keys: the windows of simulated
   closed- and open-loop braking runs (:mod:`estimator.closed_loop_data`); a second generator with seed
   ``validation_seed`` gives the closed-loop validation windows;
-* ``[model]``: hidden widths, activation (``relu`` / ``tanh``);
-* ``[training]``: Adam, learning rate (cosine schedule), epochs, batch size, the undershoot weight of the
+* ``[model]``: hidden widths, activation (``relu`` / ``tanh``), ``features = "slope"`` for the window-slope
+  front-end of :mod:`estimator.features` (the net then takes raw windows and normalises inside);
+* ``[training]``: Adam, learning rate (one-cycle schedule), epochs, batch size, the undershoot weight of the
   loss (squared error times ``undershoot_weight`` where the estimate is below the label), the weight of the
-  closed-loop windows against the paper windows, seed, threads.
+  closed-loop windows against the paper windows, seed, threads; ``init``: a trained plain MLP to start from
+  (its weights and normalisation; a slope front-end's own weights start at zero).
 
-The exported ONNX graph is ``Sub`` / ``Div`` (constant per-input normalisation, mean and standard deviation
-of the training windows) followed by the ``Gemm`` layers of :func:`estimator.onnx_model.mlp_to_onnx`, input
+The exported ONNX graph (without the front-end) is ``Sub`` / ``Div`` (constant per-input normalisation, mean and
+standard deviation of the training windows) followed by the ``Gemm`` layers of :func:`estimator.onnx_model.mlp_to_onnx`, input
 ``[N, 2P]`` interleaved (lambda, mu) oldest first, output ``[N, 1]``: exactly what the estimator-FMU
 exporter takes. The metadata JSON beside it has the layout of :mod:`estimator.train` (``training_input_ranges``
 are the min/max over all training windows, so the FMU's envelope check accepts what the training saw).
@@ -54,10 +56,10 @@ METADATA_FORMAT = "optislip-slip-mlp/1"
 PARITY_TOLERANCE = 1e-5
 GENERATOR_VERSION = "closed-loop-windows/2"   # bump when estimator/closed_loop_data.py changes its output
 
-_MODEL_KEYS = {"hidden": list, "activation": str}
+_MODEL_KEYS = {"hidden": list, "activation": str, "features": str}
 _TRAIN_KEYS = {"seed": int, "optimizer": str, "lr": float, "epochs": int, "batch_size": int,
                "undershoot_weight": float, "closed_loop_weight": float, "weight_decay": float, "threads": int,
-               "validation_seed": int, "validation_runs": int}
+               "validation_seed": int, "validation_runs": int, "init": str}
 _TOP_KEYS = {"paper", "closed_loop", "model", "training", "dagger", "fmu"}
 REPO_ROOT = Path(__file__).resolve().parent.parent
 _DAGGER_KEYS = ("policy", "runs", "share", "seed", "t_max")
@@ -76,7 +78,7 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
     for k in paper:
         if k not in ("config", "stride"):
             problems.append(f"paper.{k}: unknown key (known: config, stride)")
-    model = {"hidden": [256, 256, 128], "activation": "relu", **raw.get("model", {})}
+    model = {"hidden": [256, 256, 128], "activation": "relu", "features": "none", **raw.get("model", {})}
     for k, v in model.items():
         if k not in _MODEL_KEYS:
             problems.append(f"model.{k}: unknown key (known: {', '.join(_MODEL_KEYS)})")
@@ -85,6 +87,9 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
         problems.append(f"model.hidden = {model['hidden']!r}: expected a list of widths >= 1")
     if model["activation"] not in ("relu", "tanh"):
         problems.append(f"model.activation = {model['activation']!r}: expected 'relu' or 'tanh'")
+    if model["features"] not in ("none", "slope"):
+        problems.append(f"model.features = {model['features']!r}: expected 'none' or 'slope' (the window-slope "
+                        "front-end of estimator.features)")
     training = {"seed": 0, "optimizer": "adam", "lr": 2e-3, "epochs": 12, "batch_size": 512,
                 "undershoot_weight": 2.0, "closed_loop_weight": 1.0, "weight_decay": 0.0, "threads": 1,
                 "validation_seed": 1001, "validation_runs": 192, **raw.get("training", {})}
@@ -93,6 +98,13 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
             problems.append(f"training.{k}: unknown key (known: {', '.join(_TRAIN_KEYS)})")
             continue
         want = _TRAIN_KEYS[k]
+        if k == "init":
+            # warm start from a trained plain MLP (read_normalised_mlp); a relative path: cwd, then the repo
+            if not isinstance(v, str) or not (Path(v).is_file() or (REPO_ROOT / v).is_file()):
+                problems.append(f"training.{k} = {v!r}: expected the path of an ONNX model to start from")
+            else:
+                training[k] = v if Path(v).is_file() else str(REPO_ROOT / v)
+            continue
         if want is float and not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
                                   and v >= 0):
             problems.append(f"training.{k} = {v!r}: expected a finite number >= 0")
@@ -348,6 +360,28 @@ def _rmse(pred: np.ndarray, y: np.ndarray) -> float:
     return float(np.sqrt(np.mean(e * e)))
 
 
+def _warm_start(net, init: tuple, model_cfg: dict[str, Any], slope_features: bool, source: str) -> None:
+    """Copy a trained plain MLP (``read_normalised_mlp`` tuple) into ``net``; the slope front-end's own
+    first-layer weights start at zero, so training starts from exactly the starting model."""
+    import torch
+    import torch.nn as nn
+
+    weights, biases, _, _, act = init
+    widths = [w.shape[0] for w in weights[:-1]]
+    if widths != list(model_cfg["hidden"]) or act != model_cfg["activation"]:
+        raise ValueError(f"training.init = {source!r}: hidden {widths} / {act} differ from the config's model "
+                         f"{model_cfg['hidden']} / {model_cfg['activation']}")
+    lin = ([net.first] + [m for m in net.rest if isinstance(m, nn.Linear)] if slope_features
+           else [m for m in net if isinstance(m, nn.Linear)])
+    with torch.no_grad():
+        for m, w, b in zip(lin, weights, biases):
+            m.weight.copy_(torch.from_numpy(w.astype(np.float32)))
+            m.bias.copy_(torch.from_numpy(b.astype(np.float32)))
+        if slope_features:
+            net.first_slope.weight.zero_()
+            net.first_excite.weight.zero_()
+
+
 def train_improved(config_path: str | Path | None = None, out_path: str | Path = "models/candidates/improved.onnx",
                    log: Callable[[str], None] = print, data: dict[str, Any] | None = None, *,
                    dagger: bool = True, policies: list[str] | None = None) -> Path:
@@ -407,10 +441,25 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
     for k in (0, 1):
         mean[k::2] = xs[:, k::2].mean()
         std[k::2] = xs[:, k::2].std() + 1e-6
-    xt = torch.from_numpy((xs - mean) / std)
+    init = read_normalised_mlp(tr["init"]) if tr.get("init") else None
+    if init is not None:   # a warm start keeps the starting model's normalisation
+        mean, std = init[2].astype(np.float32), init[3].astype(np.float32)
+    # features = "slope": the net takes raw windows and normalises inside (its front-end needs raw slips)
+    slope_features = cfg["model"]["features"] == "slope"
+    if slope_features:
+        from .features import build_slope_net
+
+        xt = torch.from_numpy(np.ascontiguousarray(xs, np.float32))
+        net = build_slope_net(P, cfg["model"]["hidden"], cfg["model"]["activation"], mean, std)
+        scale = (np.zeros_like(mean), np.ones_like(std))
+    else:
+        xt = torch.from_numpy((xs - mean) / std)
+        net = build_mlp(P, cfg["model"]["hidden"], cfg["model"]["activation"])
+        scale = (mean, std)
+    if init is not None:
+        _warm_start(net, init, cfg["model"], slope_features, tr["init"])
     yt = torch.from_numpy(ys).reshape(-1, 1)
     wt = torch.from_numpy(ws).reshape(-1, 1)
-    net = build_mlp(P, cfg["model"]["hidden"], cfg["model"]["activation"])
     if tr["optimizer"] == "adam":
         opt = torch.optim.Adam(net.parameters(), lr=tr["lr"], weight_decay=tr["weight_decay"])
     else:
@@ -424,7 +473,8 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
     def predict(x: np.ndarray) -> np.ndarray:
         net.eval()
         with torch.no_grad():
-            return np.concatenate([net(torch.from_numpy((x[i:i + 65536] - mean) / std)).numpy().reshape(-1)
+            return np.concatenate([net(torch.from_numpy(((x[i:i + 65536] - scale[0]) / scale[1]).astype(np.float32)))
+                                   .numpy().reshape(-1)
                                    for i in range(0, x.shape[0], 65536)]) if x.shape[0] else np.zeros(0)
 
     def scores() -> dict[str, float]:
@@ -466,22 +516,12 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
     train_seconds = time.perf_counter() - t_start
     import torch.nn as nn
 
-    lin = [m for m in net if isinstance(m, nn.Linear)]
-    weights = [m.weight.detach().numpy().astype(np.float32) for m in lin]
-    biases = [m.bias.detach().numpy().astype(np.float32) for m in lin]
     out_path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(suffix=".onnx", dir=out_path.parent)
     os.close(fd)
     tmp = Path(tmp_name)
     try:
         import onnx
-
-        model = normalised_mlp_onnx(weights, biases, cfg["model"]["activation"], P, mean, std,
-                                    doc=f"optislip improved optimal-slip MLP (issue 7), P = {P}, input x = "
-                                        "(lam_1, mu_1, ..., lam_P, mu_P), normalised inside the graph",
-                                    min_window_pairs=cfg["closed_loop"].first_estimate_pairs,
-                                    fmu_start_values=cfg["fmu"])
-        onnx.save(model, str(tmp))
 
         class _Wrapped(nn.Module):
             def __init__(self) -> None:
@@ -493,7 +533,27 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
             def forward(self, x):
                 return self.net((x - self.m) / self.s)
 
-        parity = onnx_parity(_Wrapped().eval(), tmp, cl_val.x[:20000])
+        doc = (f"optislip improved optimal-slip MLP (issue 7), P = {P}, input x = (lam_1, mu_1, ..., lam_P, "
+               "mu_P), normalised inside the graph" + (", window-slope features" if slope_features else ""))
+        if slope_features:
+            from .features import slope_net_onnx
+
+            props = {START_PREFIX + k: repr(float(v)) for k, v in cfg["fmu"].items()}
+            if cfg["closed_loop"].first_estimate_pairs < P:
+                props["min_window_pairs"] = str(int(cfg["closed_loop"].first_estimate_pairs))
+            model = slope_net_onnx(net, P, cfg["model"]["activation"], doc=doc, metadata=props)
+            wrapped = net
+        else:
+            lin = [m for m in net if isinstance(m, nn.Linear)]
+            model = normalised_mlp_onnx([m.weight.detach().numpy().astype(np.float32) for m in lin],
+                                        [m.bias.detach().numpy().astype(np.float32) for m in lin],
+                                        cfg["model"]["activation"], P, mean, std, doc=doc,
+                                        min_window_pairs=cfg["closed_loop"].first_estimate_pairs,
+                                        fmu_start_values=cfg["fmu"])
+            wrapped = _Wrapped().eval()
+        onnx.save(model, str(tmp))
+
+        parity = onnx_parity(wrapped, tmp, cl_val.x[:20000])
         if not parity <= PARITY_TOLERANCE:
             raise RuntimeError(f"ONNX export mismatch: max abs difference {parity:.3e} > {PARITY_TOLERANCE}")
         os.replace(tmp, out_path)

@@ -242,13 +242,13 @@ def test_improved_config_errors_name_every_bad_key(tmp_path):
     from estimator.improved import load_improved_config
 
     bad = tmp_path / "bad.toml"
-    bad.write_text('[closed_loop]\nrunz = 3\n[training]\nlr = -1.0\nfoo = 1\n[model]\nactivation = "gelu"\n'
+    bad.write_text('[closed_loop]\nrunz = 3\n[training]\nlr = -1.0\nfoo = 1\ninit = "no/such/start.onnx"\n[model]\nactivation = "gelu"\n'
                    '[dagger]\npolicy = "no/such/model.onnx"\n[extra]\nx = 1\n[fmu]\nmin_speed = "fast"\n')
     with pytest.raises(ValueError) as exc:
         load_improved_config(bad)
     msg = str(exc.value)
     for key in ("runz", "training.lr", "training.foo", "model.activation", "dagger.policy", "extra",
-                "fmu.min_speed"):
+                "fmu.min_speed", "training.init"):
         assert key in msg, key
 
 

@@ -579,3 +579,47 @@ def test_export_refuses_a_minimum_fill_outside_one_to_p(tmp_path, bad):
     model.with_suffix(".json").unlink()
     with pytest.raises(ValueError, match=rf"min_window_pairs = '{bad}'.*1 \.\. P = 12"):
         export_estimator_fmu(model, tmp_path / "m.fmu", 2, log=None)
+
+
+# ---------------------------------------------------------------------------------- window-slope front-end
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_slope_feature_model_fmu_equals_onnxruntime_on_moving_and_creeping_windows(tmp_path, version):
+    """A model with the estimator.features front-end (a DAG: fan-out, tensor x tensor products, a division)
+    runs in the FMU as generated C and equals onnxruntime, also on windows whose slip moves by 1e-6 per
+    sample, where the slope is a ratio of tiny numbers."""
+    torch = pytest.importorskip("torch")
+    import onnx
+
+    from cosim.export import export_estimator_fmu
+    from estimator.features import build_slope_net, slope_net_onnx
+
+    torch.manual_seed(3)
+    mean = np.tile(np.array([0.15, 0.6], np.float32), P)
+    std = np.tile(np.array([0.2, 0.3], np.float32), P)
+    net = build_slope_net(P, [64, 32], "relu", mean, std).eval()
+    with torch.no_grad():
+        net.rest[-1].bias.fill_(0.15)
+        net.rest[-1].weight.mul_(0.1)
+    model = tmp_path / "slope.onnx"
+    onnx.save(slope_net_onnx(net, P, "relu"), str(model))
+    rng = np.random.default_rng(21 + version)
+    n = 600
+    lam = np.concatenate([rng.uniform(0.02, 0.9, n),                                 # jumping
+                          0.13 + np.cumsum(rng.normal(0.0, 1e-6, n)),                # creeping
+                          np.full(n // 2, 1.0)])                                    # locked
+    mu = np.concatenate([rng.uniform(0.05, 1.2, n), 0.8 + 0.3 * (lam[n:2 * n] - 0.13), np.full(n // 2, 1.17)])
+    t, v, w, tw = signals_for_pairs(lam, mu)
+    pairs = invert_signals(t, v, w, tw, vehicle=Vehicle(inertia=1e-6), sample_period=TS)
+    x = np.stack([pairs["lam"], pairs["mu"]], axis=1).reshape(-1)
+    windows = np.lib.stride_tricks.sliding_window_view(x, 2 * P)[::2]
+    fmu_path = export_estimator_fmu(model, tmp_path / f"slope{version}.fmu", version, log=None)
+    fmu = FmuDriver(fmu_path, unzip(fmu_path, tmp_path / f"u{version}"), {"inertia": 1e-6, **WIDE})
+    out = fmu.run(t, v, w, tw)
+    fmu.close()
+    full = out["window_fill"] == P
+    assert full.sum() == windows.shape[0]
+    diff = np.abs(out["slip_opt_hat"][full] - np.clip(ort_predict(model, windows), 0.0, 1.0))
+    print(f"slope-feature model, FMI {version}: {full.sum()} windows, max |FMU - onnxruntime| = {diff.max():.2e}")
+    assert diff.max() <= 1e-5

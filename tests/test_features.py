@@ -1,0 +1,117 @@
+"""The window-slope front-end (estimator/features.py): what it computes, and its ONNX graph against torch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from estimator.features import SLOPE_EPS, feature_constants, window_slope
+
+P = 50
+
+
+def windows(lam: np.ndarray, mu: np.ndarray) -> np.ndarray:
+    x = np.empty((lam.shape[0], 2 * P), np.float32)
+    x[:, 0::2], x[:, 1::2] = lam, mu
+    return x
+
+
+def front_end_float32(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The graph's slope and denominator, computed with its constant matrices in float32."""
+    c = feature_constants(P)
+    d = x.astype(np.float32) @ c["A1"]
+    dl, dm = d @ c["A2l"], d @ c["A2m"]
+    den = (dl * dl) @ c["ones"]
+    return ((dl * dm) @ c["ones"] / (den + c["eps"])).ravel(), den.ravel()
+
+
+def test_slope_of_windows_on_a_line_is_the_line_slope_even_for_tiny_slip_moves():
+    rng = np.random.default_rng(3)
+    slope = rng.uniform(-0.05, 0.4, 200)
+    spread = 10.0 ** rng.uniform(-4, -2, 200)        # slip moving by 1e-4 .. 1e-2 across the window
+    lam = 0.13 + spread[:, None] * np.cumsum(rng.standard_normal((200, P)), axis=1) / np.sqrt(P)
+    mu = 0.8 + slope[:, None] * (lam - 0.13)
+    s64, den = window_slope(windows(lam, mu))
+    s32, den32 = front_end_float32(windows(lam, mu))
+    ok = den > 1e3 * SLOPE_EPS
+    assert ok.sum() > 150
+    np.testing.assert_allclose(s64[ok], slope[ok], atol=2e-3 * np.abs(slope[ok]).max())
+    np.testing.assert_allclose(s32[ok], s64[ok], atol=2e-3 * np.abs(slope[ok]).max())
+
+
+def test_constant_window_gives_zero_slope_and_zero_excitation():
+    x = windows(np.full((3, P), 1.0), np.full((3, P), 1.173))
+    s, den = front_end_float32(x)
+    assert np.all(s == 0.0) and np.all(den == 0.0)
+
+
+def test_differences_to_the_newest_pair_are_exact_in_float32():
+    """The first MatMul only subtracts two numbers (the rest are exact zeros): no rounding of 0.1-sized slips."""
+    rng = np.random.default_rng(5)
+    lam = (0.1 + 1e-6 * rng.standard_normal((10, P))).astype(np.float32)
+    mu = (0.5 + 1e-6 * rng.standard_normal((10, P))).astype(np.float32)
+    d = windows(lam, mu) @ feature_constants(P)["A1"]
+    np.testing.assert_array_equal(d[:, :P], lam - lam[:, -1:])
+    np.testing.assert_array_equal(d[:, P:], mu - mu[:, -1:])
+
+
+def test_onnx_graph_equals_the_torch_module(tmp_path):
+    torch = pytest.importorskip("torch")
+    import onnx
+
+    from estimator.features import build_slope_net, slope_net_onnx
+    from estimator.onnx_model import OnnxSlipModel
+
+    torch.manual_seed(0)
+    mean = np.tile(np.array([0.15, 0.6], np.float32), P)
+    std = np.tile(np.array([0.2, 0.3], np.float32), P)
+    net = build_slope_net(P, [48, 24], "relu", mean, std).eval()
+    path = tmp_path / "slope.onnx"
+    onnx.save(slope_net_onnx(net, P, "relu", metadata={"min_window_pairs": "10"}), str(path))
+    model = OnnxSlipModel(path)
+    rng = np.random.default_rng(1)
+    lam = 0.13 + np.cumsum(rng.normal(0, 1e-5, (500, P)), axis=1)
+    cases = [rng.uniform(0, 1, (500, 2 * P)).astype(np.float32), windows(lam, 0.8 + 0.02 * (lam - 0.13)),
+             windows(np.full((4, P), 1.0), np.full((4, P), 0.8))]
+    for x in cases:
+        with torch.no_grad():
+            ref = net(torch.from_numpy(x)).numpy().ravel()
+        assert np.abs(model.predict(x) - ref).max() <= 1e-5
+    assert {p.key: p.value for p in onnx.load(str(path)).metadata_props}["min_window_pairs"] == "10"
+
+
+def test_config_names_an_unknown_front_end(tmp_path):
+    from estimator.improved import load_improved_config
+
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text('[model]\nfeatures = "curvature"\n')
+    with pytest.raises(ValueError, match=r"model.features = 'curvature': expected 'none' or 'slope'"):
+        load_improved_config(cfg)
+
+
+def test_warm_start_reproduces_the_starting_mlp_exactly(tmp_path):
+    """training.init: the slope net starts as the given plain MLP (front-end weights zero)."""
+    torch = pytest.importorskip("torch")
+    import onnx
+
+    from estimator.features import build_slope_net
+    from estimator.improved import _warm_start, normalised_mlp_onnx, read_normalised_mlp
+    from estimator.onnx_model import OnnxSlipModel
+
+    rng = np.random.default_rng(4)
+    shapes = [(32, 2 * P), (16, 32), (1, 16)]
+    ws = [rng.normal(scale=1 / np.sqrt(s[1]), size=s).astype(np.float32) for s in shapes]
+    bs = [rng.normal(scale=0.1, size=s[0]).astype(np.float32) for s in shapes]
+    mean = np.tile(np.array([0.2, 0.5], np.float32), P)
+    std = np.tile(np.array([0.25, 0.35], np.float32), P)
+    path = tmp_path / "start.onnx"
+    onnx.save(normalised_mlp_onnx(ws, bs, "relu", P, mean, std), str(path))
+    init = read_normalised_mlp(path)
+    net = build_slope_net(P, [32, 16], "relu", init[2], init[3]).eval()
+    _warm_start(net, init, {"hidden": [32, 16], "activation": "relu"}, True, str(path))
+    x = rng.uniform(0, 1, (300, 2 * P)).astype(np.float32)
+    with torch.no_grad():
+        got = net(torch.from_numpy(x)).numpy().ravel()
+    assert np.abs(got - OnnxSlipModel(path).predict(x)).max() <= 1e-5
+    with pytest.raises(ValueError, match=r"hidden \[32, 16\] / relu differ"):
+        _warm_start(net, init, {"hidden": [64, 16], "activation": "relu"}, True, str(path))
