@@ -169,3 +169,19 @@ def slope_net_onnx(net, window: int, activation: str, doc: str = "", metadata: d
                                    **(metadata or {})})
     onnx.checker.check_model(model)
     return model
+
+
+def read_slope_net(path) -> dict[str, np.ndarray] | None:
+    """The trained weights of a :func:`slope_net_onnx` file (None if the file has no slope front-end): ``mean``,
+    ``std``, ``W0``/``b0`` (window part of the first layer, torch layout (out, in)), ``Ws``/``We`` (front-end
+    part, (features, out)) and ``W1``, ``b1``, ... of the later layers."""
+    import onnx
+    from onnx import numpy_helper
+
+    m = onnx.load(str(path))
+    if {p.key: p.value for p in m.metadata_props}.get("features") != KIND:
+        return None
+    init = {t.name: numpy_helper.to_array(t) for t in m.graph.initializer}
+    out = {"mean": init["input_mean"].reshape(-1), "std": init["input_std"].reshape(-1)}
+    out.update({k: v for k, v in init.items() if k[0] in "Wb" and k[1:].isdigit() or k in ("Ws", "We")})
+    return out

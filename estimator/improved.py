@@ -11,8 +11,8 @@
   front-end of :mod:`estimator.features` (the net then takes raw windows and normalises inside);
 * ``[training]``: Adam, learning rate (one-cycle schedule), epochs, batch size, the undershoot weight of the
   loss (squared error times ``undershoot_weight`` where the estimate is below the label), the weight of the
-  closed-loop windows against the paper windows, seed, threads; ``init``: a trained plain MLP to start from
-  (its weights and normalisation; a slope front-end's own weights start at zero).
+  closed-loop windows against the paper windows, seed, threads; ``init``: a trained model to start from (its
+  weights and normalisation; from a plain MLP, a slope front-end's own weights start at zero).
 
 The exported ONNX graph (without the front-end) is ``Sub`` / ``Div`` (constant per-input normalisation, mean and
 standard deviation of the training windows) followed by the ``Gemm`` layers of :func:`estimator.onnx_model.mlp_to_onnx`, input
@@ -99,7 +99,7 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
             continue
         want = _TRAIN_KEYS[k]
         if k == "init":
-            # warm start from a trained plain MLP (read_normalised_mlp); a relative path: cwd, then the repo
+            # warm start from a trained model; a relative path: cwd, then the repository
             if not isinstance(v, str) or not (Path(v).is_file() or (REPO_ROOT / v).is_file()):
                 problems.append(f"training.{k} = {v!r}: expected the path of an ONNX model to start from")
             else:
@@ -360,13 +360,23 @@ def _rmse(pred: np.ndarray, y: np.ndarray) -> float:
     return float(np.sqrt(np.mean(e * e)))
 
 
-def _warm_start(net, init: tuple, model_cfg: dict[str, Any], slope_features: bool, source: str) -> None:
-    """Copy a trained plain MLP (``read_normalised_mlp`` tuple) into ``net``; the slope front-end's own
-    first-layer weights start at zero, so training starts from exactly the starting model."""
+def _warm_start(net, init: tuple | dict, model_cfg: dict[str, Any], slope_features: bool, source: str) -> None:
+    """Copy a trained model into ``net``: a plain MLP (``read_normalised_mlp`` tuple; the slope front-end's own
+    first-layer weights then start at zero) or a slope-feature model (``read_slope_net`` dict, every weight), so
+    training starts from exactly the starting model."""
     import torch
     import torch.nn as nn
 
-    weights, biases, _, _, act = init
+    if isinstance(init, dict):
+        if not slope_features:
+            raise ValueError(f"training.init = {source!r} has the window-slope front-end; the config's model "
+                             "needs features = \"slope\" to start from it")
+        n = sum(1 for k in init if k[0] == "W" and k[1:].isdigit())
+        weights = [init[f"W{i}"].astype(np.float64) for i in range(n)]
+        biases = [init[f"b{i}"].astype(np.float64) for i in range(n)]
+        act = model_cfg["activation"]
+    else:
+        weights, biases, _, _, act = init
     widths = [w.shape[0] for w in weights[:-1]]
     if widths != list(model_cfg["hidden"]) or act != model_cfg["activation"]:
         raise ValueError(f"training.init = {source!r}: hidden {widths} / {act} differ from the config's model "
@@ -377,7 +387,10 @@ def _warm_start(net, init: tuple, model_cfg: dict[str, Any], slope_features: boo
         for m, w, b in zip(lin, weights, biases):
             m.weight.copy_(torch.from_numpy(w.astype(np.float32)))
             m.bias.copy_(torch.from_numpy(b.astype(np.float32)))
-        if slope_features:
+        if isinstance(init, dict):
+            net.first_slope.weight.copy_(torch.from_numpy(init["Ws"].T.astype(np.float32)))
+            net.first_excite.weight.copy_(torch.from_numpy(init["We"].T.astype(np.float32)))
+        elif slope_features:
             net.first_slope.weight.zero_()
             net.first_excite.weight.zero_()
 
@@ -441,9 +454,15 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
     for k in (0, 1):
         mean[k::2] = xs[:, k::2].mean()
         std[k::2] = xs[:, k::2].std() + 1e-6
-    init = read_normalised_mlp(tr["init"]) if tr.get("init") else None
+    init = None
+    if tr.get("init"):
+        from .features import read_slope_net
+
+        # a slope-feature model continues as it is; a plain MLP gets a front-end starting at zero
+        init = read_slope_net(tr["init"]) or read_normalised_mlp(tr["init"])
     if init is not None:   # a warm start keeps the starting model's normalisation
-        mean, std = init[2].astype(np.float32), init[3].astype(np.float32)
+        mean, std = (init["mean"], init["std"]) if isinstance(init, dict) else (init[2], init[3])
+        mean, std = mean.astype(np.float32), std.astype(np.float32)
     # features = "slope": the net takes raw windows and normalises inside (its front-end needs raw slips)
     slope_features = cfg["model"]["features"] == "slope"
     if slope_features:

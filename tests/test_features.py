@@ -115,3 +115,36 @@ def test_warm_start_reproduces_the_starting_mlp_exactly(tmp_path):
     assert np.abs(got - OnnxSlipModel(path).predict(x)).max() <= 1e-5
     with pytest.raises(ValueError, match=r"hidden \[32, 16\] / relu differ"):
         _warm_start(net, init, {"hidden": [64, 16], "activation": "relu"}, True, str(path))
+
+
+def test_warm_start_from_a_slope_feature_model_continues_it_exactly(tmp_path):
+    torch = pytest.importorskip("torch")
+    import onnx
+
+    from estimator.features import build_slope_net, read_slope_net, slope_net_onnx
+    from estimator.improved import _warm_start
+    from estimator.onnx_model import OnnxSlipModel
+
+    torch.manual_seed(5)
+    mean = np.tile(np.array([0.15, 0.6], np.float32), P)
+    std = np.tile(np.array([0.2, 0.3], np.float32), P)
+    start = build_slope_net(P, [24, 12], "relu", mean, std).eval()
+    path = tmp_path / "start_slope.onnx"
+    onnx.save(slope_net_onnx(start, P, "relu"), str(path))
+    init = read_slope_net(path)
+    net = build_slope_net(P, [24, 12], "relu", init["mean"], init["std"]).eval()
+    _warm_start(net, init, {"hidden": [24, 12], "activation": "relu"}, True, str(path))
+    rng = np.random.default_rng(6)
+    lam = 0.1 + np.cumsum(rng.normal(0, 1e-4, (200, P)), axis=1)
+    x = windows(lam, 0.7 + 0.1 * (lam - 0.1))
+    with torch.no_grad():
+        got = net(torch.from_numpy(x)).numpy().ravel()
+    assert np.abs(got - OnnxSlipModel(path).predict(x)).max() <= 1e-6
+    with pytest.raises(ValueError, match="needs features"):
+        _warm_start(net, init, {"hidden": [24, 12], "activation": "relu"}, False, str(path))
+    from estimator.improved import normalised_mlp_onnx
+
+    plain = tmp_path / "plain.onnx"
+    onnx.save(normalised_mlp_onnx([np.zeros((4, 2 * P), np.float32), np.zeros((1, 4), np.float32)],
+                                  [np.zeros(4, np.float32), np.zeros(1, np.float32)], "relu", P, mean, std), str(plain))
+    assert read_slope_net(plain) is None
