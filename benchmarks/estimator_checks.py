@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import math
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -29,9 +28,10 @@ import cosim.export as export  # noqa: E402
 import cosim.scenarios as scen  # noqa: E402
 from estimator.improved import comparison_table, paper_comparison  # noqa: E402
 
-#: Robustness scenarios outside the paper's 15 (not used in training; scenario tables of ``cosim.scenarios``).
-P_SETTLE = 50   # samples after the lock before the window holds only locked pairs
+#: Samples after the lock before the window (P = 50) holds only locked pairs (lock-check).
+P_SETTLE = 50
 
+#: Robustness scenarios outside the paper's 15 (not used in training; scenario tables of ``cosim.scenarios``).
 ROBUSTNESS_SCENARIOS: tuple[dict[str, Any], ...] = (
     {"name": "dry_concrete", "segments": [{"surface": "dry_concrete"}]},
     {"name": "wet_cobblestone", "segments": [{"surface": "wet_cobblestone"}]},
@@ -130,11 +130,7 @@ def random_check(models: list[str], *, rls: bool, n: int, seed: int, fmi: int, l
     table: mean RMSE of lambda*, mean / 90th percentile / max stopping-distance gap to the oracle, runs > 1 %."""
     import numpy as np
 
-    fmus: dict[str, str] = {}
-    for m in models:
-        path = Path(tempfile.mkdtemp(prefix="optislip_fmu_")) / "slip_estimator.fmu"
-        export.export_estimator_fmu(m, path, fmi, log=None)
-        fmus[m] = str(path)
+    fmus = {m: str(export.ensure_estimator_fmu(m, fmi)) for m in models}
     ests = models + (["rls"] if rls else [])
     res: dict[str, list[tuple[float, float]]] = {e: [] for e in ests}
     t0 = time.perf_counter()
@@ -251,10 +247,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if a.cmd == "robustness-check":
         models = a.model.split(",")
-        fmus = {}
-        for m in models:
-            fmus[m] = Path(tempfile.mkdtemp(prefix="optislip_fmu_")) / "slip_estimator.fmu"
-            export.export_estimator_fmu(m, fmus[m], a.fmi, log=None)
+        fmus = {m: export.ensure_estimator_fmu(m, a.fmi) for m in models}
         ests = models + (["rls"] if a.rls else [])
         lines = ["| Scenario | controller | oracle m | " + " | ".join(
             f"{Path(e).stem} RMSE / gap %" for e in ests) + " |", "|---|---|---:|" + "---:|" * len(ests)]
@@ -281,8 +274,7 @@ def main(argv: list[str] | None = None) -> int:
                                oracle_cache=a.oracle_cache)
         text, rows = res["markdown"], res["rows"]
     else:
-        fmu = Path(tempfile.mkdtemp(prefix="optislip_fmu_")) / "slip_estimator.fmu"
-        export.export_estimator_fmu(a.model, fmu, a.fmi, log=None)
+        fmu = export.ensure_estimator_fmu(a.model, a.fmi)
         rows, rls, oracle = {}, {}, {}
         t0 = time.perf_counter()
         for n in names:

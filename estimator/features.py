@@ -117,7 +117,7 @@ def slope_net_onnx(net, window: int, activation: str, doc: str = "", metadata: d
     from onnx import TensorProto, helper, numpy_helper
 
     c = feature_constants(window)
-    inits = {k: v for k, v in c.items()}
+    inits = dict(c)
     sd = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in net.state_dict().items()}
     inits["input_mean"], inits["input_std"] = sd["mean"], sd["std"]
     inits["W0"], inits["b0"] = sd["first.weight"], sd["first.bias"]

@@ -65,6 +65,11 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 _DAGGER_KEYS = ("policy", "runs", "share", "seed", "t_max")
 
 
+def _repo_path(path: str) -> str:
+    """A model path of a config: as given if it exists (or is absolute), else relative to the repository root."""
+    return path if Path(path).is_file() or Path(path).is_absolute() else str(REPO_ROOT / path)
+
+
 def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
     """Read and validate an improved-estimator config; one ``ValueError`` lists every problem."""
     path = Path(path) if path is not None else IMPROVED_CONFIG
@@ -98,12 +103,11 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
             problems.append(f"training.{k}: unknown key (known: {', '.join(_TRAIN_KEYS)})")
             continue
         want = _TRAIN_KEYS[k]
-        if k == "init":
-            # warm start from a trained model; a relative path: cwd, then the repository
-            if not isinstance(v, str) or not (Path(v).is_file() or (REPO_ROOT / v).is_file()):
+        if k == "init":   # warm start from a trained model
+            if not isinstance(v, str) or not Path(_repo_path(v)).is_file():
                 problems.append(f"training.{k} = {v!r}: expected the path of an ONNX model to start from")
             else:
-                training[k] = v if Path(v).is_file() else str(REPO_ROOT / v)
+                training[k] = _repo_path(v)
             continue
         if want is float and not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
                                   and v >= 0):
@@ -143,9 +147,7 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
         if not pols or not all(isinstance(x, str) for x in pols):
             problems.append(f"dagger.policy = {pol!r}: expected \"self\", an ONNX path or a list of paths")
         else:
-            # a relative policy path is taken from the working directory, else from the repository root
-            pols = [x if x == "self" or Path(x).is_file() or Path(x).is_absolute() else str(REPO_ROOT / x)
-                    for x in pols]
+            pols = [x if x == "self" else _repo_path(x) for x in pols]
             dagger["policy"] = pols if isinstance(pol, list) else pols[0]
             for x in pols:
                 if x != "self" and not Path(x).is_file():

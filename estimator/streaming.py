@@ -25,6 +25,7 @@ Outputs (attributes), updated at each taken sample:
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections import deque
 from pathlib import Path
@@ -154,6 +155,11 @@ class StreamingEstimator:
         return out
 
 
+#: The estimator parameters (keyword arguments of StreamingEstimator, named as the FMU's parameters).
+_PARAMETERS = frozenset(name for name, par in inspect.signature(StreamingEstimator.__init__).parameters.items()
+                        if par.kind is inspect.Parameter.KEYWORD_ONLY)
+
+
 class MLPEstimator(StreamingEstimator):
     """The paper's estimator: the last P pairs (oldest first, interleaved lambda, mu) through the ONNX MLP.
 
@@ -171,8 +177,7 @@ class MLPEstimator(StreamingEstimator):
         self.window = self.model.window
         self._x = np.zeros((1, 2 * self.window), dtype=np.float32)
         for name, value in self.model.start_values.items():  # the defaults the model declares, as the FMU
-            if name in ("sample_period", "min_speed", "fallback_slip_opt", "slip_opt_min", "slip_opt_max",
-                        "derivative_tau"):
+            if name in _PARAMETERS:
                 kwargs.setdefault(name, value)
         super().__init__(vehicle, **kwargs)
 

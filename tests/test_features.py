@@ -25,6 +25,21 @@ def front_end_float32(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ((dl * dm) @ c["ones"] / (den + c["eps"])).ravel(), den.ravel()
 
 
+def random_slope_model(path, hidden: list[int], seed: int, metadata: dict | None = None):
+    """A slope-feature net with random weights and its ONNX file at ``path``: (net, path)."""
+    import onnx
+    import torch
+
+    from estimator.features import build_slope_net, slope_net_onnx
+
+    torch.manual_seed(seed)
+    mean = np.tile(np.array([0.15, 0.6], np.float32), P)
+    std = np.tile(np.array([0.2, 0.3], np.float32), P)
+    net = build_slope_net(P, hidden, "relu", mean, std).eval()
+    onnx.save(slope_net_onnx(net, P, "relu", metadata=metadata), str(path))
+    return net, path
+
+
 def test_slope_of_windows_on_a_line_is_the_line_slope_even_for_tiny_slip_moves():
     rng = np.random.default_rng(3)
     slope = rng.uniform(-0.05, 0.4, 200)
@@ -59,15 +74,9 @@ def test_onnx_graph_equals_the_torch_module(tmp_path):
     torch = pytest.importorskip("torch")
     import onnx
 
-    from estimator.features import build_slope_net, slope_net_onnx
     from estimator.onnx_model import OnnxSlipModel
 
-    torch.manual_seed(0)
-    mean = np.tile(np.array([0.15, 0.6], np.float32), P)
-    std = np.tile(np.array([0.2, 0.3], np.float32), P)
-    net = build_slope_net(P, [48, 24], "relu", mean, std).eval()
-    path = tmp_path / "slope.onnx"
-    onnx.save(slope_net_onnx(net, P, "relu", metadata={"min_window_pairs": "10"}), str(path))
+    net, path = random_slope_model(tmp_path / "slope.onnx", [48, 24], seed=0, metadata={"min_window_pairs": "10"})
     model = OnnxSlipModel(path)
     rng = np.random.default_rng(1)
     lam = 0.13 + np.cumsum(rng.normal(0, 1e-5, (500, P)), axis=1)
@@ -121,16 +130,11 @@ def test_warm_start_from_a_slope_feature_model_continues_it_exactly(tmp_path):
     torch = pytest.importorskip("torch")
     import onnx
 
-    from estimator.features import build_slope_net, read_slope_net, slope_net_onnx
+    from estimator.features import build_slope_net, read_slope_net
     from estimator.improved import _warm_start
     from estimator.onnx_model import OnnxSlipModel
 
-    torch.manual_seed(5)
-    mean = np.tile(np.array([0.15, 0.6], np.float32), P)
-    std = np.tile(np.array([0.2, 0.3], np.float32), P)
-    start = build_slope_net(P, [24, 12], "relu", mean, std).eval()
-    path = tmp_path / "start_slope.onnx"
-    onnx.save(slope_net_onnx(start, P, "relu"), str(path))
+    _, path = random_slope_model(tmp_path / "start_slope.onnx", [24, 12], seed=5)
     init = read_slope_net(path)
     net = build_slope_net(P, [24, 12], "relu", init["mean"], init["std"]).eval()
     _warm_start(net, init, {"hidden": [24, 12], "activation": "relu"}, True, str(path))
@@ -146,5 +150,6 @@ def test_warm_start_from_a_slope_feature_model_continues_it_exactly(tmp_path):
 
     plain = tmp_path / "plain.onnx"
     onnx.save(normalised_mlp_onnx([np.zeros((4, 2 * P), np.float32), np.zeros((1, 4), np.float32)],
-                                  [np.zeros(4, np.float32), np.zeros(1, np.float32)], "relu", P, mean, std), str(plain))
+                                  [np.zeros(4, np.float32), np.zeros(1, np.float32)], "relu", P, init["mean"], init["std"]),
+              str(plain))
     assert read_slope_net(plain) is None
