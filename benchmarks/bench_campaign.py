@@ -13,9 +13,9 @@ import platform
 import tempfile
 import time
 
-import cosim
-from cosim.build import ensure_fmus
-from cosim.metrics import json_safe
+from optislip import cosim
+from optislip.cosim.build import ensure_fmus
+from optislip.cosim.metrics import json_safe
 
 
 def _cpu_s() -> float:

@@ -47,7 +47,7 @@ def best_per_call(fn, n: int, repeat: int) -> float:
 
 
 def random_model(path: Path) -> Path:
-    from estimator.onnx_model import mlp_to_onnx
+    from optislip.estimator.onnx_model import mlp_to_onnx
     import onnx
 
     rng = np.random.default_rng(0)
@@ -105,9 +105,9 @@ def main(argv: list[str] | None = None) -> int:
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
 
-    from cosim.export import export_estimator_fmu
-    from estimator import codegen
-    from models import DEFAULT_MODEL
+    from optislip.cosim.export import export_estimator_fmu
+    from optislip.estimator import codegen
+    from optislip.models import DEFAULT_MODEL
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-estimator-"))
     if args.model:

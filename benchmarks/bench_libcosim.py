@@ -30,10 +30,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cosim.master import Master  # noqa: E402
-from cosim.scenarios import load_scenario  # noqa: E402
-from cosim.ssp import read_ssp, system_to_ssp  # noqa: E402
-from cosim.system import braking_system  # noqa: E402
+from optislip.cosim.master import Master  # noqa: E402
+from optislip.cosim.scenarios import load_scenario  # noqa: E402
+from optislip.cosim.ssp import read_ssp, system_to_ssp  # noqa: E402
+from optislip.cosim.system import braking_system  # noqa: E402
 from tests.harness.libcosim_run import execution, run_libcosim, with_consistent_inputs  # noqa: E402
 
 
@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     def libcosim_observed() -> float:
         return run_libcosim(ssp, n, reals)[2] / n
 
-    from cosim import native
+    from optislip.cosim import native
 
     backends = ["python"] + (["native"] if native.available() else [])
     if "native" not in backends:

@@ -16,9 +16,9 @@ import platform
 import time
 from pathlib import Path
 
-from cosim.master import Master, _Instance
-from cosim.scenarios import load_scenario
-from cosim.system import braking_system
+from optislip.cosim.master import Master, _Instance
+from optislip.cosim.scenarios import load_scenario
+from optislip.cosim.system import braking_system
 
 
 def best_of(fn, repeat: int) -> tuple[float, int]:
@@ -82,7 +82,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
 
-    from estimator.reference import simulate_reference
+    from optislip.estimator.reference import simulate_reference
 
     sc = load_scenario(args.scenario)
     system = braking_system(sc, controller=args.controller, estimator=args.estimator, fmi_version=args.fmi, log=print)

@@ -23,10 +23,10 @@ from typing import Any, Callable
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import cosim  # noqa: E402
-import cosim.export as export  # noqa: E402
-import cosim.scenarios as scen  # noqa: E402
-from estimator.improved import comparison_table, paper_comparison  # noqa: E402
+from optislip import cosim  # noqa: E402
+import optislip.cosim.export as export  # noqa: E402
+import optislip.cosim.scenarios as scen  # noqa: E402
+from optislip.estimator.improved import comparison_table, paper_comparison  # noqa: E402
 
 #: Samples after the lock before the window (P = 50) holds only locked pairs (lock-check).
 P_SETTLE = 50
@@ -73,8 +73,8 @@ def random_scenarios(n: int, seed: int) -> list[dict[str, Any]]:
     """
     import numpy as np
 
-    from estimator.friction import Burckhardt, MagicFormula
-    from estimator.reference import Vehicle
+    from optislip.estimator.friction import Burckhardt, MagicFormula
+    from optislip.estimator.reference import Vehicle
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x6F70]))
     cube = ((0.15, 1.40), (20.0, 100.0), (0.05, 0.60))
@@ -170,7 +170,7 @@ def lock_check(names: list[str], *, log: Callable[[str], None]) -> str:
     locked window): the c that would do so in every row of the group."""
     import numpy as np
 
-    from estimator.paper import TABLE2_OPEN_LOOP
+    from optislip.estimator.paper import TABLE2_OPEN_LOOP
 
     cs = np.linspace(0.0, 0.5, 50001)
     groups: dict[float, list[str]] = {}

@@ -29,7 +29,7 @@ from tests.harness.fuzz import run_campaign  # noqa: E402
 
 
 def fmus_for(version: int, models: list[str]) -> dict[str, Path]:
-    from cosim.build import ensure_fmus
+    from optislip.cosim.build import ensure_fmus
 
     plain = [m for m in models if m != "slip_estimator"]
     out = {k: Path(v) for k, v in ensure_fmus(plain, version).items()}

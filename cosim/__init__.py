@@ -16,12 +16,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
-from estimator.atomic import atomic_path
+from optislip.estimator.atomic import atomic_path
 
 if TYPE_CHECKING:  # pragma: no cover
-    from cosim.master import RunResult
-    from cosim.scenarios import Scenario
-    from cosim.system import System
+    from optislip.cosim.master import RunResult
+    from optislip.cosim.scenarios import Scenario
+    from optislip.cosim.system import System
 
 __all__ = ["simulate", "run_campaign", "Simulation"]
 
@@ -66,7 +66,7 @@ def _record_for(system: "System", extra: Sequence[str] = ()) -> list[str]:
 
 def _optional_record(system: "System", record: list[str]) -> list[str]:
     """Keep only the recorded names the FMUs have (a drop-in estimator may lack slip_meas, ...)."""
-    from cosim.master import load_fmu
+    from optislip.cosim.master import load_fmu
 
     have: dict[str, set[str]] = {}
     for comp in system.components:
@@ -104,9 +104,9 @@ def simulate(
     (default) or ``jacobi``. Returns a ``Simulation`` whose ``metrics`` hold at least scenario, controller, estimator,
     rmse_slip_opt, stopping_distance_m, braking_time_s, oracle_distance_m, limit_distance_m.
     """
-    from cosim.scenarios import load_scenario
-    from cosim.ssp import is_ssp, simulate_ssp
-    from cosim.system import braking_system
+    from optislip.cosim.scenarios import load_scenario
+    from optislip.cosim.ssp import is_ssp, simulate_ssp
+    from optislip.cosim.system import braking_system
 
     if is_ssp(scenario):  # an SSP package defines its own system (controller, estimator, FMI version)
         return simulate_ssp(scenario, out_dir=out_dir, log=log, oracle=oracle, record=record, coupling=coupling)
@@ -144,9 +144,9 @@ def run_and_score(
     ``cosim.metrics.run_metrics``, plus ``oracle_distance_m`` from the same system with the oracle
     set-point when ``oracle`` (for open loop, the SMC closed loop), and the CSV + plot in ``out_dir``.
     """
-    from cosim import metrics as M
-    from cosim.master import Master
-    from cosim.system import braking_system
+    from optislip.cosim import metrics as M
+    from optislip.cosim.master import Master
+    from optislip.cosim.system import braking_system
 
     sc = scenario
     rec = _optional_record(system, _record_for(system, record))
@@ -183,7 +183,7 @@ def write_outputs(sim: Simulation, out_dir: Path) -> list[Path]:
     """Write the run's time series (CSV) and a plot (PNG) into ``out_dir`` atomically."""
     import numpy as np
 
-    from cosim.plots import plot_simulation
+    from optislip.cosim.plots import plot_simulation
 
     out_dir.mkdir(parents=True, exist_ok=True)
     m = sim.metrics
@@ -221,7 +221,7 @@ def run_campaign(
     processes). Results are identical to a serial run. See ``cosim.campaign.run_campaign`` for ``options``
     (controllers, estimators, open_loop, progress, plot_scenarios, fmus, cache_dir).
     """
-    from cosim.campaign import run_campaign as _run
+    from optislip.cosim.campaign import run_campaign as _run
 
     return _run(scenarios, workers=workers, scheduler=scheduler, out_dir=out_dir, fmi_version=fmi_version, log=log,
                 **options)

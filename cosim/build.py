@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
-import fmu_sources
-from estimator.atomic import atomic_path
+from optislip import fmu_sources
+from optislip.estimator.atomic import atomic_path
 
 Log = Callable[[str], None] | None
 FileData = str | bytes | os.PathLike
@@ -720,8 +720,8 @@ def build_all(out_dir: str | os.PathLike, fmi_versions: Iterable[int] = (2, 3), 
     with ThreadPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
         for job, path in zip(jobs, pool.map(one, jobs)):
             results[job] = path
-    if estimators and importlib.util.find_spec("cosim.export") is not None:
-        export = importlib.import_module("cosim.export")
+    if estimators and importlib.util.find_spec("optislip.cosim.export") is not None:
+        export = importlib.import_module("optislip.cosim.export")
         more = export.build_project_estimators(out_dir, versions, log)
         if more:
             results.update(more)
@@ -823,9 +823,9 @@ def ensure_fmus(names: Iterable[str], fmi_version: int, cache_dir: str | os.Path
 
 
 def _export_module(name: str):
-    if importlib.util.find_spec("cosim.export") is None:
+    if importlib.util.find_spec("optislip.cosim.export") is None:
         raise ValueError(f"FMU {name!r} is generated (model.toml generated = true) but cosim.export is missing")
-    return importlib.import_module("cosim.export")
+    return importlib.import_module("optislip.cosim.export")
 
 
 def _build_generated(name: str, fmi_version: int, target: Path, log: Log) -> None:

@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from cosim.scenarios import PAPER_SCENARIOS, Scenario, load_scenario, scenario_from_file
-from estimator.atomic import write_text_atomic
+from optislip.cosim.scenarios import PAPER_SCENARIOS, Scenario, load_scenario, scenario_from_file
+from optislip.estimator.atomic import write_text_atomic
 
 #: Scenarios of the paper's Fig. 3 (open loop) and Fig. 4 (closed loop, SMC).
 FIG3_SCENARIOS: tuple[str, ...] = ("S", "D-W-S", "S-D-S")
@@ -104,15 +104,15 @@ def _fmus_needed(estimators: Sequence[str]) -> list[str]:
 def run_task(task: Task) -> dict[str, Any]:
     """Run one task (in any process): one metrics dict per estimator scored (the estimator, then the
     observers), and decimated time series per estimator if ``keep_series``."""
-    from cosim import _optional_record
-    from cosim import metrics as M
-    from cosim.master import Master
-    from cosim.system import braking_system
+    from optislip.cosim import _optional_record
+    from optislip.cosim import metrics as M
+    from optislip.cosim.master import Master
+    from optislip.cosim.system import braking_system
 
     fmus = {k: Path(v) for k, v in task.fmus.items()}
     missing = [k for k, v in fmus.items() if not v.is_file()]
     if missing:  # a remote Dask worker without our files: build them there (cached)
-        from cosim.build import ensure_fmus
+        from optislip.cosim.build import ensure_fmus
 
         fmus.update({k: Path(v) for k, v in ensure_fmus(missing, task.fmi_version).items()})
     sc = task.scenario
@@ -160,7 +160,7 @@ def plan_tasks(scenarios: Sequence[Scenario], *, controllers: Sequence[str], est
                 specs.append((sc, c, "oracle", ()))
         if open_loop and "smc" not in controllers:
             specs.append((sc, "smc", "oracle", ()))
-    from cosim.metrics import limit
+    from optislip.cosim.metrics import limit
 
     fm = {k: str(v) for k, v in fmus.items()}
     return [
@@ -294,7 +294,7 @@ def run_campaign(
     paths = dict(fmus or {})
     missing = [n for n in _fmus_needed(estimators) if n not in paths]
     if missing:
-        from cosim.build import ensure_fmus
+        from optislip.cosim.build import ensure_fmus
 
         paths.update({k: Path(v) for k, v in ensure_fmus(missing, fmi_version, cache_dir=cache_dir, log=log).items()})
     tasks = plan_tasks(scs, controllers=controllers, estimators=estimators, open_loop=open_loop,
@@ -330,7 +330,7 @@ def _with_oracles(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def _add_paper(runs: list[dict[str, Any]]) -> None:
-    from estimator.paper import TABLE2_OPEN_LOOP, TABLE3_CLOSED_LOOP
+    from optislip.estimator.paper import TABLE2_OPEN_LOOP, TABLE3_CLOSED_LOOP
 
     for r in runs:
         r["paper_rmse"] = r["paper_distance_m"] = r["paper_time_s"] = float("nan")
@@ -434,7 +434,7 @@ def write_results(out: Path, runs: list[dict[str, Any]], raw: list[dict[str, Any
                   estimators: Sequence[str], controllers: Sequence[str], open_loop: bool) -> list[Path]:
     """Write runs.csv, table2.md, table3.md and the figures into ``out`` (each file atomically);
     ``figures`` = (scenarios of the open-loop figure, scenarios of the closed-loop figures)."""
-    from cosim.plots import plot_figure
+    from optislip.cosim.plots import plot_figure
 
     names = [s.name for s in scenarios]
     files = [write_text_atomic(out / "runs.csv", runs_csv(runs))]

@@ -23,35 +23,35 @@ def _fmi_version(value: str) -> int:
 
 
 def _cmd_build(args: argparse.Namespace) -> int:
-    from cosim.build import build_all
+    from optislip.cosim.build import build_all
 
     build_all(Path(args.out), args.fmi, log=print)
     return 0
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from estimator.train import train_from_config
+    from optislip.estimator.train import train_from_config
 
     train_from_config(args.config, args.out, log=print)
     return 0
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from estimator.evaluate import evaluate_model
+    from optislip.estimator.evaluate import evaluate_model
 
     evaluate_model(args.model, args.config, Path(args.out), log=print)
     return 0
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from cosim.export import export_estimator_fmu
+    from optislip.cosim.export import export_estimator_fmu
 
     export_estimator_fmu(Path(args.model), args.out, fmi_version=args.fmi, identifier=args.name, log=print)
     return 0
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from cosim import simulate
+    from optislip.cosim import simulate
 
     result = simulate(
         args.scenario,
@@ -71,7 +71,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
-    from cosim import run_campaign
+    from optislip.cosim import run_campaign
 
     run_campaign(
         args.scenarios,
@@ -85,7 +85,7 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
 
 
 def _cmd_ssp(args: argparse.Namespace) -> int:
-    from cosim.ssp import write_ssp
+    from optislip.cosim.ssp import write_ssp
 
     path = write_ssp(args.scenario, controller=args.controller, estimator=args.estimator, out_path=args.out, log=print)
     print(f"wrote {path}")
@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"optislip {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except RuntimeError as exc:
-        from cosim.master import FMUCallError
+        from optislip.cosim.master import FMUCallError
 
         if not isinstance(exc, FMUCallError):
             raise

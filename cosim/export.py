@@ -23,9 +23,9 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
-from estimator import codegen
-from estimator.onnx_guard import load_onnx_untrusted
-from estimator.onnx_model import declared_start_values, min_window_pairs
+from optislip.estimator import codegen
+from optislip.estimator.onnx_guard import load_onnx_untrusted
+from optislip.estimator.onnx_model import declared_start_values, min_window_pairs
 
 Log = Callable[[str], None] | None
 
@@ -200,7 +200,7 @@ def _training_summary(meta: dict | None) -> dict[str, Any] | None:
 
 def _documentation(identifier: str, fmi_version: int, manifest: dict, model: Any, program: codegen.NetworkProgram
                    ) -> str:
-    from cosim.build import variables_table_html
+    from optislip.cosim.build import variables_table_html
 
     esc = html.escape
     env = manifest["envelope"]
@@ -326,7 +326,7 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
     (operators outside ``codegen.SUPPORTED_OPS``, computed weights, unsupported broadcasts),
     ``ValueError`` for a wrong input width or metadata that contradicts the model.
     """
-    from cosim import build
+    from optislip.cosim import build
 
     if fmi_version not in (2, 3):
         raise ValueError(f"fmi_version = {fmi_version!r}: expected 2 or 3")
@@ -397,7 +397,7 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
 def build_project_estimators(out_dir: str | os.PathLike, fmi_versions: Iterable[int] = (2, 3), log: Log = print
                              ) -> dict[tuple[str, int], Path]:
     """Export the shipped model (``models.DEFAULT_MODEL``) as ``<out_dir>/fmi<v>/slip_estimator.fmu``."""
-    from models import DEFAULT_MODEL
+    from optislip.models import DEFAULT_MODEL
 
     if not Path(DEFAULT_MODEL).is_file():
         raise FileNotFoundError(f"the shipped estimator model {str(DEFAULT_MODEL)!r} does not exist; train it with "
@@ -413,7 +413,7 @@ def _generator_hash(fmi_version: int) -> str:
     """Hash of everything but the model that goes into an exported FMU: the C sources (framework and
     estimator folder), the builder, this exporter, the code generator, the compiler. (Not the whole
     ``estimator`` package: unrelated edits there must not invalidate the cache.)"""
-    from cosim import build
+    from optislip.cosim import build
 
     root = Path(__file__).resolve().parent.parent
     model_dir = root / "fmu_sources" / ESTIMATOR_DIR_NAME
@@ -432,10 +432,10 @@ def ensure_estimator_fmu(onnx_path: str | os.PathLike | None = None, fmi_version
                          log: Log = None) -> Path:
     """A cached export of ``onnx_path`` (default: the shipped model), rebuilt when anything it depends on
     changes (ONNX file, its metadata, the estimator sources, framework, generator, compiler)."""
-    from cosim import build
+    from optislip.cosim import build
 
     if onnx_path is None:
-        from models import DEFAULT_MODEL
+        from optislip.models import DEFAULT_MODEL
 
         onnx_path = DEFAULT_MODEL
     onnx_path = Path(onnx_path)

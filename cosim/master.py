@@ -48,7 +48,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from cosim.system import System
+from optislip.cosim.system import System
 
 _STATUS = ["OK", "Warning", "Discard", "Error", "Fatal", "Pending"]
 _REAL_TYPES = {"Real", "Float64"}
@@ -618,7 +618,7 @@ class Master:
         self.source = src
         backend = self._resolve_backend(bare)
         if backend == "native":
-            from cosim.native import NativeProgram
+            from optislip.cosim.native import NativeProgram
 
             prog = NativeProgram(sysm, insts, plan, bus, h, self.jacobi_init_passes, failer)
             loop, init = prog.loop, prog.init
@@ -654,7 +654,7 @@ class Master:
         """The backend of this run: bare runs are Python-only; ``auto`` falls back to python quietly."""
         if bare or self.backend == "python":
             return "python"
-        from cosim import native
+        from optislip.cosim import native
 
         if self.backend == "native":
             native.load_kernel()  # raises NativeBackendError with the reason

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from cosim.master import RunResult
+from optislip.cosim.master import RunResult
 
 
 def slip_opt_rmse(result: RunResult, estimate: str = "controller.slip_ref") -> float:
@@ -49,7 +49,7 @@ def limit(scenario: Any) -> tuple[float, float]:
     """The physics limit (distance m, time s) of ``scenario`` (braking at μ* of the surface in force).
 
     Cached per scenario (a multi-segment schedule integrates in Python, ~0.1 s)."""
-    from estimator.reference import limit_distance
+    from optislip.estimator.reference import limit_distance
 
     schedule = scenario.surface_at if len(scenario.segments) > 1 else scenario.segments[0].friction
     d, t = limit_distance(schedule, v0=scenario.v0, stop_speed=scenario.stop_speed, g=scenario.vehicle.g,

@@ -45,8 +45,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Union
 
-from estimator.friction import SURFACES, Burckhardt, MagicFormula, get_surface
-from estimator.reference import Vehicle
+from optislip.estimator.friction import SURFACES, Burckhardt, MagicFormula, get_surface
+from optislip.estimator.reference import Vehicle
 
 FrictionCurve = Union[Burckhardt, MagicFormula]
 

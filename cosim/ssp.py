@@ -34,7 +34,7 @@ import zipfile
 from pathlib import Path, PurePosixPath
 from typing import Any, Callable, Mapping
 
-from cosim.system import Component, Connection, System
+from optislip.cosim.system import Component, Connection, System
 
 SSD_NS = "http://ssp-standard.org/SSP1/SystemStructureDescription"
 SSC_NS = "http://ssp-standard.org/SSP1/SystemStructureCommon"
@@ -103,7 +103,7 @@ def scenario_from_annotation(data: Mapping[str, Any]) -> Any:
     """The ``Scenario`` stored by :func:`scenario_to_dict` (validated again)."""
     from dataclasses import replace
 
-    from cosim.scenarios import scenario_from_dict
+    from optislip.cosim.scenarios import scenario_from_dict
 
     table = {k: v for k, v in data.items() if not k.startswith("_")}
     sc = scenario_from_dict(table, source="SSP annotation")
@@ -150,7 +150,7 @@ def system_to_ssp(system: System, out_path: str | Path, *, annotation: Mapping[s
 
     ``annotation``: extra JSON-able data stored in the ``org.optislip`` annotation (e.g. the scenario).
     """
-    from cosim.master import load_fmu
+    from optislip.cosim.master import load_fmu
 
     out_path = Path(out_path)
     if out_path.suffix.lower() != ".ssp":
@@ -285,8 +285,8 @@ def write_ssp(scenario: Any, *, controller: str = "smc", estimator: str | Path =
     are built on first use (cached). ``optislip simulate FILE.ssp`` (``cosim.simulate``) runs it and gives
     the same result as the run built from the scenario.
     """
-    from cosim.scenarios import load_scenario
-    from cosim.system import braking_system
+    from optislip.cosim.scenarios import load_scenario
+    from optislip.cosim.system import braking_system
 
     sc = load_scenario(scenario)
     system = braking_system(sc, controller=controller, estimator=estimator, fmi_version=fmi_version, fmus=fmus,
@@ -371,7 +371,7 @@ def _bool(raw: str | None) -> bool:
 
 def open_package(path: str | Path, dest: str | Path | None = None) -> Path:
     """The folder of an SSP package: ``path`` itself if it is a folder, else a safe extraction of it."""
-    from cosim.master import _tmp_root, safe_extract
+    from optislip.cosim.master import _tmp_root, safe_extract
 
     path = Path(path)
     if path.is_dir():
@@ -481,7 +481,7 @@ def simulate_ssp(path: str | Path, *, out_dir: str | Path | None = None, log: Ca
     controller and the estimator label come from its ``org.optislip`` annotation, so the metrics are the
     same as ``cosim.simulate`` of that scenario. ``coupling`` overrides the package's coupling scheme.
     """
-    import cosim
+    from optislip import cosim
 
     system = read_ssp(path)
     info = system.metadata.get("ssp", {})

@@ -265,6 +265,6 @@ def braking_system(
 
 def _ensure(names: list[str], fmi_version: int, cache_dir: Path | None, log: Any) -> dict[str, Path]:
     """Build (or take from the cache) the project's FMUs."""
-    from cosim.build import ensure_fmus
+    from optislip.cosim.build import ensure_fmus
 
     return {k: Path(v) for k, v in ensure_fmus(names, fmi_version, cache_dir=cache_dir, log=log).items()}

@@ -182,7 +182,7 @@ def _load(model: ModelLike) -> onnx.ModelProto:
     path = Path(model)
     if not path.is_file():
         raise FileNotFoundError(f"ONNX model {str(path)!r} does not exist (expected a .onnx file)")
-    from estimator.onnx_guard import load_onnx_untrusted
+    from optislip.estimator.onnx_guard import load_onnx_untrusted
 
     # untrusted input: size, external data, tensor sizes, protobuf and NaN/Inf checks before loading
     return load_onnx_untrusted(path)

@@ -111,7 +111,7 @@ def evaluate_model(model_path: str | Path | None = None, config_path: str | Path
     from .paper import TABLE1
 
     if model_path is None:
-        from models import DEFAULT_MODEL
+        from optislip.models import DEFAULT_MODEL
 
         model_path = DEFAULT_MODEL
     model_path = Path(model_path)

@@ -65,7 +65,7 @@ def controller_defaults() -> dict[str, Any]:
             f"pass controller_params with all of {', '.join(CONTROLLER_KEYS)}"
         )
     try:
-        from fmu_sources import start_values  # type: ignore
+        from optislip.fmu_sources import start_values  # type: ignore
 
         values = dict(start_values("slip_controller"))
     except ImportError:

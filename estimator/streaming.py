@@ -170,7 +170,7 @@ class MLPEstimator(StreamingEstimator):
 
     def __init__(self, model_path: str | Path | None = None, vehicle: Vehicle = Vehicle(), **kwargs):
         if model_path is None:
-            from models import DEFAULT_MODEL
+            from optislip.models import DEFAULT_MODEL
 
             model_path = DEFAULT_MODEL
         self.model = OnnxSlipModel(model_path)

@@ -217,13 +217,13 @@ def train_from_config(config_path: str | Path | None = None, out_path: str | Pat
     import torch  # noqa: F401  (fail early with a clear message when the extra is missing)
 
     if config_path is not None and _is_improved_config(config_path):
-        from models import DEFAULT_MODEL
+        from optislip.models import DEFAULT_MODEL
 
         from .improved import train_improved
 
         return train_improved(config_path, out_path if out_path is not None else DEFAULT_MODEL, log=log)
     if out_path is None:
-        from models import PAPER_MODEL
+        from optislip.models import PAPER_MODEL
 
         out_path = PAPER_MODEL
     out_path = Path(out_path)

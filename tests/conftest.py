@@ -21,8 +21,6 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 from fmpy import extract, read_model_description  # noqa: E402
 from fmpy.fmi1 import FMICallException  # noqa: E402
@@ -51,7 +49,7 @@ def _remove_extracted() -> None:
 @pytest.fixture(scope="session")
 def built_fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[str, int], Path]:
     """Every FMU of the project, FMI 2 and 3, built once per session: {(name, fmi_version): path}."""
-    from cosim.build import build_all
+    from optislip.cosim.build import build_all
 
     out = tmp_path_factory.mktemp("fmus")
     try:

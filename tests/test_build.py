@@ -17,9 +17,9 @@ import pytest
 from fmpy import extract, read_model_description
 from fmpy.validation import validate_fmu
 
-import fmu_sources
+from optislip import fmu_sources
 from conftest import Slave
-from cosim import build
+from optislip.cosim import build
 
 ROOT = Path(__file__).resolve().parents[1]
 PLAIN = ("quarter_car", "slip_controller", "runway")
@@ -174,7 +174,7 @@ def test_ensure_fmus_is_safe_with_two_processes(tmp_path):
     code = textwrap.dedent(f"""
         import sys
         sys.path.insert(0, {str(ROOT)!r})
-        from cosim.build import ensure_fmus
+        from optislip.cosim.build import ensure_fmus
         print(ensure_fmus(["runway"], 3, cache_dir={str(cache)!r})["runway"])
     """)
     procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -340,7 +340,7 @@ def test_variable_table_and_start_values():
 def test_package_data_ships_every_c_source():
     """A regular (non-editable) install must carry every file the build needs (pyproject package-data)."""
     with open(ROOT / "pyproject.toml", "rb") as f:
-        globs = tomllib.load(f)["tool"]["setuptools"]["package-data"]["fmu_sources"]
+        globs = tomllib.load(f)["tool"]["setuptools"]["package-data"]["optislip.fmu_sources"]
     for path in fmu_sources.SOURCES_DIR.rglob("*"):
         if path.is_file() and path.suffix not in (".py", ".pyc") and "__pycache__" not in path.parts:
             rel = path.relative_to(fmu_sources.SOURCES_DIR).as_posix()

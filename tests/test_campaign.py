@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-import cosim
-from cosim.campaign import resolve_scenarios
-from cosim.metrics import json_safe
+from optislip import cosim
+from optislip.cosim.campaign import resolve_scenarios
+from optislip.cosim.metrics import json_safe
 
 SCENARIOS = {
     "DS": 'name = "D-S-short"\nv0 = 12.0\n[[segments]]\nsurface = "dry_asphalt"\nuntil_time = 0.4\n'
@@ -30,7 +30,7 @@ def scenario_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def estimators() -> tuple[str, ...]:
     """The paper's estimators; without the shipped MLP model (another part of the project) RLS and oracle."""
-    from cosim.build import ensure_fmus
+    from optislip.cosim.build import ensure_fmus
 
     found = []
     for name, fmu in (("mlp", "slip_estimator"), ("rls", "rls_estimator")):

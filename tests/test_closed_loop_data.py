@@ -11,10 +11,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from estimator.closed_loop_data import (ClosedLoopConfig, build_closed_loop_windows, invert_batch, random_runway,
+from optislip.estimator.closed_loop_data import (ClosedLoopConfig, build_closed_loop_windows, invert_batch, random_runway,
                                         simulate_runs, windows_from_runs)
-from estimator.inversion import invert_signals
-from estimator.reference import Vehicle
+from optislip.estimator.inversion import invert_signals
+from optislip.estimator.reference import Vehicle
 
 SMALL = ClosedLoopConfig(runs=8, batch=8, t_max=0.6, window=10, dense_span=20, stride=5)
 
@@ -114,7 +114,7 @@ def test_config_errors_name_every_bad_key():
 
 
 def _random_normalised_model(tmp_path, P=6, hidden=(16, 8), seed=0, min_window_pairs=None):
-    from estimator.improved import normalised_mlp_onnx
+    from optislip.estimator.improved import normalised_mlp_onnx
 
     rng = np.random.default_rng(seed)
     widths = [2 * P, *hidden, 1]
@@ -132,8 +132,8 @@ def _random_normalised_model(tmp_path, P=6, hidden=(16, 8), seed=0, min_window_p
 def test_normalised_onnx_matches_numpy_and_is_exportable(tmp_path):
     import onnx
 
-    from estimator.codegen import validate_model
-    from estimator.onnx_model import OnnxSlipModel
+    from optislip.estimator.codegen import validate_model
+    from optislip.estimator.onnx_model import OnnxSlipModel
 
     path, W, b, mean, std = _random_normalised_model(tmp_path)
     x = np.random.default_rng(1).uniform(0, 1, (500, W[0].shape[1])).astype(np.float32)
@@ -154,8 +154,8 @@ def test_batch_estimator_equals_the_streaming_estimator(tmp_path, min_pairs):
     """The in-loop estimator of the fast check (improved.BatchEstimator) gives the outputs of the streaming
     reference (estimator.streaming.MLPEstimator) on the same signals, also for a model that estimates from
     a partial window (min_window_pairs)."""
-    from estimator.improved import BatchEstimator
-    from estimator.streaming import MLPEstimator
+    from optislip.estimator.improved import BatchEstimator
+    from optislip.estimator.streaming import MLPEstimator
 
     P = 6
     path, *_ = _random_normalised_model(tmp_path, P=P, min_window_pairs=min_pairs)
@@ -228,8 +228,8 @@ def test_on_policy_runs_use_the_estimator_in_the_loop(tmp_path):
 
 
 def test_improved_configs_in_the_repository_load():
-    from estimator.config import CONFIG_DIR
-    from estimator.improved import load_improved_config
+    from optislip.estimator.config import CONFIG_DIR
+    from optislip.estimator.improved import load_improved_config
 
     names = sorted(p.name for p in CONFIG_DIR.glob("improved*.toml"))
     assert "improved.toml" in names
@@ -239,7 +239,7 @@ def test_improved_configs_in_the_repository_load():
 
 
 def test_improved_config_errors_name_every_bad_key(tmp_path):
-    from estimator.improved import load_improved_config
+    from optislip.estimator.improved import load_improved_config
 
     bad = tmp_path / "bad.toml"
     bad.write_text('[closed_loop]\nrunz = 3\n[training]\nlr = -1.0\nfoo = 1\ninit = "no/such/start.onnx"\n[model]\nactivation = "gelu"\n'
@@ -255,7 +255,7 @@ def test_improved_config_errors_name_every_bad_key(tmp_path):
 @pytest.mark.parametrize("t_max, ok", [("8.0", True), ("[3.0, 8.0]", True), ("[3.0]", False), ("-1.0", False),
                                        ("[3.0, true]", False)])
 def test_dagger_horizon_is_one_time_or_one_per_policy(tmp_path, t_max, ok):
-    from estimator.improved import load_improved_config
+    from optislip.estimator.improved import load_improved_config
 
     cfg = tmp_path / "c.toml"
     cfg.write_text(f'[dagger]\npolicy = ["self", "self"]\nt_max = {t_max}\n')
@@ -271,8 +271,8 @@ def test_numpy_closed_loop_check_runs_the_estimator_in_the_loop(tmp_path):
     mirrored controller torque equals the simulator's (checked inside), the oracle run scores 0 RMSE."""
     from types import SimpleNamespace
 
-    from estimator.friction import get_surface
-    from estimator.improved import closed_loop_eval
+    from optislip.estimator.friction import get_surface
+    from optislip.estimator.improved import closed_loop_eval
 
     path, *_ = _random_normalised_model(tmp_path, P=6)
 

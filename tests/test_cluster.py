@@ -8,9 +8,9 @@ import pytest
 
 pytest.importorskip("distributed")
 
-import cosim  # noqa: E402
-from cosim.campaign import local_cluster  # noqa: E402
-from cosim.metrics import json_safe  # noqa: E402
+from optislip import cosim  # noqa: E402
+from optislip.cosim.campaign import local_cluster  # noqa: E402
+from optislip.cosim.metrics import json_safe  # noqa: E402
 
 SCENARIO = 'name = "S-D-short"\nv0 = 15.0\n[[segments]]\nsurface = "snow"\nuntil_time = 0.5\n[[segments]]\nsurface = "dry_asphalt"\n'
 
@@ -45,7 +45,7 @@ def test_dask_campaign_equals_serial_and_binds_loopback(tmp_path):
     (scen / "sd.toml").write_text(SCENARIO)
     opts = dict(estimators=("rls", "oracle"), controllers=("smc",), open_loop=True, progress=False)
     try:
-        from cosim.build import ensure_fmus
+        from optislip.cosim.build import ensure_fmus
 
         ensure_fmus(["rls_estimator"], 2)
     except Exception as exc:  # noqa: BLE001

@@ -11,7 +11,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper
 
-from estimator import codegen
+from optislip.estimator import codegen
 from test_codegen import CC, compile_networks, make_graph, ort_run
 
 pytestmark = pytest.mark.skipif(CC is None, reason="needs a C compiler")

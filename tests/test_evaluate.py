@@ -5,11 +5,11 @@ import onnx
 import pytest
 from onnx import numpy_helper
 
-from estimator.config import config_from_dict
-from estimator.dataset import build_dataset
-from estimator.evaluate import evaluate_model
-from estimator.onnx_model import mlp_to_onnx
-from estimator.paper import TABLE1
+from optislip.estimator.config import config_from_dict
+from optislip.estimator.dataset import build_dataset
+from optislip.estimator.evaluate import evaluate_model
+from optislip.estimator.onnx_model import mlp_to_onnx
+from optislip.estimator.paper import TABLE1
 
 TINY_TOML = """
 [dataset]

@@ -13,8 +13,8 @@ import numpy as np
 import onnx
 import pytest
 
-from cosim import export
-from estimator import codegen
+from optislip.cosim import export
+from optislip.estimator import codegen
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_codegen import _conv_model, _lstm_model, ort_run, torch_mlp  # noqa: E402
@@ -77,7 +77,7 @@ def test_unsupported_graph_is_refused_with_the_node_name(factory, node, op, tmp_
     assert node in str(info.value) and op in str(info.value)
     assert not (tmp_path / "bad.fmu").exists()
     # the CLI turns it into a clear message and exit status 2
-    from cosim.cli import main
+    from optislip.cosim.cli import main
 
     assert main(["export", str(path), "--out", str(tmp_path / "bad.fmu")]) == 2
 
@@ -161,7 +161,7 @@ def test_ensure_estimator_fmu_caches_by_content(paper_model, p30_model, tmp_path
 
 
 def test_cli_export_writes_the_fmu(paper_model, tmp_path, capsys):
-    from cosim.cli import main
+    from optislip.cosim.cli import main
 
     out = tmp_path / "cli.fmu"
     assert main(["export", str(paper_model), "--out", str(out), "--fmi", "3", "--name", "cli_est"]) == 0
@@ -173,7 +173,7 @@ def test_cli_export_writes_the_fmu(paper_model, tmp_path, capsys):
 
 
 def test_shipped_model_builds_as_slip_estimator(tmp_path):
-    from models import DEFAULT_MODEL
+    from optislip.models import DEFAULT_MODEL
 
     if not Path(DEFAULT_MODEL).is_file():
         pytest.skip("the shipped model models/slip_mlp.onnx is not there yet")
@@ -201,8 +201,8 @@ def test_model_declared_start_values_become_the_fmu_defaults(paper_model, tmp_pa
     documentation, manifest, behaviour: no sample below 5 m/s) and the Python estimator defaults to it."""
     from fmpy import read_model_description
 
-    from estimator.reference import Vehicle
-    from estimator.streaming import MLPEstimator
+    from optislip.estimator.reference import Vehicle
+    from optislip.estimator.streaming import MLPEstimator
 
     model = _with_props(paper_model, tmp_path / "slow.onnx", {"fmu_start.min_speed": "5.0"})
     fmu = export.export_estimator_fmu(model, tmp_path / "slow.fmu", version, log=None)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from estimator.features import SLOPE_EPS, feature_constants, window_slope
+from optislip.estimator.features import SLOPE_EPS, feature_constants, window_slope
 
 P = 50
 
@@ -30,7 +30,7 @@ def random_slope_model(path, hidden: list[int], seed: int, metadata: dict | None
     import onnx
     import torch
 
-    from estimator.features import build_slope_net, slope_net_onnx
+    from optislip.estimator.features import build_slope_net, slope_net_onnx
 
     torch.manual_seed(seed)
     mean = np.tile(np.array([0.15, 0.6], np.float32), P)
@@ -74,7 +74,7 @@ def test_onnx_graph_equals_the_torch_module(tmp_path):
     torch = pytest.importorskip("torch")
     import onnx
 
-    from estimator.onnx_model import OnnxSlipModel
+    from optislip.estimator.onnx_model import OnnxSlipModel
 
     net, path = random_slope_model(tmp_path / "slope.onnx", [48, 24], seed=0, metadata={"min_window_pairs": "10"})
     model = OnnxSlipModel(path)
@@ -90,7 +90,7 @@ def test_onnx_graph_equals_the_torch_module(tmp_path):
 
 
 def test_config_names_an_unknown_front_end(tmp_path):
-    from estimator.improved import load_improved_config
+    from optislip.estimator.improved import load_improved_config
 
     cfg = tmp_path / "bad.toml"
     cfg.write_text('[model]\nfeatures = "curvature"\n')
@@ -103,9 +103,9 @@ def test_warm_start_reproduces_the_starting_mlp_exactly(tmp_path):
     torch = pytest.importorskip("torch")
     import onnx
 
-    from estimator.features import build_slope_net
-    from estimator.improved import _warm_start, normalised_mlp_onnx, read_normalised_mlp
-    from estimator.onnx_model import OnnxSlipModel
+    from optislip.estimator.features import build_slope_net
+    from optislip.estimator.improved import _warm_start, normalised_mlp_onnx, read_normalised_mlp
+    from optislip.estimator.onnx_model import OnnxSlipModel
 
     rng = np.random.default_rng(4)
     shapes = [(32, 2 * P), (16, 32), (1, 16)]
@@ -130,9 +130,9 @@ def test_warm_start_from_a_slope_feature_model_continues_it_exactly(tmp_path):
     torch = pytest.importorskip("torch")
     import onnx
 
-    from estimator.features import build_slope_net, read_slope_net
-    from estimator.improved import _warm_start
-    from estimator.onnx_model import OnnxSlipModel
+    from optislip.estimator.features import build_slope_net, read_slope_net
+    from optislip.estimator.improved import _warm_start
+    from optislip.estimator.onnx_model import OnnxSlipModel
 
     _, path = random_slope_model(tmp_path / "start_slope.onnx", [24, 12], seed=5)
     init = read_slope_net(path)
@@ -146,7 +146,7 @@ def test_warm_start_from_a_slope_feature_model_continues_it_exactly(tmp_path):
     assert np.abs(got - OnnxSlipModel(path).predict(x)).max() <= 1e-6
     with pytest.raises(ValueError, match="needs features"):
         _warm_start(net, init, {"hidden": [24, 12], "activation": "relu"}, False, str(path))
-    from estimator.improved import normalised_mlp_onnx
+    from optislip.estimator.improved import normalised_mlp_onnx
 
     plain = tmp_path / "plain.onnx"
     onnx.save(normalised_mlp_onnx([np.zeros((4, 2 * P), np.float32), np.zeros((1, 4), np.float32)],

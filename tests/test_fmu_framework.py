@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import fmu_sources
+from optislip import fmu_sources
 from conftest import FMICallException, Slave
 
 VERSIONS = (2, 3)

@@ -50,7 +50,7 @@ def test_call_sequence_fuzzing(built_fmus, model, v):
 def test_the_fuzzer_catches_and_reports_a_crash(tmp_path):
     """A copy of the runway model that writes through NULL on a step of 0.1 s or more: the campaign finds it
     and names the crashing sequence."""
-    from cosim.build import build_fmu
+    from optislip.cosim.build import build_fmu
 
     src = ROOT / "fmu_sources" / "runway"
     model = tmp_path / "runway"

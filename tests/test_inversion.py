@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
-from estimator.friction import SURFACES
-from estimator.inversion import ModelInversion, invert_signals
-from estimator.reference import Vehicle, simulate_reference
+from optislip.estimator.friction import SURFACES
+from optislip.estimator.inversion import ModelInversion, invert_signals
+from optislip.estimator.reference import Vehicle, simulate_reference
 
 RMG = 0.3 * 1600.0 * 9.81
 

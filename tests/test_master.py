@@ -9,24 +9,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import cosim
-from cosim.master import FMUCallError, Master, UnsafeArchiveError, load_fmu, safe_extract
-from cosim.scenarios import paper_scenario, scenario_from_dict
-from cosim.system import braking_system
+from optislip import cosim
+from optislip.cosim.master import FMUCallError, Master, UnsafeArchiveError, load_fmu, safe_extract
+from optislip.cosim.scenarios import paper_scenario, scenario_from_dict
+from optislip.cosim.system import braking_system
 
 CORE = ["quarter_car", "runway", "slip_controller"]
 
 
 @pytest.fixture(scope="module")
 def fmus2():
-    from cosim.build import ensure_fmus
+    from optislip.cosim.build import ensure_fmus
 
     return {k: Path(v) for k, v in ensure_fmus(CORE, 2).items()}
 
 
 @pytest.fixture(scope="module")
 def fmus3():
-    from cosim.build import ensure_fmus
+    from optislip.cosim.build import ensure_fmus
 
     return {k: Path(v) for k, v in ensure_fmus(CORE, 3).items()}
 
@@ -53,7 +53,7 @@ def test_oracle_closed_loop_reaches_the_physics_limit(fmus2, letter):
 @pytest.mark.parametrize("controller", ["none", "pi", "smc"])
 def test_master_matches_the_numpy_reference(fmus2, controller):
     """Same physics, independent implementations: FMU system under our master vs estimator.reference."""
-    from estimator.reference import simulate_reference
+    from optislip.estimator.reference import simulate_reference
 
     sc = short(segments=[{"surface": "wet_asphalt"}])
     tb = sc.brake_torque_request(controller)
@@ -69,7 +69,7 @@ def test_master_matches_the_numpy_reference(fmus2, controller):
 
 
 def test_fmi2_and_fmi3_systems_give_the_same_metrics(fmus2, fmus3):
-    from cosim.build import ensure_fmus
+    from optislip.cosim.build import ensure_fmus
 
     sc = short()
     cases = [("pi", "oracle"), ("smc", "oracle"), ("none", "oracle")]
@@ -130,7 +130,7 @@ def test_jacobi_close_to_gauss_seidel(fmus2):
 
 def test_fmu_error_names_fmu_call_and_time(fmus2):
     """A mid-run Error status (the plant refuses a negative torque) → FMUCallError naming FMU, call and time."""
-    from cosim.system import Component, Connection, System, runway_start_values
+    from optislip.cosim.system import Component, Connection, System, runway_start_values
 
     sc = short(segments=[{"magic_formula": {"B": 10.0, "C": 1.9, "D": 1.0, "E": 0.5}, "until_time": 0.05},
                          {"magic_formula": {"B": 10.0, "C": 1.9, "D": 1.0, "E": -2.0}}])

@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim import native
-from cosim.master import FMUCallError, Master, RunResult
-from cosim.scenarios import scenario_from_dict
-from cosim.system import Component, Connection, System, braking_system, runway_start_values
+from optislip.cosim import native
+from optislip.cosim.master import FMUCallError, Master, RunResult
+from optislip.cosim.scenarios import scenario_from_dict
+from optislip.cosim.system import Component, Connection, System, braking_system, runway_start_values
 
 # The run tests need the kernel (a C compiler); the error-path tests of the build do not.
 needs_kernel = pytest.mark.skipif(not native.available(),

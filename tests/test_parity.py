@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import cosim
-from cosim.scenarios import scenario_from_dict
+from optislip import cosim
+from optislip.cosim.scenarios import scenario_from_dict
 
 ESTIMATORS = {"mlp": "slip_estimator", "rls": "rls_estimator"}
 MODELS = ("quarter_car", "runway", "slip_controller", "rls_estimator", "slip_estimator")

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from conftest import FMICallException, Slave, braking_loop
-from estimator.friction import SURFACES, MagicFormula
-from estimator.reference import Vehicle, simulate_reference
+from optislip.estimator.friction import SURFACES, MagicFormula
+from optislip.estimator.reference import Vehicle, simulate_reference
 
 VERSIONS = (2, 3)
 # The FMU and estimator/reference.py implement the same scheme (docs/contracts.md); independent code,

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from estimator.friction import SURFACES, Burckhardt, MagicFormula
-from estimator.reference import Vehicle, limit_distance, simulate_batch, simulate_reference, substeps
+from optislip.estimator.friction import SURFACES, Burckhardt, MagicFormula
+from optislip.estimator.reference import Vehicle, limit_distance, simulate_batch, simulate_reference, substeps
 
 
 
@@ -138,9 +138,9 @@ def test_bad_input_is_named():
 
 
 def test_default_gains_come_from_the_controller_model_toml():
-    from fmu_sources import start_values
+    from optislip.fmu_sources import start_values
 
-    from estimator.reference import CONTROLLER_KEYS, controller_defaults
+    from optislip.estimator.reference import CONTROLLER_KEYS, controller_defaults
 
     sv = start_values("slip_controller")
     assert controller_defaults() == {k: sv[k] for k in CONTROLLER_KEYS}

@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from estimator.friction import REFERENCE_ROADS, SURFACES
-from estimator.inversion import invert_signals
-from estimator.reference import simulate_reference
-from estimator.rls import GRID, THETA0, RLSEstimator, regressor
+from optislip.estimator.friction import REFERENCE_ROADS, SURFACES
+from optislip.estimator.inversion import invert_signals
+from optislip.estimator.reference import simulate_reference
+from optislip.estimator.rls import GRID, THETA0, RLSEstimator, regressor
 
 
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimator import rls
-from estimator.rls import RLSEstimator
+from optislip.estimator import rls
+from optislip.estimator.rls import RLSEstimator
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_slip_estimator_fmu import FmuDriver, smooth_signals, unzip  # noqa: E402
@@ -23,8 +23,8 @@ TS = 1e-3
 
 @pytest.fixture(scope="module")
 def rls_fmus(tmp_path_factory) -> dict[int, tuple[Path, Path]]:
-    from cosim.build import build_fmu
-    from fmu_sources import model_dir
+    from optislip.cosim.build import build_fmu
+    from optislip.fmu_sources import model_dir
 
     d = tmp_path_factory.mktemp("rls")
     out = {}
@@ -36,8 +36,8 @@ def rls_fmus(tmp_path_factory) -> dict[int, tuple[Path, Path]]:
 
 @pytest.fixture(scope="module")
 def runs():
-    from estimator.friction import get_surface
-    from estimator.reference import simulate_reference
+    from optislip.estimator.friction import get_surface
+    from optislip.estimator.reference import simulate_reference
 
     return {"dry": simulate_reference(get_surface("dry_asphalt"), controller="smc", step=TS),
             "snow_open_loop": {k: v[:12_000] for k, v in simulate_reference(  # first 12 s are plenty
@@ -45,7 +45,7 @@ def runs():
 
 
 def test_model_toml_defaults_are_the_python_constants():
-    from fmu_sources import start_values
+    from optislip.fmu_sources import start_values
 
     sv = start_values("rls_estimator")
     pairs = {"forgetting": rls.FORGETTING, "rate_a1": rls.A1, "rate_a2": rls.A2, "p0": rls.P0,

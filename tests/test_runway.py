@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import fmu_sources
+from optislip import fmu_sources
 from conftest import FMICallException, Slave, braking_loop
-from estimator.friction import SURFACES, Burckhardt, MagicFormula
-from estimator.reference import simulate_reference
+from optislip.estimator.friction import SURFACES, Burckhardt, MagicFormula
+from optislip.estimator.reference import simulate_reference
 
 VERSIONS = (2, 3)
 FRICTION = ("c1", "c2", "c3", "mf_B", "mf_C", "mf_D", "mf_E")

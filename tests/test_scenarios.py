@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from cosim.scenarios import (
+from optislip.cosim.scenarios import (
     PAPER_SCENARIOS,
     ScenarioError,
     default_brake_request,
@@ -15,8 +15,8 @@ from cosim.scenarios import (
     paper_scenario,
     scenario_from_file,
 )
-from estimator.friction import SURFACES, MagicFormula
-from estimator.paper import SCENARIOS as PAPER_TABLE_ORDER
+from optislip.estimator.friction import SURFACES, MagicFormula
+from optislip.estimator.paper import SCENARIOS as PAPER_TABLE_ORDER
 
 GOOD = """
 name = "D-W-S custom"
@@ -167,7 +167,7 @@ def test_invalid_toml(tmp_path):
 
 def test_limit_schedule_agrees_with_one_surface():
     """The multi-segment schedule callable gives the single-surface limit when all segments are equal."""
-    from cosim.metrics import limit
+    from optislip.cosim.metrics import limit
 
     one = paper_scenario("W")
     three = one.with_(name="W-W-W", segments=paper_scenario("W-D-W").segments[:1] * 0 + tuple(

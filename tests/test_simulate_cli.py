@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-import cosim
+from optislip import cosim
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,7 +31,7 @@ KEYS = {"scenario", "controller", "estimator", "rmse_slip_opt", "stopping_distan
 
 def optislip(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.run([sys.executable, "-m", "cosim.cli", *args], cwd=cwd, env=env, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "optislip.cosim.cli", *args], cwd=cwd, env=env, capture_output=True,
                           text=True, timeout=300)
 
 
@@ -90,7 +90,7 @@ def test_broken_scenario_runs_nothing_and_leaves_no_folder(tmp_path):
 
 
 def _estimator_fmu(name: str) -> Path:
-    from cosim.build import ensure_fmus
+    from optislip.cosim.build import ensure_fmus
 
     try:
         return Path(ensure_fmus([name], 2)[name])
@@ -117,7 +117,7 @@ def test_drop_in_must_be_an_fmu(tmp_path, short_file):
     with pytest.raises(ValueError, match="estimator must be mlp, rls, oracle or the path"):
         cosim.simulate(short_file, estimator=str(tmp_path / "missing.fmu"))
     # an FMU without the estimator interface is refused by name
-    from cosim.build import ensure_fmus
+    from optislip.cosim.build import ensure_fmus
 
     runway = Path(ensure_fmus(["runway"], 2)["runway"])
     with pytest.raises(ValueError, match="no variable 'v_meas'"):

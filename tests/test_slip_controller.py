@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import fmu_sources
+from optislip import fmu_sources
 from conftest import FMICallException, Slave, braking_loop, rel_err
-from estimator.friction import SURFACES
-from estimator.reference import limit_distance, simulate_reference
+from optislip.estimator.friction import SURFACES
+from optislip.estimator.reference import limit_distance, simulate_reference
 
 VERSIONS = (2, 3)
 MODES = {"none": 0, "pi": 1, "smc": 2}
@@ -184,7 +184,7 @@ def test_invalid_mode_rejected(built_fmus, v):
 
 def test_default_gains_come_from_model_toml():
     """The Python side reads the controller defaults from model.toml; they are the contract's defaults."""
-    from estimator.reference import controller_defaults
+    from optislip.estimator.reference import controller_defaults
 
     d = controller_defaults()
     for key, value in d.items():

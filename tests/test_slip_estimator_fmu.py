@@ -16,8 +16,8 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from estimator.inversion import ModelInversion, invert_signals
-from estimator.reference import Vehicle
+from optislip.estimator.inversion import ModelInversion, invert_signals
+from optislip.estimator.reference import Vehicle
 
 pytestmark = pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
 
@@ -148,7 +148,7 @@ def unzip(fmu: Path, where: Path) -> Path:
 def random_paper_mlp(path: Path, seed: int = 0, window: int = P, envelope=ENVELOPE) -> Path:
     """A paper-shaped MLP (2P -> 250 -> 250 -> 1, ReLU) with random weights whose output varies within
     about [0, 0.4], plus a metadata JSON beside it (as estimator.train writes it)."""
-    from estimator.onnx_model import mlp_to_onnx, sha256_file
+    from optislip.estimator.onnx_model import mlp_to_onnx, sha256_file
     import onnx
 
     rng = np.random.default_rng(seed)
@@ -174,7 +174,7 @@ def model_path(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def fmus(model_path, tmp_path_factory) -> dict[int, Path]:
-    from cosim.export import export_estimator_fmu
+    from optislip.cosim.export import export_estimator_fmu
 
     d = tmp_path_factory.mktemp("fmus")
     return {v: export_estimator_fmu(model_path, d / f"est{v}.fmu", v, log=None) for v in (2, 3)}
@@ -247,8 +247,8 @@ def test_parity_with_onnxruntime_on_10000_random_windows(fmus, unzipped, model_p
 
 @pytest.fixture(scope="module")
 def closed_loop():
-    from estimator.friction import get_surface
-    from estimator.reference import simulate_reference
+    from optislip.estimator.friction import get_surface
+    from optislip.estimator.reference import simulate_reference
 
     return simulate_reference(get_surface("wet_asphalt"), controller="smc", step=TS)
 
@@ -256,7 +256,7 @@ def closed_loop():
 @pytest.mark.parametrize("version", [2, 3])
 def test_closed_loop_windows_match_python_reference_and_onnxruntime(fmus, unzipped, model_path, closed_loop,
                                                                     version):
-    from estimator.streaming import MLPEstimator
+    from optislip.estimator.streaming import MLPEstimator
 
     r = closed_loop
     fmu = FmuDriver(fmus[version], unzipped[version], WIDE)
@@ -294,7 +294,7 @@ def smooth_signals(h: float, duration: float = 0.4):
 @pytest.mark.parametrize("h", [1e-4, 1e-3, 5e-3, 7e-4, 1.5e-3])
 def test_sample_period_under_different_communication_steps(fmus, unzipped, model_path, h):
     """One sample at the first point at or after each n Ts; outputs held in between; same as Python."""
-    from estimator.streaming import MLPEstimator
+    from optislip.estimator.streaming import MLPEstimator
 
     t, v, w, tw = smooth_signals(h)
     fmu = FmuDriver(fmus[2], unzipped[2])
@@ -450,9 +450,9 @@ def test_inversion_reference_agrees_with_sampling_rule():
 @pytest.mark.parametrize("version", [2, 3])
 def test_shipped_model_closed_loop_parity(closed_loop, tmp_path, version):
     """The shipped model (when present) through the FMU equals MLPEstimator (onnxruntime) in closed loop."""
-    from cosim.export import ensure_estimator_fmu
-    from estimator.streaming import MLPEstimator
-    from models import DEFAULT_MODEL
+    from optislip.cosim.export import ensure_estimator_fmu
+    from optislip.estimator.streaming import MLPEstimator
+    from optislip.models import DEFAULT_MODEL
 
     if not Path(DEFAULT_MODEL).is_file():
         pytest.skip("the shipped model models/slip_mlp.onnx is not there yet")
@@ -484,8 +484,8 @@ def test_shipped_model_closed_loop_parity(closed_loop, tmp_path, version):
 @pytest.mark.parametrize("version", [2, 3])
 def test_shipped_model_parity_on_10000_random_windows(tmp_path, version):
     """The shipped model: >= 10,000 random windows inside its training envelope, FMU vs onnxruntime."""
-    from cosim.export import ensure_estimator_fmu
-    from models import DEFAULT_MODEL
+    from optislip.cosim.export import ensure_estimator_fmu
+    from optislip.models import DEFAULT_MODEL
 
     if not Path(DEFAULT_MODEL).is_file():
         pytest.skip("the shipped model models/slip_mlp.onnx is not there yet")
@@ -536,9 +536,9 @@ def partial_window_mlp(path: Path, window: int, min_pairs: int) -> Path:
 def test_partial_window_estimates_equal_onnxruntime_on_padded_windows(tmp_path, version):
     """A model with min_window_pairs = k estimates from k pairs on; until the window is full its missing old
     positions hold the oldest pair. FMU = onnxruntime on windows padded in Python = the streaming estimator."""
-    from cosim.export import export_estimator_fmu
-    from estimator.onnx_model import pad_partial_window
-    from estimator.streaming import MLPEstimator
+    from optislip.cosim.export import export_estimator_fmu
+    from optislip.estimator.onnx_model import pad_partial_window
+    from optislip.estimator.streaming import MLPEstimator
 
     Pw, k = 12, 4
     model = partial_window_mlp(tmp_path / "partial.onnx", Pw, k)
@@ -569,7 +569,7 @@ def test_partial_window_estimates_equal_onnxruntime_on_padded_windows(tmp_path, 
 def test_export_refuses_a_minimum_fill_outside_one_to_p(tmp_path, bad):
     import onnx
 
-    from cosim.export import export_estimator_fmu
+    from optislip.cosim.export import export_estimator_fmu
 
     model = random_paper_mlp(tmp_path / "m.onnx", window=12)
     m = onnx.load(str(model))
@@ -592,8 +592,8 @@ def test_slope_feature_model_fmu_equals_onnxruntime_on_moving_and_creeping_windo
     torch = pytest.importorskip("torch")
     import onnx
 
-    from cosim.export import export_estimator_fmu
-    from estimator.features import build_slope_net, slope_net_onnx
+    from optislip.cosim.export import export_estimator_fmu
+    from optislip.estimator.features import build_slope_net, slope_net_onnx
 
     torch.manual_seed(3)
     mean = np.tile(np.array([0.15, 0.6], np.float32), P)

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import cosim
-from cosim.scenarios import scenario_from_dict
-from cosim.ssp import read_ssp, scenario_from_annotation, scenario_to_dict, write_ssp
-from cosim.system import braking_system
+from optislip import cosim
+from optislip.cosim.scenarios import scenario_from_dict
+from optislip.cosim.ssp import read_ssp, scenario_from_annotation, scenario_to_dict, write_ssp
+from optislip.cosim.system import braking_system
 
 MODELS = ("quarter_car", "runway", "slip_controller", "rls_estimator", "slip_estimator")
 

@@ -4,10 +4,10 @@ import numpy as np
 import onnx
 import pytest
 
-from estimator.friction import SURFACES
-from estimator.onnx_model import mlp_to_onnx
-from estimator.reference import simulate_reference
-from estimator.streaming import MLPEstimator
+from optislip.estimator.friction import SURFACES
+from optislip.estimator.onnx_model import mlp_to_onnx
+from optislip.estimator.reference import simulate_reference
+from optislip.estimator.streaming import MLPEstimator
 
 P = 5
 

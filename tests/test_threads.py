@@ -11,9 +11,9 @@ import threading
 import numpy as np
 import pytest
 
-from cosim.master import Master
-from cosim.scenarios import paper_scenario
-from cosim.system import braking_system
+from optislip.cosim.master import Master
+from optislip.cosim.scenarios import paper_scenario
+from optislip.cosim.system import braking_system
 from tests.harness.fixtures import MODELS, all_fmus
 from tests.harness.fuzz import Runner, load_info
 

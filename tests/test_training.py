@@ -8,10 +8,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from estimator.config import config_from_dict  # noqa: E402
-from estimator.dataset import build_dataset  # noqa: E402
-from estimator.onnx_model import OnnxSlipModel, sha256_file  # noqa: E402
-from estimator.train import build_mlp, train_from_config, train_model  # noqa: E402
+from optislip.estimator.config import config_from_dict  # noqa: E402
+from optislip.estimator.dataset import build_dataset  # noqa: E402
+from optislip.estimator.onnx_model import OnnxSlipModel, sha256_file  # noqa: E402
+from optislip.estimator.train import build_mlp, train_from_config, train_model  # noqa: E402
 
 TINY_TOML = """
 [dataset]

@@ -18,7 +18,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from estimator.onnx_guard import check_onnx_file, load_onnx_untrusted
+from optislip.estimator.onnx_guard import check_onnx_file, load_onnx_untrusted
 from tests.harness.tiny_mlp import tiny_mlp_onnx
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -171,7 +171,7 @@ def test_nan_and_infinite_weights_are_refused(tmp_path, where, bad):
 
 
 def test_export_refuses_untrusted_models_and_writes_nothing(tmp_path):
-    from cosim.export import export_estimator_fmu
+    from optislip.cosim.export import export_estimator_fmu
 
     cases = {
         "external": _model([_external("w", "../w.bin", dims=(8, 1))]),
@@ -212,7 +212,7 @@ EVIL = ["../../escaped.txt", "/tmp/optislip-escaped-abs.txt", "resources/../../e
 
 @pytest.mark.parametrize("entry", EVIL + ["link"])
 def test_fmu_archives_with_escaping_entries_are_refused(built_fmus, tmp_path, entry):
-    from cosim.master import UnsafeArchiveError, load_fmu
+    from optislip.cosim.master import UnsafeArchiveError, load_fmu
 
     base = built_fmus[("runway", 2)]
     work = tmp_path / "a" / "b"
@@ -227,8 +227,8 @@ def test_fmu_archives_with_escaping_entries_are_refused(built_fmus, tmp_path, en
 
 @pytest.mark.parametrize("entry", EVIL)
 def test_ssp_archives_with_escaping_entries_are_refused(built_fmus, tmp_path, entry):
-    from cosim.master import UnsafeArchiveError
-    from cosim.ssp import read_ssp, write_ssp
+    from optislip.cosim.master import UnsafeArchiveError
+    from optislip.cosim.ssp import read_ssp, write_ssp
 
     fmus = {n: p for (n, v), p in built_fmus.items() if v == 2}
     good = write_ssp("D", estimator="oracle", out_path=tmp_path / "g.ssp", fmus=fmus, log=None)
@@ -238,7 +238,7 @@ def test_ssp_archives_with_escaping_entries_are_refused(built_fmus, tmp_path, en
     before = set(tmp_path.rglob("*"))
     with pytest.raises(UnsafeArchiveError, match="refused entry"):
         read_ssp(evil)
-    import cosim
+    from optislip import cosim
 
     with pytest.raises(UnsafeArchiveError):
         cosim.simulate(evil)
@@ -253,7 +253,7 @@ def test_ssp_archives_with_escaping_entries_are_refused(built_fmus, tmp_path, en
 def test_local_dask_cluster_listens_on_loopback_only():
     pytest.importorskip("distributed")
     psutil = pytest.importorskip("psutil")
-    from cosim.campaign import local_cluster
+    from optislip.cosim.campaign import local_cluster
 
     me = psutil.Process()
 

@@ -19,9 +19,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from cosim.master import Master
-from cosim.scenarios import paper_scenario
-from cosim.system import Component, Connection, braking_system
+from optislip.cosim.master import Master
+from optislip.cosim.scenarios import paper_scenario
+from optislip.cosim.system import Component, Connection, braking_system
 from tests.harness.cloop import build_cloop, parse_output, write_plan
 from tests.harness.fixtures import all_fmus
 

@@ -21,7 +21,7 @@ def _tiny_estimator_dir() -> Path:
 @functools.lru_cache(maxsize=None)
 def tiny_slip_estimator(fmi_version: int) -> Path:
     """A slip_estimator FMU exported (cosim.export) from a small random MLP (tests/harness/tiny_mlp.py)."""
-    from cosim.export import export_estimator_fmu
+    from optislip.cosim.export import export_estimator_fmu
     from tests.harness.tiny_mlp import tiny_mlp_onnx
 
     d = _tiny_estimator_dir()
