@@ -32,7 +32,7 @@ from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
 from optislip import fmu_sources
-from optislip.estimator.atomic import atomic_path
+from optislip.common.atomic import atomic_path
 
 Log = Callable[[str], None] | None
 FileData = str | bytes | os.PathLike

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from optislip.cosim.scenarios import PAPER_SCENARIOS, Scenario, load_scenario, scenario_from_file
-from optislip.estimator.atomic import write_text_atomic
+from optislip.common.atomic import write_text_atomic
 
 #: Scenarios of the paper's Fig. 3 (open loop) and Fig. 4 (closed loop, SMC).
 FIG3_SCENARIOS: tuple[str, ...] = ("S", "D-W-S", "S-D-S")
@@ -104,8 +104,8 @@ def _fmus_needed(estimators: Sequence[str]) -> list[str]:
 def run_task(task: Task) -> dict[str, Any]:
     """Run one task (in any process): one metrics dict per estimator scored (the estimator, then the
     observers), and decimated time series per estimator if ``keep_series``."""
-    from optislip.cosim import _optional_record
     from optislip.cosim import metrics as M
+    from optislip.cosim.simulation import _optional_record
     from optislip.cosim.master import Master
     from optislip.cosim.system import braking_system
 

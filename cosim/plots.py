@@ -10,7 +10,7 @@ import matplotlib
 matplotlib.use("Agg")  # files only; no display needed
 import matplotlib.pyplot as plt  # noqa: E402
 
-from optislip.estimator.atomic import atomic_path  # noqa: E402
+from optislip.common.atomic import atomic_path  # noqa: E402
 
 
 def save_figure(fig: Any, path: Path) -> Path:

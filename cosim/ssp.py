@@ -473,35 +473,6 @@ def is_ssp(spec: Any) -> bool:
     return isinstance(spec, (str, os.PathLike)) and str(spec).lower().endswith(".ssp")
 
 
-def simulate_ssp(path: str | Path, *, out_dir: str | Path | None = None, log: Callable[[str], None] | None = None,
-                 oracle: bool = True, record: Any = (), coupling: str | None = None) -> Any:
-    """Run an SSP package written by :func:`write_ssp` with our master → ``cosim.Simulation``.
-
-    The system (FMUs, start values, connections, step, coupling) is the package's; the scenario, the
-    controller and the estimator label come from its ``org.optislip`` annotation, so the metrics are the
-    same as ``cosim.simulate`` of that scenario. ``coupling`` overrides the package's coupling scheme.
-    """
-    from optislip import cosim
-
-    system = read_ssp(path)
-    info = system.metadata.get("ssp", {})
-    if "scenario" not in info:
-        raise ValueError(f"{path}: no optislip scenario annotation ({OPTISLIP_ANNOTATION}); run it with "
-                         "cosim.master.Master(cosim.ssp.read_ssp(path)).run()")
-    if coupling is not None:
-        system = system.with_coupling(coupling)
-    sc = scenario_from_annotation(info["scenario"])
-    controller = str(info.get("controller", "smc"))
-    est_label = str(info.get("estimator", "mlp"))
-    fmi_version = int(info.get("fmi_version", 2))
-    if log:
-        log(f"simulating {path}: scenario {sc.name}, controller {controller}, estimator {est_label}, "
-            f"FMI {fmi_version}, step {system.step:g} s")
-    return cosim.run_and_score(system, sc, controller=controller, estimator_label=est_label,
-                               fmi_version=fmi_version, record=record, oracle=oracle,
-                               controller_params=info.get("controller_params") or None, out_dir=out_dir, log=log)
-
-
 def extract_to(path: str | Path, dest: str | Path) -> Path:
     """Extract an SSP package into ``dest`` (safe extraction; see the module docstring)."""
     dest = Path(dest)
@@ -510,6 +481,6 @@ def extract_to(path: str | Path, dest: str | Path) -> Path:
     return open_package(path, dest)
 
 
-__all__ = ["write_ssp", "read_ssp", "simulate_ssp", "system_to_ssp", "is_ssp", "scenario_to_dict",
+__all__ = ["write_ssp", "read_ssp", "system_to_ssp", "is_ssp", "scenario_to_dict",
            "scenario_from_annotation", "open_package", "extract_to"]
 

@@ -26,7 +26,7 @@ import threading
 from pathlib import Path
 from typing import Any, Callable
 
-SOURCE = Path(__file__).resolve().parent / "native" / "stepper.c"
+SOURCE = Path(__file__).resolve().parent / "stepper.c"
 CFLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror")
 
 # Op codes and return codes: the enums of stepper.c.
