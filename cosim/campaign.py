@@ -3,10 +3,17 @@ SMC (MLP, RLS, oracle); Tables II and III with the paper's numbers beside ours, 
 distances, and plots shaped like Figs. 3-4.
 
 Runs are independent tasks (``run_task``), executed serially, on local worker processes
-(``workers=N``) or on a Dask distributed cluster (``scheduler=ADDRESS``; ``"local"`` starts a
-LocalCluster whose scheduler, workers and dashboard bind to 127.0.0.1 only). The FMUs are deterministic,
-so every way gives identical numbers. Results are written into ``out_dir`` atomically (temp file in the
-same folder + rename): an interrupted campaign leaves no half-written file.
+(``workers=N``, at most the CPU cores available) or on a Dask distributed cluster
+(``scheduler="tcp://HOST:PORT"``, probed for a Dask handshake within ``connect_timeout`` seconds;
+``"local"`` starts a LocalCluster whose scheduler and workers bind to 127.0.0.1 only, with a dashboard
+only when asked for; see docs/cluster.md for what that exposes). The FMUs are deterministic, so every way
+gives identical numbers.
+
+Results are written as ONE set: every file goes into a fresh temporary folder beside ``out_dir``, which
+then takes the place of ``out_dir`` in one atomic step (``common.atomic.atomic_dir``, Linux
+``renameat2(RENAME_EXCHANGE)``). A campaign killed or failing at any point leaves the previous set
+complete; files in ``out_dir`` that are not campaign outputs are carried over. ``out_dir`` is checked
+(a writable folder, or creatable) before anything runs.
 """
 
 from __future__ import annotations
@@ -14,6 +21,10 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
+import re
+import socket
+import struct
 import sys
 import time
 from dataclasses import dataclass, field
@@ -21,13 +32,18 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from optislip.cosim.scenarios import PAPER_SCENARIOS, Scenario, load_scenario, scenario_from_file
-from optislip.common.atomic import write_text_atomic
+from optislip.common.atomic import atomic_dir, replaceable_dir_problem, write_text_atomic
+from optislip.common.output_paths import output_dir_problem
 
 #: Scenarios of the paper's Fig. 3 (open loop) and Fig. 4 (closed loop, SMC).
 FIG3_SCENARIOS: tuple[str, ...] = ("S", "D-W-S", "S-D-S")
 FIG4_SCENARIOS: tuple[str, ...] = ("S-W-D", "D-S-D", "D-S-W")
 #: Decimation of the time series sent back for plots (every n-th communication point).
 PLOT_DECIMATION = 10
+#: Seconds to reach a Dask scheduler and get its handshake (a silent listener would otherwise hang forever).
+CONNECT_TIMEOUT_S = 10.0
+#: The files of a campaign's result set (what ``write_results`` may write; everything else is carried over).
+_RESULT_NAME = re.compile(r"runs\.csv|table[23]\.md|fig3_open_loop\.png|fig4_closed_loop_[a-z]+\.png")
 
 RUN_COLUMNS: tuple[str, ...] = (
     "scenario", "controller", "estimator", "fmi_version", "v0", "brake_request_Nm", "stopped", "steps",
@@ -187,7 +203,8 @@ def _progress(total: int, enabled: bool) -> Any:
 
 
 def execute(tasks: Sequence[Task], *, workers: int = 1, scheduler: str | None = None,
-            progress: bool = True, log: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
+            progress: bool = True, log: Callable[[str], None] | None = None, dashboard: bool = False,
+            connect_timeout: float = CONNECT_TIMEOUT_S) -> list[dict[str, Any]]:
     """Run ``tasks`` serially, on ``workers`` local processes, or on a Dask scheduler; results in task order."""
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers!r}")
@@ -196,7 +213,8 @@ def execute(tasks: Sequence[Task], *, workers: int = 1, scheduler: str | None = 
     bar = _progress(len(tasks), progress)
     try:
         if scheduler is not None:
-            _execute_dask(order, scheduler, workers, results, bar, log)
+            _execute_dask(order, scheduler, workers, results, bar, log, dashboard=dashboard,
+                          connect_timeout=connect_timeout)
         elif workers == 1:
             for task in order:
                 results[task.index] = run_task(task)
@@ -217,25 +235,118 @@ def execute(tasks: Sequence[Task], *, workers: int = 1, scheduler: str | None = 
     return [results[t.index] for t in tasks]
 
 
-def local_cluster(n_workers: int = 2) -> Any:
-    """A Dask LocalCluster bound to loopback only (scheduler, workers and dashboard on 127.0.0.1)."""
+def local_cluster(n_workers: int = 2, *, dashboard: bool = False) -> Any:
+    """A Dask LocalCluster bound to loopback only (scheduler and workers on 127.0.0.1).
+
+    No dashboard unless ``dashboard`` (then on 127.0.0.1, a free port): it answers without authentication.
+    The scheduler port has no authentication either: any local user can submit code (docs/cluster.md).
+    """
     from distributed import LocalCluster
 
     return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                        dashboard_address="127.0.0.1:0", worker_dashboard_address="127.0.0.1:0",
+                        dashboard_address="127.0.0.1:0" if dashboard else None,
+                        worker_dashboard_address="127.0.0.1:0" if dashboard else None,
                         silence_logs=40)
 
 
+_ADDRESS = re.compile(r"tcp://(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.-]{0,252}))"
+                      r":(?P<port>[0-9]{1,5})")
+
+
+class SchedulerError(RuntimeError):
+    """A Dask scheduler that cannot be reached, does not answer, or is not a Dask scheduler."""
+
+
+def parse_scheduler(address: str) -> tuple[str, int]:
+    """``tcp://HOST:PORT`` → ``(host, port)``; ``ValueError`` naming the address otherwise.
+
+    Only plain TCP: ``tls://`` needs security objects this command does not take, other schemes
+    (``ws://``, ``inproc://``, ``http://``, a bare ``host:port``) are refused by name.
+    """
+    if not isinstance(address, str):
+        raise ValueError(f"scheduler address must be a string, got {address!r}")
+    m = _ADDRESS.fullmatch(address)
+    if m is None or not 1 <= int(m["port"]) <= 65535:
+        scheme = address.split("://", 1)[0] + "://" if "://" in address else None
+        why = f"scheme {scheme!r} is not supported" if scheme and scheme != "tcp://" else "malformed"
+        raise ValueError(f"scheduler address {address!r}: {why}; expected tcp://HOST:PORT (port 1-65535) or local")
+    return m["host"].strip("[]"), int(m["port"])
+
+
+def probe_scheduler(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """Check within ``timeout`` seconds that ``address`` is a Dask scheduler; ``SchedulerError`` otherwise.
+
+    A Dask server speaks first: right after the TCP accept it sends its handshake frame (an 8-byte
+    little-endian length, then msgpack naming ``compression``). A refused port, a listener that never
+    answers (or an HTTP server waiting for a request) and a server sending anything else are refused.
+    """
+    host, port = parse_scheduler(address)
+    if not (math.isfinite(timeout) and timeout > 0):
+        raise ValueError(f"scheduler connect timeout must be a positive number of seconds, got {timeout!r}")
+    deadline = time.monotonic() + timeout
+    try:
+        sock = socket.create_connection((host, port), timeout=timeout)
+    except socket.timeout:
+        raise SchedulerError(f"scheduler {address}: no TCP connection within {timeout:g} s") from None
+    except OSError as exc:
+        raise SchedulerError(f"scheduler {address}: cannot connect ({exc.strerror or exc})") from None
+    data = b""
+    try:
+        while len(data) < 64 and b"compression" not in data:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise socket.timeout
+            sock.settimeout(left)
+            chunk = sock.recv(256)
+            if not chunk:
+                break
+            data += chunk
+    except socket.timeout:
+        raise SchedulerError(
+            f"scheduler {address}: connected but no Dask handshake within {timeout:g} s (is it a Dask scheduler?)"
+        ) from None
+    except OSError as exc:
+        raise SchedulerError(f"scheduler {address}: connection failed ({exc.strerror or exc})") from None
+    finally:
+        sock.close()
+    total = struct.unpack("<Q", data[:8])[0] if len(data) >= 8 else 0
+    if not (0 < total < 1 << 20 and b"compression" in data):
+        raise SchedulerError(f"scheduler {address}: the server answered, but not as a Dask scheduler does")
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        return os.cpu_count() or 1
+
+
+def cap_workers(workers: int) -> tuple[int, str | None]:
+    """``(workers to use, warning or None)``: more local processes than cores only slow a campaign down."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    cores = available_cores()
+    if workers > cores:
+        return cores, f"warning: {workers} workers exceed the {cores} available CPU core(s); using {cores}"
+    return workers, None
+
+
 def _execute_dask(order: Sequence[Task], scheduler: str, workers: int, results: dict, bar: Any,
-                  log: Callable[[str], None] | None) -> None:
+                  log: Callable[[str], None] | None, *, dashboard: bool = False,
+                  connect_timeout: float = CONNECT_TIMEOUT_S) -> None:
     try:
         from distributed import Client, as_completed
     except ImportError:  # pragma: no cover - the cluster extra
         raise ValueError("--scheduler needs dask[distributed] (pip install optislip[cluster])") from None
-    cluster = local_cluster(workers) if scheduler == "local" else None
+    cluster = local_cluster(workers, dashboard=dashboard) if scheduler == "local" else None
     address = cluster.scheduler_address if cluster is not None else scheduler
+    if cluster is None:
+        probe_scheduler(address, connect_timeout)  # Client's own timeout does not cover a silent listener
+    elif dashboard and log:
+        log(f"dask dashboard (no authentication, loopback only): {cluster.dashboard_link}")
     try:
-        with Client(address, timeout="20s") as client:
+        with Client(address, timeout=f"{connect_timeout}s") as client:
             if log:
                 log(f"dask scheduler {address}: {len(client.scheduler_info().get('workers', {}))} worker(s)")
             futures = client.map(run_task, list(order), pure=False)
@@ -267,13 +378,25 @@ def run_campaign(
     plot_scenarios: Sequence[str] | None = None,
     fmus: Mapping[str, Path] | None = None,
     cache_dir: Path | None = None,
+    dashboard: bool = False,
+    connect_timeout: float = CONNECT_TIMEOUT_S,
 ) -> CampaignResult:
     """Run the campaign and write ``runs.csv``, ``table2.md``, ``table3.md`` and the figures into ``out_dir``.
 
     See the module docstring; ``cosim.run_campaign`` is the same function. ``plot_scenarios`` defaults to
     the paper's Fig. 3 (open loop) and Fig. 4 (closed loop) scenarios present in the set, or to the first
-    three scenarios when none is.
+    three scenarios when none is. ``workers`` beyond the available cores is capped (logged as a warning);
+    ``dashboard`` opens the Dask dashboard of ``scheduler="local"``; ``connect_timeout`` (s) bounds reaching
+    a scheduler. ``out_dir``, the scheduler address and every scenario are checked before anything runs.
     """
+    problem = output_dir_problem(out_dir, "output folder") or replaceable_dir_problem(out_dir, _owned)
+    if problem:
+        raise ValueError(problem)
+    workers, warning = cap_workers(workers)
+    if warning and log:
+        log(warning)
+    if scheduler is not None and scheduler != "local":
+        probe_scheduler(scheduler, connect_timeout)  # before the FMU build and the planning
     for c in controllers:
         if c not in ("pi", "smc"):
             raise ValueError(f"campaign controllers must be pi or smc, got {c!r}")
@@ -302,7 +425,8 @@ def run_campaign(
     if log:
         where = f"Dask scheduler {scheduler}" if scheduler else f"{workers} local process(es)"
         log(f"campaign: {len(scs)} scenario(s), {len(tasks)} runs, FMI {fmi_version}, on {where}")
-    raw = execute(tasks, workers=workers, scheduler=scheduler, progress=progress, log=log)
+    raw = execute(tasks, workers=workers, scheduler=scheduler, progress=progress, log=log, dashboard=dashboard,
+                  connect_timeout=connect_timeout)
     runs = _with_oracles([m for r in raw for m in r["metrics"]])
     _add_paper(runs)
     out = Path(out_dir)
@@ -432,8 +556,22 @@ def table3_md(runs: Sequence[Mapping[str, Any]], scenarios: Sequence[str], contr
 def write_results(out: Path, runs: list[dict[str, Any]], raw: list[dict[str, Any]], tasks: Sequence[Task],
                   scenarios: Sequence[Scenario], figures: tuple[Sequence[str], Sequence[str]],
                   estimators: Sequence[str], controllers: Sequence[str], open_loop: bool) -> list[Path]:
-    """Write runs.csv, table2.md, table3.md and the figures into ``out`` (each file atomically);
-    ``figures`` = (scenarios of the open-loop figure, scenarios of the closed-loop figures)."""
+    """Write runs.csv, table2.md, table3.md and the figures into ``out`` as one set (``atomic_dir``: a
+    reader sees the previous complete set or this one); ``figures`` = (scenarios of the open-loop figure,
+    scenarios of the closed-loop figures). Returns the paths in ``out``."""
+    with atomic_dir(out, owned=_owned) as tmp:
+        written = _write_set(tmp, runs, raw, tasks, scenarios, figures, estimators, controllers, open_loop)
+    return [out / p.name for p in written]
+
+
+def _owned(name: str) -> bool:
+    """Whether ``name`` is a file of the campaign's result set."""
+    return _RESULT_NAME.fullmatch(name) is not None
+
+
+def _write_set(out: Path, runs: list[dict[str, Any]], raw: list[dict[str, Any]], tasks: Sequence[Task],
+               scenarios: Sequence[Scenario], figures: tuple[Sequence[str], Sequence[str]],
+               estimators: Sequence[str], controllers: Sequence[str], open_loop: bool) -> list[Path]:
     from optislip.cosim.plots import plot_figure
 
     names = [s.name for s in scenarios]

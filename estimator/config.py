@@ -14,6 +14,8 @@ import tomllib
 from pathlib import Path
 from typing import Any, Callable
 
+from optislip.common.toml_input import TomlInputError, read_toml
+
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "paper.toml"
 
@@ -218,13 +220,10 @@ def load_config(path: str | Path | None = None) -> dict[str, Any]:
     if path is None:
         return validate_config(base, str(DEFAULT_CONFIG))
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"configuration file {str(path)!r} does not exist")
-    try:
-        with open(path, "rb") as fh:
-            user = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"configuration file {str(path)!r} is not valid TOML: {exc}") from None
+    try:  # the one safe reader: missing, directory, non-UTF-8, too deep or too large → one named error
+        user = read_toml(path, "configuration file")
+    except TomlInputError as exc:
+        raise ConfigError(str(exc)) from None
     problems: list[str] = []
     # Unknown keys are checked on the user's file itself so the message points at what they wrote.
     _unknown_only(SCHEMA, user, "", problems)

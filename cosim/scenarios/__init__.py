@@ -40,11 +40,13 @@ surface of peak (λ*, μ*): Tw = μ* g (r M + J (1 − λ*)/r) (from J ω̇ = r 
 from __future__ import annotations
 
 import math
-import tomllib
+import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Union
 
+from optislip.common.friction_check import negative_friction_problems
+from optislip.common.toml_input import TomlInputError, read_toml
 from optislip.estimator.friction import SURFACES, Burckhardt, MagicFormula, get_surface
 from optislip.estimator.reference import Vehicle
 
@@ -64,11 +66,31 @@ PAPER_SCENARIOS: tuple[str, ...] = (
 
 CONTROLLERS: tuple[str, ...] = ("none", "pi", "smc")
 
+#: Largest initial speed accepted (m/s): ~3x the speed of sound; a value above it is a typo or an attack.
+MAX_V0 = 1000.0
+#: Largest communication step accepted (s): the plant's wheel dynamics need steps of milliseconds.
+MAX_STEP = 1.0
+#: Scenario names reach output file names (CSV, PNG) and Markdown tables: 1-64 letters, digits, ".", "_", "@", "+",
+#: '-' and inner spaces, starting with a letter or digit (so never '', '.', '..', a path, an option or a '|').
+_NAME_RE = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9 ._@+-]{0,62}[A-Za-z0-9._@+-])?")
+
 _TOP_KEYS = {"name", "v0", "brake_request", "step", "stop_speed", "t_max", "vehicle", "sensors", "segments"}
 _VEHICLE_KEYS = {"mass", "inertia", "radius", "g"}
 _SENSOR_KEYS = {"speed_noise_std", "wheel_speed_noise_std", "seed"}
 _SEGMENT_KEYS = {"surface", "burckhardt", "magic_formula", "until_time", "until_distance"}
 _MF_KEYS = ("B", "C", "D", "E")
+
+
+def scenario_name_problem(name: Any) -> str | None:
+    """Why ``name`` is not a valid scenario name (the ONE whitelist of names used in file names), or None."""
+    if isinstance(name, str) and _NAME_RE.fullmatch(name):
+        return None
+    return (f"name: must be 1-64 letters, digits, '.', '_', '-', '@', '+' or inner spaces, starting with a letter or"
+            f" digit (it names output files), got {name!r}")
+
+
+def _friction_problems(friction: "FrictionCurve", prefix: str) -> list[str]:
+    return [f"{prefix}: {p}" for p in negative_friction_problems(friction.model, friction.params)]
 
 
 class ScenarioError(ValueError):
@@ -220,7 +242,7 @@ def load_scenario(spec: "str | Path | Scenario") -> Scenario:
     if isinstance(spec, str) and spec in PAPER_SCENARIOS:
         return paper_scenario(spec)
     path = Path(spec)
-    if path.is_file():
+    if path.exists():  # a directory, FIFO, ... is refused by name in scenario_from_file
         return scenario_from_file(path)
     raise ValueError(
         f"scenario {str(spec)!r} is neither a built-in name ({', '.join(PAPER_SCENARIOS)}) nor an existing file"
@@ -231,9 +253,9 @@ def scenario_from_file(path: str | Path) -> Scenario:
     """Parse and validate a TOML scenario file (see the module docstring)."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(str(path), [f"not valid TOML: {exc}"]) from None
+        data = read_toml(path, "scenario file")
+    except TomlInputError as exc:
+        raise ScenarioError(str(path), [str(exc)]) from None
     return scenario_from_dict(data, source=str(path), default_name=path.stem)
 
 
@@ -250,16 +272,17 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_
         problems.append(f"{key}: unknown key (known: {', '.join(sorted(_TOP_KEYS))})")
 
     name = data.get("name", default_name)
-    if not isinstance(name, str) or not name:
-        problems.append(f"name: must be a non-empty string, got {name!r}")
-        name = default_name
+    name_problem = scenario_name_problem(name)
+    if name_problem:
+        problems.append(name_problem + ("" if "name" in data else " (the file's stem; set name = \"...\")"))
+        name = "scenario"
 
     def positive(key: str, table: dict[str, Any], prefix: str = "") -> float | None:
         if key not in table:
             return None
         value = table[key]
         if not _is_number(value) or value <= 0:
-            problems.append(f"{prefix}{key}: must be a positive number, got {value!r}")
+            problems.append(f"{prefix}{key}: must be a positive finite number, got {value!r}")
             return None
         return float(value)
 
@@ -268,7 +291,7 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_
             return None
         value = table[key]
         if not _is_number(value) or value < 0:
-            problems.append(f"{prefix}{key}: must be a number >= 0, got {value!r}")
+            problems.append(f"{prefix}{key}: must be a finite number >= 0, got {value!r}")
             return None
         return float(value)
 
@@ -277,6 +300,7 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_
         value = positive(key, data)
         if value is not None:
             top[key] = value
+    problems += _limit_problems(top.get("v0"), top.get("step"))
     if "v0" in top and top["v0"] <= top.get("stop_speed", 1.0):
         problems.append(f"v0: must exceed stop_speed ({top.get('stop_speed', 1.0)}), got {top['v0']!r}")
 
@@ -403,6 +427,11 @@ def _parse_segment(seg: Any, i: int, is_last: bool, problems: list[str]) -> Segm
             until_time = float(value)
         else:
             until_distance = float(value)
+    if friction is not None:
+        bad = _friction_problems(friction, f"segments[{i}].{given[0]}")
+        if bad:
+            problems.extend(bad)
+            ok = False
     if not ok or friction is None:
         return None
     return Segment(friction, until_time=until_time, until_distance=until_distance, surface=seg.get("surface"))
@@ -430,13 +459,27 @@ def _check_schedule(segments: list[Segment], problems: list[str]) -> None:
             previous = (i, value)
 
 
+def _limit_problems(v0: Any, step: Any) -> list[str]:
+    """The documented maxima: v0 <= MAX_V0, step <= MAX_STEP (positive/finite is checked beside)."""
+    problems = []
+    if _is_number(v0) and v0 > MAX_V0:
+        problems.append(f"v0: must be at most {MAX_V0:g} m/s, got {v0!r}")
+    if _is_number(step) and step > MAX_STEP:
+        problems.append(f"step: must be at most {MAX_STEP:g} s, got {step!r}")
+    return problems
+
+
 def _check_values(s: Scenario) -> list[str]:
     """Checks of a constructed Scenario (also guards scenarios built in code)."""
     problems = []
+    name_problem = scenario_name_problem(s.name)
+    if name_problem:
+        problems.append(name_problem)
     for key in ("v0", "step", "stop_speed", "t_max"):
         value = getattr(s, key)
         if not _is_number(value) or value <= 0:
-            problems.append(f"{key}: must be a positive number, got {value!r}")
+            problems.append(f"{key}: must be a positive finite number, got {value!r}")
+    problems += _limit_problems(s.v0, s.step)
     if s.brake_request is not None and (not _is_number(s.brake_request) or s.brake_request <= 0):
         problems.append(f"brake_request: must be a positive number, got {s.brake_request!r}")
     if not s.segments:
@@ -451,6 +494,8 @@ def _check_values(s: Scenario) -> list[str]:
         value = getattr(s.vehicle, key)
         if not _is_number(value) or value <= 0:
             problems.append(f"vehicle.{key}: must be a positive number, got {value!r}")
+    for i, seg in enumerate(s.segments):
+        problems += _friction_problems(seg.friction, f"segments[{i}]")
     return problems
 
 
