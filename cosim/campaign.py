@@ -239,14 +239,19 @@ def local_cluster(n_workers: int = 2, *, dashboard: bool = False) -> Any:
     """A Dask LocalCluster bound to loopback only (scheduler and workers on 127.0.0.1).
 
     No dashboard unless ``dashboard`` (then on 127.0.0.1, a free port): it answers without authentication.
-    The scheduler port has no authentication either: any local user can submit code (docs/cluster.md).
+    Dask's scheduler opens its HTTP port in any case: without ``dashboard`` it gets a free loopback port
+    and no routes (every request is a 404). The scheduler port has no authentication either: any local
+    user can submit code (docs/cluster.md).
     """
+    import dask
     from distributed import LocalCluster
 
-    return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                        dashboard_address="127.0.0.1:0" if dashboard else None,
-                        worker_dashboard_address="127.0.0.1:0" if dashboard else None,
-                        silence_logs=40)
+    config = {} if dashboard else {"distributed.scheduler.http.routes": [], "distributed.worker.http.routes": []}
+    with dask.config.set(config):
+        return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                            dashboard_address="127.0.0.1:0",  # never Dask's default 8787 on all interfaces
+                            worker_dashboard_address="127.0.0.1:0" if dashboard else None,
+                            scheduler_kwargs={"dashboard": dashboard}, silence_logs=40)
 
 
 _ADDRESS = re.compile(r"tcp://(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.-]{0,252}))"

@@ -4,8 +4,138 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import sys
+import traceback
+import unicodedata
 from pathlib import Path
+from typing import Any, NoReturn
+
+#: Exit codes (also in ``--help``): every failure ends in ONE line on stderr, never a traceback
+#: (``--debug`` adds the traceback of an internal error).
+EXIT_OK = 0
+EXIT_RUN_FAILED = 1  # the input was fine, the work failed: an FMU error, an unreachable scheduler, a full disk
+EXIT_BAD_INPUT = 2  # a user mistake: option value, file, scenario/config content, --out (nothing was run)
+EXIT_INTERNAL = 3  # a bug in optislip (an unexpected exception)
+
+EPILOG = """exit codes:
+  0  success
+  1  the run failed (FMU error, Dask scheduler unreachable or not answering, I/O error)
+  2  bad input: an option value, a missing/wrong-kind file or --out, an invalid scenario or config
+     (nothing was run or written)
+  3  internal error (a bug; run with --debug for the traceback)
+every error is one line on stderr: "optislip COMMAND: error: ..." naming the value and what was expected."""
+
+#: Longest error line printed (a hostile file can make a message of megabytes).
+MAX_MESSAGE_CHARS = 2000
+
+
+class UsageError(ValueError):
+    """A user mistake found by the command line itself (exit code 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit 2) instead of the usage block."""
+
+    def error(self, message: str) -> NoReturn:
+        print(one_line(f"{self.prog}: error: {message} (see {self.prog} --help)"), file=sys.stderr)
+        sys.exit(EXIT_BAD_INPUT)
+
+
+def one_line(text: str) -> str:
+    """``text`` as one printable line: problem lists joined by '; ', control characters escaped, capped.
+
+    The ONE function every error message passes through on its way to the terminal: file contents
+    (scenario text, names) must not move the cursor or fake extra lines.
+    """
+    text = text.replace(":\n  - ", ": ").replace("\n  - ", "; ")
+    out = []
+    for ch in text:
+        if ch in "\n\r\t":
+            out.append(" ")
+        elif unicodedata.category(ch) in ("Cc", "Cf", "Zl", "Zp"):
+            out.append(ch.encode("unicode_escape").decode("ascii"))
+        else:
+            out.append(ch)
+    line = "".join(out)
+    if len(line) > MAX_MESSAGE_CHARS:
+        line = line[:MAX_MESSAGE_CHARS] + f"... ({len(line) - MAX_MESSAGE_CHARS} more characters)"
+    return line
+
+
+# --------------------------------------------------------------------------------------------------------
+# Option values and paths, checked before any work starts
+
+
+def _positive_int(value: str) -> int:
+    try:
+        n = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value!r}")
+    return n
+
+
+def _seconds(value: str) -> float:
+    try:
+        x = float(value)
+    except ValueError:
+        x = math.nan
+    if not (math.isfinite(x) and 0 < x <= 3600):
+        raise argparse.ArgumentTypeError(f"expected seconds in (0, 3600], got {value!r}")
+    return x
+
+
+def _scheduler(value: str) -> str:
+    if value == "local":
+        return value
+    from optislip.cosim.campaign import parse_scheduler
+
+    try:
+        parse_scheduler(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return value
+
+
+def _out_dir(value: str | None, option: str = "--out") -> None:
+    from optislip.common.output_paths import output_dir_problem
+
+    problem = None if value is None else output_dir_problem(value, option)
+    if problem:
+        raise UsageError(problem)
+
+
+def _out_file(value: str | None, option: str = "--out") -> None:
+    from optislip.common.output_paths import output_file_problem
+
+    problem = None if value is None else output_file_problem(value, option)
+    if problem:
+        raise UsageError(problem)
+
+
+def _in_file(value: str | None, option: str, what: str) -> None:
+    """An input file given on the command line must exist and be a regular file."""
+    if value is None:
+        return
+    path = Path(value)
+    if path.is_dir():
+        raise UsageError(f"{option} {value!r} is a folder, expected {what}")
+    if not path.exists():
+        raise UsageError(f"{option} {value!r} does not exist, expected {what}")
+    if not path.is_file():
+        raise UsageError(f"{option} {value!r} is not a regular file, expected {what}")
+
+
+def _toml_file(value: str | None, option: str) -> None:
+    """A TOML input read through the one safe reader before the library sees it (names file and reason)."""
+    if value is None:
+        return
+    from optislip.common.toml_input import read_toml
+
+    read_toml(value, f"{option} file")
 
 
 def _fmi_versions(value: str) -> tuple[int, ...]:
@@ -25,6 +155,7 @@ def _fmi_version(value: str) -> int:
 def _cmd_build(args: argparse.Namespace) -> int:
     from optislip.cosim.build import build_all
 
+    _out_dir(args.out)
     build_all(Path(args.out), args.fmi, log=print)
     return 0
 
@@ -32,6 +163,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
 def _cmd_train(args: argparse.Namespace) -> int:
     from optislip.estimator.train import train_from_config
 
+    _toml_file(args.config, "--config")
+    _out_file(args.out)
     train_from_config(args.config, args.out, log=print)
     return 0
 
@@ -39,6 +172,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from optislip.estimator.evaluate import evaluate_model
 
+    _in_file(args.model, "--model", "an ONNX file")
+    _toml_file(args.config, "--config")
+    _out_dir(args.out)
     evaluate_model(args.model, args.config, Path(args.out), log=print)
     return 0
 
@@ -46,6 +182,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _cmd_export(args: argparse.Namespace) -> int:
     from optislip.cosim.export import export_estimator_fmu
 
+    _in_file(args.model, "model", "an ONNX file")
+    _out_file(args.out if args.out is not None else f"{args.name}.fmu")
     export_estimator_fmu(Path(args.model), args.out, fmi_version=args.fmi, identifier=args.name, log=print)
     return 0
 
@@ -53,6 +191,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from optislip.cosim import simulate
 
+    _out_dir(args.out)
     result = simulate(
         args.scenario,
         controller=args.controller,
@@ -72,14 +211,24 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
     from optislip.cosim import run_campaign
+    from optislip.cosim.campaign import cap_workers
 
+    _out_dir(args.out)
+    workers, warning = cap_workers(args.workers)
+    if warning:
+        print(f"optislip campaign: {warning}", file=sys.stderr)
+    if args.dashboard and args.scheduler != "local":
+        raise UsageError("--dashboard needs --scheduler local (a remote scheduler has its own dashboard)")
+    timeout = {} if args.scheduler_timeout is None else {"connect_timeout": args.scheduler_timeout}
     run_campaign(
         args.scenarios,
-        workers=args.workers,
+        workers=workers,
         scheduler=args.scheduler,
         out_dir=Path(args.out),
         fmi_version=args.fmi,
         log=print,
+        dashboard=args.dashboard,
+        **timeout,
     )
     return 0
 
@@ -87,6 +236,7 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
 def _cmd_ssp(args: argparse.Namespace) -> int:
     from optislip.cosim.ssp import write_ssp
 
+    _out_file(args.out)
     path = write_ssp(args.scenario, controller=args.controller, estimator=args.estimator, out_path=args.out, log=print)
     print(f"wrote {path}")
     return 0
@@ -94,15 +244,23 @@ def _cmd_ssp(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``optislip`` command."""
-    parser = argparse.ArgumentParser(prog="optislip", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", "-v", action="store_true", default=argparse.SUPPRESS,
+                        help="show the traceback of an internal error")
+    parser = _Parser(prog="optislip", description=__doc__, epilog=EPILOG, parents=[common],
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    p = sub.add_parser("build", help="compile every FMU of the project")
+    def add(name: str, help: str) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=help, parents=[common], epilog=EPILOG,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+
+    p = add("build", help="compile every FMU of the project")
     p.add_argument("--out", default="build/fmus", help="output folder (default build/fmus)")
     p.add_argument("--fmi", type=_fmi_versions, default=(2, 3), help="2, 3 or all (default all)")
     p.set_defaults(func=_cmd_build)
 
-    p = sub.add_parser("train", help="generate the dataset and train the MLP estimator")
+    p = add("train", help="generate the dataset and train the MLP estimator")
     p.add_argument("--config", default=None,
                    help="TOML config (default: the paper's, estimator/configs/paper.toml; "
                         "estimator/configs/improved.toml trains the shipped default estimator)")
@@ -110,20 +268,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output ONNX path (default models/paper_mlp.onnx, or models/slip_mlp.onnx for an improved config)")
     p.set_defaults(func=_cmd_train)
 
-    p = sub.add_parser("evaluate", help="Table I: RMSE of a model on the dataset splits")
+    p = add("evaluate", help="Table I: RMSE of a model on the dataset splits")
     p.add_argument("--model", default=None, help="ONNX model (default: the shipped model)")
     p.add_argument("--config", default=None, help="dataset config (default: the model's own)")
     p.add_argument("--out", default="results", help="output folder (default results/)")
     p.set_defaults(func=_cmd_evaluate)
 
-    p = sub.add_parser("export", help="wrap an MLP-shaped ONNX model as a co-simulation FMU")
+    p = add("export", help="wrap an MLP-shaped ONNX model as a co-simulation FMU")
     p.add_argument("model", help="ONNX file")
     p.add_argument("--out", default=None, help="FMU path (default <name>.fmu)")
     p.add_argument("--fmi", type=_fmi_version, default=2, help="2 or 3 (default 2)")
     p.add_argument("--name", default="slip_estimator", help="model identifier (default slip_estimator)")
     p.set_defaults(func=_cmd_export)
 
-    p = sub.add_parser("simulate", help="run one scenario")
+    p = add("simulate", help="run one scenario")
     p.add_argument("scenario", help="built-in scenario name, TOML file or SSP file")
     p.add_argument("--controller", choices=["none", "pi", "smc"], default="smc")
     p.add_argument("--estimator", default="mlp", help="mlp, rls, oracle or the path of an estimator FMU")
@@ -134,16 +292,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="master coupling scheme (default gauss-seidel, or the SSP package's)")
     p.set_defaults(func=_cmd_simulate)
 
-    p = sub.add_parser("campaign", help="run the paper's experiments (Tables II and III)")
+    p = add("campaign", help="run the paper's experiments (Tables II and III)")
     p.add_argument("--scenarios", default="paper", help="paper, NAME,NAME,... or a folder of TOML files")
-    p.add_argument("--workers", type=int, default=1, help="local worker processes")
-    p.add_argument("--scheduler", default=None,
-                   help="address of a Dask scheduler, or local (a loopback-only LocalCluster of --workers processes)")
+    p.add_argument("--workers", type=_positive_int, default=1,
+                   help="local worker processes (default 1; more than the CPU cores is capped, with a warning)")
+    p.add_argument("--scheduler", type=_scheduler, default=None,
+                   help="tcp://HOST:PORT of a Dask scheduler, or local (a loopback-only LocalCluster of --workers "
+                        "processes; no authentication: see docs/cluster.md)")
+    p.add_argument("--scheduler-timeout", type=_seconds, default=None, metavar="SECONDS",
+                   help="give up reaching the scheduler after this long (default 10 s)")
+    p.add_argument("--dashboard", action="store_true",
+                   help="with --scheduler local: open the Dask dashboard on 127.0.0.1 (no authentication)")
     p.add_argument("--out", default="results", help="output folder (default results/)")
     p.add_argument("--fmi", type=_fmi_version, default=2)
     p.set_defaults(func=_cmd_campaign)
 
-    p = sub.add_parser("ssp", help="write an SSP 1.0 package of the closed-loop system")
+    p = add("ssp", help="write an SSP 1.0 package of the closed-loop system")
     p.add_argument("scenario")
     p.add_argument("--controller", choices=["pi", "smc"], default="smc")
     p.add_argument("--estimator", default="mlp", help="mlp, rls or the path of an estimator FMU")
@@ -152,21 +316,48 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _classify(exc: BaseException) -> tuple[int, str] | None:
+    """The ONE mapping from a library exception to ``(exit code, label)``; None: an internal error.
+
+    Order matters: specific run failures first, then bad input (``ValueError`` covers ScenarioError,
+    ConfigError, TomlInputError, UsageError and the library's argument checks), then the environment.
+    """
+    from optislip.cosim.campaign import SchedulerError
+    from optislip.cosim.master import FMUCallError
+
+    if isinstance(exc, FMUCallError):
+        return EXIT_RUN_FAILED, "FMU error"
+    if isinstance(exc, SchedulerError):
+        return EXIT_RUN_FAILED, "scheduler error"
+    if isinstance(exc, (ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryError)):
+        return EXIT_BAD_INPUT, "error"
+    if isinstance(exc, OSError):  # permission, disk full, ...: the input was fine
+        return EXIT_RUN_FAILED, "error"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``optislip`` console script."""
+    """Entry point of the ``optislip`` console script; returns the exit code (see ``EPILOG``)."""
     args = build_parser().parse_args(argv)
+    debug = getattr(args, "debug", False)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"optislip {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except RuntimeError as exc:
-        from optislip.cosim.master import FMUCallError
-
-        if not isinstance(exc, FMUCallError):
-            raise
-        print(f"optislip {args.command}: FMU error: {exc}", file=sys.stderr)
-        return 3
+    except KeyboardInterrupt:
+        print(f"optislip {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the one place errors become exit codes
+        kind = _classify(exc)
+        if kind is None:
+            if debug:
+                traceback.print_exc()
+            print(one_line(f"optislip {args.command}: internal error: {type(exc).__name__}: {exc}"
+                           " (run with --debug for the traceback)"), file=sys.stderr)
+            return EXIT_INTERNAL
+        code, label = kind
+        if debug:
+            traceback.print_exc()
+        print(one_line(f"optislip {args.command}: {label}: {exc}"), file=sys.stderr)
+        return code
 
 
 if __name__ == "__main__":

@@ -51,7 +51,7 @@ def test_dask_campaign_equals_serial_and_binds_loopback(tmp_path):
     except Exception as exc:  # noqa: BLE001
         pytest.skip(f"rls_estimator FMU not buildable yet: {exc}")
     serial = cosim.run_campaign(str(scen), out_dir=tmp_path / "serial", **opts)
-    with local_cluster(2) as cluster:
+    with local_cluster(2, dashboard=True) as cluster:  # the dashboard only when asked for (--dashboard)
         # scheduler, every worker and the dashboard listen on 127.0.0.1 only
         assert _host(cluster.scheduler_address) == "127.0.0.1"
         assert _host(cluster.dashboard_link) == "127.0.0.1"
