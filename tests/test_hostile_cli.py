@@ -407,6 +407,9 @@ def test_local_cluster_has_no_dashboard_unless_asked():
         assert port != 8787
         for path in ("/status", "/info/main/workers.html", "/json/identity.json", "/health", "/metrics"):
             assert _http_status(port, path) == 404, path
+        for worker in cluster.scheduler_info["workers"].values():  # the workers' HTTP ports: no routes either
+            for wport in (worker.get("services") or {}).values():
+                assert _http_status(wport, "/health") == 404 and _http_status(wport, "/metrics") == 404
         probe_scheduler(cluster.scheduler_address, timeout=5)  # a real scheduler passes the probe
     with local_cluster(1, dashboard=True) as cluster:
         port = cluster.scheduler.http_server.port
