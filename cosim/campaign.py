@@ -87,6 +87,8 @@ def resolve_scenarios(spec: "str | Path | Sequence[Any]") -> list[Scenario]:
     """
     if isinstance(spec, (str, Path)):
         text = str(spec)
+        if not text.strip():  # Path("") is ".", which would load the current folder's TOML files
+            raise ValueError("no scenarios given: expected paper, NAME,NAME,... or a folder of TOML files")
         if text == "paper":
             return [load_scenario(n) for n in PAPER_SCENARIOS]
         path = Path(text)

@@ -123,11 +123,24 @@ def scenario(tmp_path: Path, text: str, name: str = "s.toml") -> Path:
     ('name = "-rf"\n[[segments]]\nsurface = "snow"\n', "got '-rf'"),
     ('name = "a|b"\n[[segments]]\nsurface = "snow"\n', "got 'a|b'"),
     ('name = "x\\u001b[2J"\n[[segments]]\nsurface = "snow"\n', "got 'x\\x1b[2J'"),
+    # a TOML integer too large for a float: refused by key, not an OverflowError
+    ("v0 = " + "9" * 400 + '\n[[segments]]\nsurface = "snow"\n', "v0: must be a positive finite number, got 99999"),
+    ('[vehicle]\nmass = ' + "9" * 400 + '\n[[segments]]\nsurface = "snow"\n', "... (400 characters)"),
+    ('name = "' + "n" * 100_000 + '"\n[[segments]]\nsurface = "snow"\n', "... (100002 characters)"),
 ])
 def test_bad_scenario_values_are_refused_by_key(tmp_path, text, needle):
     with pytest.raises(ScenarioError) as info:
         scenario_from_file(scenario(tmp_path, text))
     assert needle in str(info.value), str(info.value)
+
+
+def test_many_problems_are_counted_and_the_message_stays_short(tmp_path):
+    text = "".join(f"k{i} = {i}\n" for i in range(5000)) + '[[segments]]\nsurface = "snow"\n'
+    with pytest.raises(ScenarioError) as info:
+        scenario_from_file(scenario(tmp_path, text))
+    assert len(info.value.problems) == 5000
+    assert "5000 problem(s)" in str(info.value) and "... and 4980 more" in str(info.value)
+    assert len(str(info.value)) < 5000
 
 
 def test_friction_check_accepts_every_shipped_surface_and_the_paper_scenarios():
@@ -189,6 +202,7 @@ def test_user_mistakes_end_in_one_line_and_exit_2(tmp_path):
         (("simulate", "D", "--fmi", "4"), ("--fmi must be 2 or 3, got '4'",)),
         (("campaign", "--scenarios", f"D,{deep}"), ("deep.toml", "nested too deeply")),
         (("campaign", "--scenarios", "D,Q"), ("'Q'", "neither a built-in name")),
+        (("campaign", "--scenarios", ""), ("no scenarios given",)),  # Path("") is the current folder
         (("campaign", "--workers", "0"), ("--workers", "expected an integer >= 1, got '0'")),
         (("campaign", "--workers", "-3"), ("--workers", "got '-3'")),
         (("campaign", "--workers", "two"), ("--workers", "got 'two'")),

@@ -22,7 +22,11 @@ brake request, the communication step, the vehicle and the sensor noise. A file 
     surface = "snow"
 
 Validation is strict: every problem in a file is collected and reported in one ``ScenarioError`` that
-names each key; nothing runs on a broken file.
+names each key; nothing runs on a broken file. Files are read by ``common.toml_input.read_toml`` (size,
+UTF-8, nesting depth, non-regular files). Refused besides wrong types and unknown keys: non-finite numbers,
+``v0`` above ``MAX_V0`` (1000 m/s), ``step`` above ``MAX_STEP`` (1 s), friction curves with mu < 0 somewhere
+in 0 <= slip <= 1 (``common.friction_check``: a braking tyre would push the car forward), and names outside
+``scenario_name_problem``'s whitelist (names become output file names and table rows).
 
 Built-in scenarios (the paper's Section IV): ``D``, ``W``, ``S`` and the twelve three-surface sequences
 such as ``D-S-D`` (D dry asphalt, W wet asphalt, S snow). A sequence switches surface at t = 2 s and at
@@ -86,7 +90,7 @@ def scenario_name_problem(name: Any) -> str | None:
     if isinstance(name, str) and _NAME_RE.fullmatch(name):
         return None
     return (f"name: must be 1-64 letters, digits, '.', '_', '-', '@', '+' or inner spaces, starting with a letter or"
-            f" digit (it names output files), got {name!r}")
+            f" digit (it names output files), got {_show(name)}")
 
 
 def _friction_problems(friction: "FrictionCurve", prefix: str) -> list[str]:
@@ -99,7 +103,10 @@ class ScenarioError(ValueError):
     def __init__(self, source: str, problems: list[str]) -> None:
         self.source = source
         self.problems = list(problems)
-        lines = "\n".join(f"  - {p}" for p in self.problems)
+        shown = self.problems[:MAX_PROBLEMS_SHOWN]
+        if len(self.problems) > MAX_PROBLEMS_SHOWN:
+            shown.append(f"... and {len(self.problems) - MAX_PROBLEMS_SHOWN} more")
+        lines = "\n".join(f"  - {p}" for p in shown)
         super().__init__(f"invalid scenario {source}: {len(self.problems)} problem(s):\n{lines}")
 
 
@@ -199,7 +206,7 @@ def steady_torque(friction: FrictionCurve, vehicle: Vehicle) -> float:
 def default_brake_request(scenario: Scenario, controller: str) -> float:
     """Default Tb (N m): open loop, the initial surface's steady peak torque; closed loop, twice dry asphalt's."""
     if controller not in CONTROLLERS:
-        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
+        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {_show(controller)}")
     if controller == "none":
         return steady_torque(scenario.segments[0].friction, scenario.vehicle)
     return 2.0 * steady_torque(get_surface("dry_asphalt"), scenario.vehicle)
@@ -213,7 +220,7 @@ def paper_scenario(name: str) -> Scenario:
     """One of the paper's 15 scenarios (``D``, ``W``, ``S``, ``D-S-D``, ...), switching at 2 s and 4 s."""
     letters = name.split("-")
     if name not in PAPER_SCENARIOS:
-        raise ValueError(f"unknown built-in scenario {name!r}; built-in: {', '.join(PAPER_SCENARIOS)}")
+        raise ValueError(f"unknown built-in scenario {_show(name)}; built-in: {', '.join(PAPER_SCENARIOS)}")
     segments = []
     for i, letter in enumerate(letters):
         surface = PAPER_SURFACES[letter]
@@ -259,8 +266,31 @@ def scenario_from_file(path: str | Path) -> Scenario:
     return scenario_from_dict(data, source=str(path), default_name=path.stem)
 
 
+#: Problems listed in a ScenarioError's message (all are in its ``problems``).
+MAX_PROBLEMS_SHOWN = 20
+#: Longest rendering of a bad value in a message (a hostile file may hold a megabyte-long string).
+MAX_SHOWN_CHARS = 80
+
+
+def _show(value: Any) -> str:
+    """``repr(value)``, shortened to ``MAX_SHOWN_CHARS`` (messages name the value, not all of it)."""
+    text = repr(value)
+    return text if len(text) <= MAX_SHOWN_CHARS else f"{text[:MAX_SHOWN_CHARS]}... ({len(text)} characters)"
+
+
+def _key(key: str) -> str:
+    """A key from the file as shown in a message: as is when it is a plain word, else quoted and shortened."""
+    return key if re.fullmatch(r"[A-Za-z0-9_-]{1,40}", key) else _show(key)
+
+
 def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    """A finite int or float (not a bool); a TOML integer too large for a float (9**400) is not."""
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
 
 
 def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_name: str = "scenario") -> Scenario:
@@ -269,7 +299,7 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_
     if not isinstance(data, dict):
         raise ScenarioError(source, [f"a scenario must be a table, got {type(data).__name__}"])
     for key in sorted(set(data) - _TOP_KEYS):
-        problems.append(f"{key}: unknown key (known: {', '.join(sorted(_TOP_KEYS))})")
+        problems.append(f"{_key(key)}: unknown key (known: {', '.join(sorted(_TOP_KEYS))})")
 
     name = data.get("name", default_name)
     name_problem = scenario_name_problem(name)
@@ -282,7 +312,7 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_
             return None
         value = table[key]
         if not _is_number(value) or value <= 0:
-            problems.append(f"{prefix}{key}: must be a positive finite number, got {value!r}")
+            problems.append(f"{prefix}{key}: must be a positive finite number, got {_show(value)}")
             return None
         return float(value)
 
@@ -291,7 +321,7 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_
             return None
         value = table[key]
         if not _is_number(value) or value < 0:
-            problems.append(f"{prefix}{key}: must be a finite number >= 0, got {value!r}")
+            problems.append(f"{prefix}{key}: must be a finite number >= 0, got {_show(value)}")
             return None
         return float(value)
 
@@ -302,16 +332,16 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_
             top[key] = value
     problems += _limit_problems(top.get("v0"), top.get("step"))
     if "v0" in top and top["v0"] <= top.get("stop_speed", 1.0):
-        problems.append(f"v0: must exceed stop_speed ({top.get('stop_speed', 1.0)}), got {top['v0']!r}")
+        problems.append(f"v0: must exceed stop_speed ({top.get('stop_speed', 1.0)}), got {_show(top['v0'])}")
 
     vehicle = Vehicle()
     if "vehicle" in data:
         table = data["vehicle"]
         if not isinstance(table, dict):
-            problems.append(f"vehicle: must be a table, got {table!r}")
+            problems.append(f"vehicle: must be a table, got {_show(table)}")
         else:
             for key in sorted(set(table) - _VEHICLE_KEYS):
-                problems.append(f"vehicle.{key}: unknown key (known: {', '.join(sorted(_VEHICLE_KEYS))})")
+                problems.append(f"vehicle.{_key(key)}: unknown key (known: {', '.join(sorted(_VEHICLE_KEYS))})")
             values = {k: positive(k, table, "vehicle.") for k in _VEHICLE_KEYS if k in table}
             vehicle = replace(vehicle, **{k: v for k, v in values.items() if v is not None})
 
@@ -319,10 +349,10 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_
     if "sensors" in data:
         table = data["sensors"]
         if not isinstance(table, dict):
-            problems.append(f"sensors: must be a table, got {table!r}")
+            problems.append(f"sensors: must be a table, got {_show(table)}")
         else:
             for key in sorted(set(table) - _SENSOR_KEYS):
-                problems.append(f"sensors.{key}: unknown key (known: {', '.join(sorted(_SENSOR_KEYS))})")
+                problems.append(f"sensors.{_key(key)}: unknown key (known: {', '.join(sorted(_SENSOR_KEYS))})")
             changes: dict[str, Any] = {}
             for key in ("speed_noise_std", "wheel_speed_noise_std"):
                 value = non_negative(key, table, "sensors.")
@@ -331,7 +361,7 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_
             if "seed" in table:
                 seed = table["seed"]
                 if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**31:
-                    problems.append(f"sensors.seed: must be an integer in [0, 2**31), got {seed!r}")
+                    problems.append(f"sensors.seed: must be an integer in [0, 2**31), got {_show(seed)}")
                 else:
                     changes["seed"] = seed
             sensors = replace(sensors, **changes)
@@ -341,7 +371,7 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_
     if raw_segments is None:
         problems.append("segments: missing (at least one [[segments]] table is required)")
     elif not isinstance(raw_segments, list) or not raw_segments:
-        problems.append(f"segments: must be a non-empty array of tables, got {raw_segments!r}")
+        problems.append(f"segments: must be a non-empty array of tables, got {_show(raw_segments)}")
     else:
         if len(raw_segments) > MAX_SEGMENTS:
             problems.append(f"segments: at most {MAX_SEGMENTS} segments (the runway's size), got {len(raw_segments)}")
@@ -361,11 +391,11 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_
 def _parse_segment(seg: Any, i: int, is_last: bool, problems: list[str]) -> Segment | None:
     prefix = f"segments[{i}]."
     if not isinstance(seg, dict):
-        problems.append(f"segments[{i}]: must be a table, got {seg!r}")
+        problems.append(f"segments[{i}]: must be a table, got {_show(seg)}")
         return None
     ok = True
     for key in sorted(set(seg) - _SEGMENT_KEYS):
-        problems.append(f"{prefix}{key}: unknown key (known: {', '.join(sorted(_SEGMENT_KEYS))})")
+        problems.append(f"{prefix}{_key(key)}: unknown key (known: {', '.join(sorted(_SEGMENT_KEYS))})")
         ok = False
     given = [k for k in ("surface", "burckhardt", "magic_formula") if k in seg]
     friction: FrictionCurve | None = None
@@ -379,12 +409,12 @@ def _parse_segment(seg: Any, i: int, is_last: bool, problems: list[str]) -> Segm
         try:
             friction = get_surface(seg["surface"])
         except ValueError:
-            problems.append(f"{prefix}surface: unknown surface {seg['surface']!r} (known: {', '.join(SURFACES)})")
+            problems.append(f"{prefix}surface: unknown surface {_show(seg['surface'])} (known: {', '.join(SURFACES)})")
             ok = False
     elif given[0] == "burckhardt":
         value = seg["burckhardt"]
         if not isinstance(value, list) or len(value) != 3 or not all(_is_number(v) for v in value):
-            problems.append(f"{prefix}burckhardt: must be [c1, c2, c3] (three finite numbers), got {value!r}")
+            problems.append(f"{prefix}burckhardt: must be [c1, c2, c3] (three finite numbers), got {_show(value)}")
             ok = False
         else:
             try:
@@ -396,7 +426,7 @@ def _parse_segment(seg: Any, i: int, is_last: bool, problems: list[str]) -> Segm
         value = seg["magic_formula"]
         if not isinstance(value, dict) or set(value) != set(_MF_KEYS) or not all(_is_number(v) for v in value.values()):
             problems.append(
-                f"{prefix}magic_formula: must be a table with the numbers B, C, D, E and nothing else, got {value!r}"
+                f"{prefix}magic_formula: must be a table with the numbers B, C, D, E and nothing else, got {_show(value)}"
             )
             ok = False
         else:
@@ -421,7 +451,7 @@ def _parse_segment(seg: Any, i: int, is_last: bool, problems: list[str]) -> Segm
     else:
         value = seg[ends[0]]
         if not _is_number(value) or value <= 0:
-            problems.append(f"{prefix}{ends[0]}: must be a positive number, got {value!r}")
+            problems.append(f"{prefix}{ends[0]}: must be a positive number, got {_show(value)}")
             ok = False
         elif ends[0] == "until_time":
             until_time = float(value)
@@ -453,8 +483,8 @@ def _check_schedule(segments: list[Segment], problems: list[str]) -> None:
                 continue
             if previous is not None and value <= previous[1]:
                 problems.append(
-                    f"segments[{i}].{kind}: ends must increase, got {value!r} after segments[{previous[0]}].{kind}"
-                    f" = {previous[1]!r}"
+                    f"segments[{i}].{kind}: ends must increase, got {_show(value)} after segments[{previous[0]}].{kind}"
+                    f" = {_show(previous[1])}"
                 )
             previous = (i, value)
 
@@ -463,9 +493,9 @@ def _limit_problems(v0: Any, step: Any) -> list[str]:
     """The documented maxima: v0 <= MAX_V0, step <= MAX_STEP (positive/finite is checked beside)."""
     problems = []
     if _is_number(v0) and v0 > MAX_V0:
-        problems.append(f"v0: must be at most {MAX_V0:g} m/s, got {v0!r}")
+        problems.append(f"v0: must be at most {MAX_V0:g} m/s, got {_show(v0)}")
     if _is_number(step) and step > MAX_STEP:
-        problems.append(f"step: must be at most {MAX_STEP:g} s, got {step!r}")
+        problems.append(f"step: must be at most {MAX_STEP:g} s, got {_show(step)}")
     return problems
 
 
@@ -478,10 +508,10 @@ def _check_values(s: Scenario) -> list[str]:
     for key in ("v0", "step", "stop_speed", "t_max"):
         value = getattr(s, key)
         if not _is_number(value) or value <= 0:
-            problems.append(f"{key}: must be a positive finite number, got {value!r}")
+            problems.append(f"{key}: must be a positive finite number, got {_show(value)}")
     problems += _limit_problems(s.v0, s.step)
     if s.brake_request is not None and (not _is_number(s.brake_request) or s.brake_request <= 0):
-        problems.append(f"brake_request: must be a positive number, got {s.brake_request!r}")
+        problems.append(f"brake_request: must be a positive number, got {_show(s.brake_request)}")
     if not s.segments:
         problems.append("segments: at least one segment is required")
     elif len(s.segments) > MAX_SEGMENTS:
@@ -493,7 +523,7 @@ def _check_values(s: Scenario) -> list[str]:
     for key in ("mass", "inertia", "radius", "g"):
         value = getattr(s.vehicle, key)
         if not _is_number(value) or value <= 0:
-            problems.append(f"vehicle.{key}: must be a positive number, got {value!r}")
+            problems.append(f"vehicle.{key}: must be a positive number, got {_show(value)}")
     for i, seg in enumerate(s.segments):
         problems += _friction_problems(seg.friction, f"segments[{i}]")
     return problems
