@@ -5,12 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import traceback
 import unicodedata
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import NoReturn
 
 #: Exit codes (also in ``--help``): every failure ends in ONE line on stderr, never a traceback
 #: (``--debug`` adds the traceback of an internal error).
