@@ -107,6 +107,8 @@ def replaceable_dir_problem(path: str | os.PathLike, owned: Callable[[str], bool
     cwd = Path(os.path.realpath(os.getcwd()))
     if real == cwd or real in cwd.parents:
         return f"{shown} is the current folder or holds it, expected a folder of its own (e.g. results/)"
+    if os.path.lexists(real) and not real.is_dir():
+        return f"{shown} is a file, expected a folder"
     if real.is_dir():
         dirs = sorted(e.name for e in os.scandir(real)
                       if e.is_dir(follow_symlinks=False) and not owned(e.name) and not e.name.startswith("."))

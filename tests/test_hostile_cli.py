@@ -547,6 +547,8 @@ def test_atomic_dir_swaps_whole_sets_and_refuses_unsafe_folders(tmp_path, monkey
     assert replaceable_dir_problem(out) is None  # a set that owns every entry replaces folders too
     assert "is the current folder or holds it" in replaceable_dir_problem(tmp_path)
     assert "is the root folder" in replaceable_dir_problem("/")
+    (tmp_path / "plain").write_text("not a folder")
+    assert "is a file, expected a folder" in replaceable_dir_problem(tmp_path / "plain")
     with pytest.raises(ValueError, match="holds folder"):
         with atomic_dir(out, owned=txt):
             pass
