@@ -61,6 +61,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         out_dir=args.out,
         log=None if args.json else print,
         coupling=args.coupling,
+        fixed_duration=args.fixed_duration,
     )
     if args.json:
         print(json.dumps(result.metrics, indent=2, sort_keys=True))
@@ -132,6 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     p.add_argument("--coupling", choices=["gauss-seidel", "jacobi"], default=None,
                    help="master coupling scheme (default gauss-seidel, or the SSP package's)")
+    p.add_argument("--fixed-duration", action="store_true",
+                   help="run to t_max and accept a run that does not stop (default: not stopping is an error)")
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("campaign", help="run the paper's experiments (Tables II and III)")

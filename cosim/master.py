@@ -28,26 +28,34 @@ same calls in the same order, in a small C interpreter (``cosim.native``, compil
 C compiler), so no Python runs per step and the results are bit-identical; ``auto`` (default) is native
 when the kernel builds, else python. Bare runs (benchmarks) always use the Python loop.
 
-FMU archives are extracted with a check of every entry: absolute paths, ``..`` components and links are
-refused, so nothing is written outside the extraction folder.
+FMU archives are extracted by ``cosim.archives.safe_extract`` (absolute paths, ``..`` components, links,
+duplicates refused; total size and entry count capped before anything is written), and the binary is
+loaded only when the ``modelIdentifier`` is a plain C identifier whose library lies inside the extraction
+folder.
+
+Untrusted runs: the number of steps (stop_time / step) and the memory of the record are checked against
+``MAX_STEPS`` / ``MAX_RECORD_BYTES`` before anything is instantiated (``RunLimitError``); a non-finite
+recorded output ends the run with ``FMUCallError`` (instance, variable, time); a run whose stop signal is
+not true by the stop time raises ``RunNotStoppedError`` unless ``Master(fixed_duration=True)``.
 """
 
 from __future__ import annotations
 
 import atexit
 import ctypes
+import math
+import os
 import shutil
-import stat
 import tempfile
 import threading
 import time
-import zipfile
 from dataclasses import dataclass, field
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
+from optislip.cosim.archives import UnsafeArchiveError, model_identifier_path, safe_extract
 from optislip.cosim.system import System
 
 _STATUS = ["OK", "Warning", "Discard", "Error", "Fatal", "Pending"]
@@ -60,46 +68,48 @@ class FMUCallError(RuntimeError):
     """An FMI call returned Discard, Error or Fatal (or failed otherwise) during a run."""
 
 
-class UnsafeArchiveError(ValueError):
-    """An FMU/SSP archive holds an entry that would be written outside the extraction folder."""
+class RunLimitError(ValueError):
+    """A run would take more communication steps, or record more bytes, than the limits allow."""
+
+
+class RunNotStoppedError(ValueError):
+    """The stop signal was not true by the stop time (docs/contracts.md: the scenario is too short).
+
+    ``result`` holds the ``RunResult`` of the run as far as it went."""
+
+    def __init__(self, message: str, result: "RunResult | None" = None) -> None:
+        super().__init__(message)
+        self.result = result
+
+
+#: Default cap on the communication steps of one run (stop_time / step): 50 M steps (our loop does about
+#: 1-2 M steps/s, so a run at the cap takes under a minute; a paper scenario takes ~10 k steps).
+MAX_STEPS = 50_000_000
+#: Default cap on the memory of one run's record (rows x bus slots x 8 bytes), allocated up front: 2 GiB.
+MAX_RECORD_BYTES = 2 * 1024 ** 3
+ENV_MAX_STEPS = "OPTISLIP_MAX_STEPS"
+ENV_MAX_RECORD_BYTES = "OPTISLIP_MAX_RECORD_BYTES"
+
+
+def run_limits(max_steps: int | None = None, max_record_bytes: int | None = None) -> tuple[int, int]:
+    """The (steps, record bytes) caps in force: the keyword, else the environment variable, else the default."""
+    out = []
+    for value, env, default in ((max_steps, ENV_MAX_STEPS, MAX_STEPS),
+                                (max_record_bytes, ENV_MAX_RECORD_BYTES, MAX_RECORD_BYTES)):
+        if value is None:
+            raw = os.environ.get(env, "").strip()
+            try:
+                value = int(raw) if raw else default
+            except ValueError:
+                raise ValueError(f"{env} = {raw!r}: expected a positive integer") from None
+        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+            raise ValueError(f"run limit {value!r} ({env}): expected a positive integer")
+        out.append(value)
+    return out[0], out[1]
 
 
 # --------------------------------------------------------------------------------------------------------
-# Safe extraction and loading
-
-
-def safe_extract(archive: str | Path, dest: str | Path) -> Path:
-    """Extract the ZIP ``archive`` into ``dest``, refusing any entry that could escape ``dest``.
-
-    Refused (``UnsafeArchiveError`` naming the entry): absolute paths, drive letters, ``..`` components,
-    symbolic links, and names that resolve outside ``dest``. Nothing is extracted when any entry is refused.
-    """
-    archive = Path(archive)
-    dest = Path(dest)
-    try:
-        zf = zipfile.ZipFile(archive)
-    except (zipfile.BadZipFile, OSError) as exc:
-        raise ValueError(f"{archive}: not a readable ZIP archive ({exc})") from None
-    with zf:
-        root = dest.resolve()
-        infos = zf.infolist()
-        for info in infos:
-            name = info.filename
-            pure = PurePosixPath(name.replace("\\", "/"))
-            mode = info.external_attr >> 16
-            if name.startswith(("/", "\\")) or pure.is_absolute() or (len(name) > 1 and name[1] == ":"):
-                raise UnsafeArchiveError(f"{archive}: refused entry {name!r}: absolute path")
-            if ".." in pure.parts:
-                raise UnsafeArchiveError(f"{archive}: refused entry {name!r}: '..' component")
-            if stat.S_ISLNK(mode):
-                raise UnsafeArchiveError(f"{archive}: refused entry {name!r}: symbolic link")
-            target = (root / pure).resolve()
-            if target != root and root not in target.parents:
-                raise UnsafeArchiveError(f"{archive}: refused entry {name!r}: resolves outside the folder")
-        dest.mkdir(parents=True, exist_ok=True)
-        for info in infos:
-            zf.extract(info, root)
-    return dest
+# Safe extraction and loading (the checks live in cosim.archives)
 
 
 _EXTRACTED: dict[tuple[str, int, int], tuple[Path, Any]] = {}
@@ -127,16 +137,30 @@ def load_fmu(path: str | Path) -> tuple[Path, Any]:
     key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
     with _EXTRACT_LOCK:
         if key not in _EXTRACTED:
-            dest = Path(tempfile.mkdtemp(prefix=path.stem + "-", dir=_tmp_root()))
-            safe_extract(path, dest)
+            dest = Path(tempfile.mkdtemp(prefix="fmu-", dir=_tmp_root()))
             try:
-                md = read_model_description(str(dest))
-            except Exception as exc:  # noqa: BLE001 - fmpy raises plain Exceptions
-                raise ValueError(f"{path}: cannot read modelDescription.xml ({exc})") from None
-            if md.coSimulation is None:
-                raise ValueError(f"{path}: not a co-simulation FMU")
+                safe_extract(path, dest)
+                try:
+                    md = read_model_description(str(dest))
+                except Exception as exc:  # noqa: BLE001 - fmpy raises plain Exceptions
+                    raise ValueError(f"{path}: cannot read modelDescription.xml ({exc})") from None
+                if md.coSimulation is None:
+                    raise ValueError(f"{path}: not a co-simulation FMU")
+                binary_path(dest, md, str(path))  # refuses a modelIdentifier that is not a plain name
+            except BaseException:
+                shutil.rmtree(dest, ignore_errors=True)
+                raise
             _EXTRACTED[key] = (dest, md)
         return _EXTRACTED[key]
+
+
+def binary_path(folder: Path, md: Any, what: str) -> Path:
+    """The co-simulation binary of the FMU extracted in ``folder``: ``cosim.archives.model_identifier_path``
+    (a plain C identifier whose library lies inside ``folder``), the platform folder as fmpy loads it."""
+    from fmpy import platform, platform_tuple, sharedLibraryExtension
+
+    plat = platform_tuple if str(md.fmiVersion).startswith("3") else platform
+    return model_identifier_path(folder, md.coSimulation.modelIdentifier, plat, sharedLibraryExtension, what)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -208,6 +232,7 @@ class _Instance:
             raise FMUCallError(f"{name} ({self.fmu.name}): cannot load the binary ({exc})") from None
         self.f = self.slave._functions  # the raw ctypes functions with argtypes set by fmpy
         self.instantiated = False
+        self.failed = 0  # worst status a step-loop call returned (3 Error, 4 Fatal)
 
     # logging ------------------------------------------------------------------------------------------
     def _record(self, status: int, category: bytes | None, message: bytes | None) -> None:
@@ -296,8 +321,11 @@ class _Instance:
         if not self.instantiated:
             return
         self.instantiated = False
+        if self.failed >= 4:
+            return  # FMI: after Fatal no function of the FMU may be called (the instance is leaked, not freed)
         try:
-            self.slave.terminate()
+            if self.failed < 3:  # FMI: in the Error state only freeInstance (and reset) are allowed
+                self.slave.terminate()
         except Exception:  # noqa: BLE001 - an instance in the error state may refuse terminate
             pass
         try:
@@ -318,15 +346,29 @@ class Master:
 
     ``backend``: ``"auto"`` (native when the C kernel builds, else python), ``"python"`` or ``"native"``
     (required: ``cosim.native.NativeBackendError`` when the kernel cannot be built). See the module docstring.
+
+    ``fixed_duration``: a run of a system with a stop signal that reaches ``stop_time`` without it raises
+    ``RunNotStoppedError`` (docs/contracts.md: the run must stop), unless ``fixed_duration`` is true (the
+    result then has ``stopped`` false) or ``run(max_steps=...)`` cut the run short on purpose.
+
+    ``max_steps`` / ``max_record_bytes``: caps checked before anything is instantiated (``RunLimitError``):
+    the steps ``stop_time / step`` and the record ``(steps + 1) x bus slots x 8`` bytes (default
+    ``MAX_STEPS``, ``MAX_RECORD_BYTES``, or the environment variables ``OPTISLIP_MAX_STEPS``,
+    ``OPTISLIP_MAX_RECORD_BYTES``). A non-finite recorded output ends the run with ``FMUCallError``
+    naming the instance, the variable and the time.
     """
 
     BACKENDS = ("auto", "python", "native")
 
     def __init__(self, system: System, *, record: Iterable[str] = (), log: Callable[[str], None] | None = None,
-                 jacobi_init_passes: int | None = None, capacity: int | None = None, backend: str = "auto") -> None:
+                 jacobi_init_passes: int | None = None, capacity: int | None = None, backend: str = "auto",
+                 fixed_duration: bool = False, max_steps: int | None = None,
+                 max_record_bytes: int | None = None) -> None:
         if backend not in self.BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(self.BACKENDS)}, got {backend!r}")
         self.backend = backend
+        self.fixed_duration = bool(fixed_duration)
+        self.step_limit, self.record_limit = run_limits(max_steps, max_record_bytes)
         self.backend_used = ""  # the backend of the last run
         self.system = system
         self.capacity = capacity  # initial record rows (default: 60 s of steps); grows by doubling
@@ -349,23 +391,57 @@ class Master:
         messages: list = []
         insts: dict[str, _Instance] = {}
         t0 = time.perf_counter()
+        if max_steps is not None and (isinstance(max_steps, bool) or int(max_steps) < 0):
+            raise ValueError(f"max_steps must be a non-negative integer, got {max_steps!r}")
+        kmax = self._steps(max_steps)
         try:
             for comp in sysm.components:
                 inst = _Instance(comp.name, comp.fmu, messages, self.log)
                 insts[comp.name] = inst
             plan = self._plan(insts)
+            if not bare:
+                self._check_record(kmax, plan["n"])
             for comp in sysm.components:
                 inst = insts[comp.name]
                 inst.instantiate()
                 inst.set_start_values(dict(comp.start_values))
             for comp in sysm.components:
                 insts[comp.name].initialize(0.0, sysm.stop_time)
-            result = self._execute(insts, plan, messages, bare, max_steps)
+            result = self._execute(insts, plan, messages, bare, kmax)
         finally:
             for inst in insts.values():
                 inst.free()
         result.wall_s = time.perf_counter() - t0
+        if (not result.stopped and sysm.stop_signal is not None and not bare and not self.fixed_duration
+                and max_steps is None):
+            what = ", ".join(f"{k} {sysm.metadata[k]}" for k in ("controller", "estimator") if k in sysm.metadata)
+            raise RunNotStoppedError(
+                f"system {sysm.name!r}{f' ({what})' if what else ''}: the stop signal {'.'.join(sysm.stop_signal)} was not true by stop_time ="
+                f" {sysm.stop_time:g} s ({result.steps} steps of {sysm.step:g} s); the scenario's t_max is too"
+                " short for it to stop (ask for a fixed-duration run to accept this: fixed_duration=True,"
+                " CLI --fixed-duration)", result)
         return result
+
+    def _steps(self, max_steps: int | None) -> int:
+        """The steps of the run (stop_time / step, or ``max_steps``), refused beyond the step limit."""
+        sysm = self.system
+        ratio = sysm.stop_time / sysm.step
+        if max_steps is not None:
+            ratio = min(ratio, float(max_steps))
+        if not math.isfinite(ratio) or round(ratio) > self.step_limit:
+            raise RunLimitError(
+                f"system {sysm.name!r}: stop_time = {sysm.stop_time:g} s / step = {sysm.step:g} s = {ratio:.4g}"
+                f" communication steps, more than the limit of {self.step_limit} steps ({ENV_MAX_STEPS})")
+        return int(round(ratio))
+
+    def _check_record(self, kmax: int, n_bus: int) -> None:
+        """Refuse a run whose record ((kmax + 1) rows of the bus) would exceed the record limit."""
+        need = (kmax + 1) * n_bus * 8
+        if need > self.record_limit:
+            raise RunLimitError(
+                f"system {self.system.name!r}: recording {n_bus} signals x {kmax + 1} points x 8 bytes ="
+                f" {need / 2**20:.1f} MiB, more than the limit of {self.record_limit / 2**20:.1f} MiB"
+                f" ({ENV_MAX_RECORD_BYTES}); use a larger step or a shorter stop_time")
 
     # ------------------------------------------------------------------------------------------------
     def _plan(self, insts: dict[str, _Instance]) -> dict[str, Any]:
@@ -447,7 +523,7 @@ class Master:
 
     # ------------------------------------------------------------------------------------------------
     def _execute(self, insts: dict[str, _Instance], plan: dict[str, Any], messages: list, bare: bool,
-                 max_steps: int | None) -> RunResult:
+                 kmax: int) -> RunResult:
         sysm = self.system
         h = float(sysm.step)
         n_bus = plan["n"]
@@ -463,9 +539,6 @@ class Master:
         lines_set: dict[str, dict[str, list[str]]] = {}
         lines_step: list[str] = []
         stop_line: dict[str, str] = {}
-        kmax = int(round(sysm.stop_time / h))
-        if max_steps is not None:
-            kmax = min(kmax, int(max_steps))
         sizes: dict[int, str] = {}
 
         def size(n: int) -> str:
@@ -554,6 +627,7 @@ class Master:
         def failer(st: int, inst: str, call: str, k: int) -> None:
             label = _STATUS[st] if 0 <= st < len(_STATUS) else str(st)
             i = insts[inst]
+            i.failed = max(i.failed, st)  # Error/Fatal restrict what may still be called (free)
             raise FMUCallError(
                 f"{inst} ({i.fmu.name}): {call} returned {label} at t = {k * h:.6g} s (step {k}) in system"
                 f" {sysm.name!r}{i.last_messages()}"
@@ -634,9 +708,13 @@ class Master:
         if sysm.coupling == "jacobi":
             init()
         k = 0
+        names = {slot: name for name, slot in reversed(list(plan["slots"].items()))}
         while True:
             kend = min(kmax, rec.shape[0] - 1)
+            k0 = k
             k, code = loop(k, kend, memoryview(rec).cast("B"))
+            if not bare:
+                self._check_finite(rec, k0, k, names, h)
             if code == 1 or k >= kmax:
                 break
             grown = np.zeros((min(kmax, 2 * max(1, rec.shape[0] - 1)) + 1, n_bus))
@@ -649,6 +727,21 @@ class Master:
         signals = {name: rows[:, slot] for name, slot in plan["slots"].items()}
         return RunResult(system=sysm.name, t=t, signals=signals, stopped=stopped, steps=k, wall_s=0.0, messages=messages,
                          loop_s=t_loop, backend=backend)
+
+    def _check_finite(self, rec: np.ndarray, k0: int, k: int, names: dict[int, str], h: float) -> None:
+        """FMUCallError naming the first recorded value in rows k0..k that is NaN or infinite."""
+        chunk = rec[k0:k + 1]
+        bad = ~np.isfinite(chunk)
+        if not bad.any():
+            return
+        row, col = np.argwhere(bad)[0]  # rows in time order, outputs before input copies within a row
+        name = names.get(int(col), f"slot {col}")
+        inst = name.split(".", 1)[0]
+        fmu = self.system.component(inst).fmu.name if inst in {c.name for c in self.system.components} else "?"
+        kk = k0 + int(row)
+        raise FMUCallError(
+            f"{name} ({fmu}) is {chunk[row, col]} at t = {kk * h:.6g} s (step {kk}) in system {self.system.name!r}:"
+            " an FMU output must be finite")
 
     def _resolve_backend(self, bare: bool) -> str:
         """The backend of this run: bare runs are Python-only; ``auto`` falls back to python quietly."""

@@ -85,6 +85,7 @@ def simulate(
     record: Sequence[str] = (),
     controller_params: Mapping[str, Any] | None = None,
     estimator_params: Mapping[str, Any] | None = None,
+    fixed_duration: bool = False,
 ) -> Simulation:
     """Run one scenario with our master and return its metrics and time series.
 
@@ -96,7 +97,9 @@ def simulate(
     same system with the oracle set-point for ``oracle_distance_m`` (for open loop: the SMC closed loop,
     see ``cosim.metrics``). ``out_dir``: write ``<scenario>_<controller>_<estimator>.csv`` (time series)
     and ``.png`` (plot) there; created only once the run succeeded. ``coupling``: ``gauss-seidel``
-    (default) or ``jacobi``. Returns a ``Simulation`` whose ``metrics`` hold at least scenario, controller, estimator,
+    (default) or ``jacobi``. ``fixed_duration``: accept a run that reaches ``t_max`` without stopping
+    (metrics ``stopped`` false, distance and time NaN); by default that raises
+    ``cosim.master.RunNotStoppedError`` (docs/contracts.md: a scenario run must stop). Returns a ``Simulation`` whose ``metrics`` hold at least scenario, controller, estimator,
     rmse_slip_opt, stopping_distance_m, braking_time_s, oracle_distance_m, limit_distance_m.
     """
     from optislip.cosim.scenarios import load_scenario
@@ -104,7 +107,8 @@ def simulate(
     from optislip.cosim.system import braking_system
 
     if is_ssp(scenario):  # an SSP package defines its own system (controller, estimator, FMI version)
-        return simulate_ssp(scenario, out_dir=out_dir, log=log, oracle=oracle, record=record, coupling=coupling)
+        return simulate_ssp(scenario, out_dir=out_dir, log=log, oracle=oracle, record=record, coupling=coupling,
+                            fixed_duration=fixed_duration)
     coupling = coupling or "gauss-seidel"
     sc = load_scenario(scenario)  # validates before anything is built, run or written
     est_label = str(estimator) if str(estimator) in ("mlp", "rls", "oracle") else Path(estimator).name
@@ -116,16 +120,18 @@ def simulate(
             f"Tb = {sc.brake_torque_request(controller):.1f} N m, step {sc.step:g} s")
     return run_and_score(system, sc, controller=controller, estimator_label=est_label, fmi_version=fmi_version,
                          record=record, oracle=oracle, controller_params=controller_params, cache_dir=cache_dir,
-                         out_dir=out_dir, log=log)
+                         out_dir=out_dir, log=log, fixed_duration=fixed_duration)
 
 
 def simulate_ssp(path: str | Path, *, out_dir: str | Path | None = None, log: Callable[[str], None] | None = None,
-                 oracle: bool = True, record: Any = (), coupling: str | None = None) -> Any:
+                 oracle: bool = True, record: Any = (), coupling: str | None = None,
+                 fixed_duration: bool = False) -> Any:
     """Run an SSP package written by :func:`write_ssp` with our master → ``cosim.Simulation``.
 
     The system (FMUs, start values, connections, step, coupling) is the package's; the scenario, the
     controller and the estimator label come from its ``org.optislip`` annotation, so the metrics are the
-    same as ``cosim.simulate`` of that scenario. ``coupling`` overrides the package's coupling scheme.
+    same as ``cosim.simulate`` of that scenario. ``coupling`` overrides the package's coupling scheme;
+    ``fixed_duration`` as in ``cosim.simulate``.
     """
     from optislip.cosim.ssp import OPTISLIP_ANNOTATION, read_ssp, scenario_from_annotation
 
@@ -145,7 +151,8 @@ def simulate_ssp(path: str | Path, *, out_dir: str | Path | None = None, log: Ca
             f"FMI {fmi_version}, step {system.step:g} s")
     return run_and_score(system, sc, controller=controller, estimator_label=est_label,
                          fmi_version=fmi_version, record=record, oracle=oracle,
-                         controller_params=info.get("controller_params") or None, out_dir=out_dir, log=log)
+                         controller_params=info.get("controller_params") or None, out_dir=out_dir, log=log,
+                         fixed_duration=fixed_duration)
 
 
 def run_and_score(
@@ -161,12 +168,15 @@ def run_and_score(
     cache_dir: Path | None = None,
     out_dir: str | Path | None = None,
     log: Callable[[str], None] | None = None,
+    fixed_duration: bool = False,
 ) -> Simulation:
     """Run the braking ``system`` of ``scenario`` with our master, score it, and write its files.
 
     The shared back end of :func:`simulate` and :func:`simulate_ssp`: the metrics of
     ``cosim.metrics.run_metrics``, plus ``oracle_distance_m`` from the same system with the oracle
     set-point when ``oracle`` (for open loop, the SMC closed loop), and the CSV + plot in ``out_dir``.
+    A run (or its oracle run) that does not stop by ``t_max`` raises ``RunNotStoppedError`` unless
+    ``fixed_duration``; nothing is written then.
     """
     from optislip.cosim import metrics as M
     from optislip.cosim.master import Master
@@ -174,9 +184,9 @@ def run_and_score(
 
     sc = scenario
     rec = _optional_record(system, _record_for(system, record))
-    run = Master(system, record=rec, log=log).run()
-    if not run.stopped and log:
-        log(f"warning: {sc.name} did not stop within t_max = {sc.t_max:g} s")
+    run = Master(system, record=rec, log=log, fixed_duration=fixed_duration).run()
+    if not run.stopped and log:  # a fixed-duration run (else Master raised RunNotStoppedError)
+        log(f"{sc.name}: fixed-duration run, did not stop within t_max = {sc.t_max:g} s")
     metrics = M.run_metrics(run, sc, controller=controller, estimator=estimator_label, fmi_version=fmi_version,
                             brake_request=sc.brake_torque_request(controller))
     oracle_run = None
@@ -188,7 +198,8 @@ def run_and_score(
             o_sys = braking_system(sc, controller=o_ctrl, estimator="oracle", fmi_version=fmi_version,
                                    fmus=_core_fmus(system), coupling=system.coupling,
                                    controller_params=controller_params, cache_dir=cache_dir, log=log)
-            oracle_run = Master(o_sys, record=_optional_record(o_sys, _record_for(o_sys)), log=log).run()
+            oracle_run = Master(o_sys, record=_optional_record(o_sys, _record_for(o_sys)), log=log,
+                                fixed_duration=fixed_duration).run()
             metrics = M.with_oracle(metrics, oracle_run)
     sim = Simulation(scenario=sc, system=system, metrics=M.json_safe(metrics), run=run, oracle_run=oracle_run)
     if log:

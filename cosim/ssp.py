@@ -17,9 +17,12 @@ itself (JSON), so that ``optislip simulate FILE.ssp`` reproduces the scenario's 
 Tools that do not know the annotation ignore it (SSP 1.0, 1.7).
 
 Reading (:func:`read_ssp`) is strict about paths: the archive is extracted with
-``cosim.master.safe_extract`` (absolute entries, ``..`` components and links refused, nothing written
-outside the extraction folder), and every ``source`` of a component or parameter binding must be a
-relative path inside the package.
+``cosim.archives.safe_extract`` (absolute entries, ``..`` components, links and duplicates refused,
+nothing written outside the extraction folder; the size and entry caps count every FMU inside the
+package too), and every ``source`` of a component or parameter binding must be a relative path inside the
+package. The experiment's stopTime and baseStepSize must be finite and > 0, startTime 0, and Real
+parameter values finite. Names that become entries of a written package (component names, model
+identifiers) go through one whitelist (``_file_stem``).
 """
 
 from __future__ import annotations
@@ -136,7 +139,7 @@ def _resource_name(fmu: Path, md: Any, used: dict[str, str]) -> str:
     for name, d in used.items():
         if d == digest:
             return name
-    base = md.coSimulation.modelIdentifier
+    base = _file_stem(md.coSimulation.modelIdentifier, f"{fmu.name}: modelIdentifier")
     name, i = f"resources/{base}.fmu", 2
     while name in used:
         name, i = f"resources/{base}_{i}.fmu", i + 1
@@ -187,7 +190,7 @@ def system_to_ssp(system: System, out_path: str | Path, *, annotation: Mapping[s
             if end[0] == comp.name and end[1] not in by_name:
                 raise ValueError(f"connection end {end[0]}.{end[1]}: {Path(comp.fmu).name} has no such variable")
         if comp.start_values:
-            ssv_name = f"resources/{comp.name}.ssv"
+            ssv_name = f"resources/{_file_stem(comp.name, 'component name')}.ssv"
             pset = ET.Element(_q("ssv", "ParameterSet"), {"version": "1.0", "name": comp.name})
             params = ET.SubElement(pset, _q("ssv", "Parameters"))
             for name, value in comp.start_values.items():
@@ -257,6 +260,16 @@ def system_to_ssp(system: System, out_path: str | Path, *, annotation: Mapping[s
         log(f"wrote {out_path} ({len(system.components)} components, {len(system.connections)} connections, "
             f"{out_path.stat().st_size // 1024} kB)")
     return out_path
+
+
+def _file_stem(name: str, what: str) -> str:
+    """``name`` as a file name inside the package: letters, digits, ``_``, ``-``, ``.`` (not leading), at most
+    128 characters; ValueError naming ``what`` otherwise (the one whitelist for names that become entries)."""
+    if not (isinstance(name, str) and 0 < len(name) <= 128 and name[0] != "."
+            and all(ch.isascii() and (ch.isalnum() or ch in "_-.") for ch in name)):
+        raise ValueError(f"{what} {name!r}: expected 1-128 ASCII letters, digits, '_', '-' or '.' (not leading)"
+                         " to be used as a file name in the package")
+    return name
 
 
 def _jsonable(v: Any) -> bool:
@@ -355,10 +368,26 @@ def _parse_parameter_set(pset: ET.Element, what: str) -> dict[str, Any]:
                     out[name] = conv(raw)
                 except (TypeError, ValueError):
                     raise ValueError(f"{what}: parameter {name!r} = {raw!r}: not a valid {kind}") from None
+                if kind == "Real" and not math.isfinite(out[name]):
+                    raise ValueError(f"{what}: parameter {name!r} = {raw!r}: expected a finite number")
                 break
         else:
             raise ValueError(f"{what}: parameter {name!r}: only Real, Integer and Boolean values are supported")
     return out
+
+
+def _experiment_value(raw: Any, what: str, *, zero: bool = False) -> float:
+    """A finite time > 0 (>= 0 with ``zero``) from the SSD, or ValueError naming ``what`` and the value."""
+    try:
+        if isinstance(raw, bool):
+            raise ValueError(raw)
+        x = float(raw)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} = {raw!r}: expected a number") from None
+    if not math.isfinite(x) or x < 0 or (x == 0 and not zero):
+        expected = "a finite number >= 0" if zero else "a finite number > 0"
+        raise ValueError(f"{what} = {raw!r}: expected {expected}")
+    return x
 
 
 def _bool(raw: str | None) -> bool:
@@ -378,8 +407,9 @@ def open_package(path: str | Path, dest: str | Path | None = None) -> Path:
         return path
     if not path.is_file():
         raise FileNotFoundError(f"SSP package not found: {path}")
-    folder = Path(dest) if dest is not None else Path(tempfile.mkdtemp(prefix=path.stem + "-ssp-", dir=_tmp_root()))
-    safe_extract(path, folder)
+    folder = Path(dest) if dest is not None else Path(tempfile.mkdtemp(prefix="ssp-", dir=_tmp_root()))
+    # the FMUs inside count, with their entries, against the package's size and entry caps
+    safe_extract(path, folder, nested=(".fmu",))
     return folder
 
 
@@ -443,14 +473,20 @@ def read_ssp(path: str | Path, *, extract_dir: str | Path | None = None) -> Syst
                                           (c.attrib["endElement"], c.attrib["endConnector"])))
         except KeyError as exc:
             raise ValueError(f"{path}: a connection lacks the attribute {exc}") from None
-    step = info.get("step")
+    step = _experiment_value(info.get("step"), f"{path}: {OPTISLIP_ANNOTATION} annotation step") \
+        if info.get("step") is not None else None
     fs = ssd.find("ssd:DefaultExperiment/ssd:Annotations/ssc:Annotation/osp:Algorithm/osp:FixedStepAlgorithm", _NS)
     if fs is not None and fs.get("baseStepSize"):
-        step = float(fs.get("baseStepSize"))
+        step = _experiment_value(fs.get("baseStepSize"), f"{path}: osp:FixedStepAlgorithm baseStepSize")
     de = ssd.find("ssd:DefaultExperiment", _NS)
-    stop_time = float(de.get("stopTime")) if de is not None and de.get("stopTime") else info.get("stop_time", 300.0)
-    if de is not None and float(de.get("startTime", "0") or 0) != 0.0:
-        raise ValueError(f"{path}: DefaultExperiment startTime = {de.get('startTime')}: expected 0")
+    if de is not None and de.get("stopTime"):
+        stop_time = _experiment_value(de.get("stopTime"), f"{path}: DefaultExperiment stopTime")
+    else:
+        stop_time = _experiment_value(info.get("stop_time", 300.0), f"{path}: {OPTISLIP_ANNOTATION} annotation stop_time")
+    if de is not None and de.get("startTime"):
+        start = _experiment_value(de.get("startTime"), f"{path}: DefaultExperiment startTime", zero=True)
+        if start != 0.0:
+            raise ValueError(f"{path}: DefaultExperiment startTime = {de.get('startTime')}: expected 0")
     stop_signal = tuple(info["stop_signal"]) if info.get("stop_signal") else None
     metadata = dict(info.get("metadata") or {})
     metadata["ssp"] = info

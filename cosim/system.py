@@ -21,6 +21,8 @@ steps. That is exactly the contracts' sequence runway → estimator → controll
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -77,10 +79,13 @@ class System:
             problems.append(f"component names must be unique, got {names}")
         if self.coupling not in COUPLINGS:
             problems.append(f"coupling must be one of {COUPLINGS}, got {self.coupling!r}")
-        if not (self.step > 0):
-            problems.append(f"step must be > 0 s, got {self.step!r}")
-        if not (self.stop_time > 0):
-            problems.append(f"stop_time must be > 0 s, got {self.stop_time!r}")
+        for key in ("step", "stop_time"):
+            if not _positive_finite(getattr(self, key)):
+                problems.append(f"{key} must be a finite number > 0 s, got {getattr(self, key)!r}")
+        for comp in self.components:
+            for var, value in dict(comp.start_values).items():
+                if isinstance(value, numbers.Real) and not isinstance(value, bool) and not math.isfinite(value):
+                    problems.append(f"start value {comp.name}.{var} = {value!r}: expected a finite number")
         order = self.order or tuple(names)
         if sorted(order) != sorted(names):
             problems.append(f"order {list(order)} must list every component {names} once")
@@ -110,6 +115,13 @@ class System:
         from dataclasses import replace
 
         return replace(self, coupling=coupling)
+
+
+def _positive_finite(value: Any) -> bool:
+    """Whether ``value`` is a real number, finite and > 0 (booleans and strings are not)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        return False
+    return math.isfinite(value) and value > 0
 
 
 # --------------------------------------------------------------------------------------------------------
