@@ -440,7 +440,7 @@ class Master:
         if need > self.record_limit:
             raise RunLimitError(
                 f"system {self.system.name!r}: recording {n_bus} signals x {kmax + 1} points x 8 bytes ="
-                f" {need / 2**20:.1f} MiB, more than the limit of {self.record_limit / 2**20:.1f} MiB"
+                f" {need} bytes ({need / 2**20:.1f} MiB), more than the limit of {self.record_limit} bytes"
                 f" ({ENV_MAX_RECORD_BYTES}); use a larger step or a shorter stop_time")
 
     # ------------------------------------------------------------------------------------------------
@@ -623,14 +623,19 @@ class Master:
                 lines_step.append(f"st = {p}DS({p}H, tt, HH, TRUE2)")
                 lines_step += check("fmi2DoStep", name)
         ns["HH"] = ctypes.c_double(h)
+        # slot -> 'instance.variable' (outputs come first, so an input copy is named by its source)
+        slot_names = {slot: name for name, slot in reversed(list(plan["slots"].items()))}
 
         def failer(st: int, inst: str, call: str, k: int) -> None:
             label = _STATUS[st] if 0 <= st < len(_STATUS) else str(st)
             i = insts[inst]
             i.failed = max(i.failed, st)  # Error/Fatal restrict what may still be called (free)
+            # A set refused for a non-finite value: name the output it came from (the bus holds it).
+            bad = [j for j in range(n_bus) if not math.isfinite(bus[j])]
+            cause = f"; non-finite value {bus[bad[0]]} from {slot_names.get(bad[0], f'slot {bad[0]}')}" if bad else ""
             raise FMUCallError(
                 f"{inst} ({i.fmu.name}): {call} returned {label} at t = {k * h:.6g} s (step {k}) in system"
-                f" {sysm.name!r}{i.last_messages()}"
+                f" {sysm.name!r}{cause}{i.last_messages()}"
             )
 
         ns["fail"] = failer
@@ -708,13 +713,12 @@ class Master:
         if sysm.coupling == "jacobi":
             init()
         k = 0
-        names = {slot: name for name, slot in reversed(list(plan["slots"].items()))}
         while True:
             kend = min(kmax, rec.shape[0] - 1)
             k0 = k
             k, code = loop(k, kend, memoryview(rec).cast("B"))
             if not bare:
-                self._check_finite(rec, k0, k, names, h)
+                self._check_finite(rec, k0, k, slot_names, h)
             if code == 1 or k >= kmax:
                 break
             grown = np.zeros((min(kmax, 2 * max(1, rec.shape[0] - 1)) + 1, n_bus))

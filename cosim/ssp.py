@@ -31,6 +31,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import tempfile
 import xml.etree.ElementTree as ET
 import zipfile
@@ -408,8 +409,13 @@ def open_package(path: str | Path, dest: str | Path | None = None) -> Path:
     if not path.is_file():
         raise FileNotFoundError(f"SSP package not found: {path}")
     folder = Path(dest) if dest is not None else Path(tempfile.mkdtemp(prefix="ssp-", dir=_tmp_root()))
-    # the FMUs inside count, with their entries, against the package's size and entry caps
-    safe_extract(path, folder, nested=(".fmu",))
+    try:
+        # the FMUs inside count, with their entries, against the package's size and entry caps
+        safe_extract(path, folder, nested=(".fmu",))
+    except BaseException:
+        if dest is None:
+            shutil.rmtree(folder, ignore_errors=True)
+        raise
     return folder
 
 
