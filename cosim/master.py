@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import atexit
 import ctypes
+import itertools
 import math
 import os
 import shutil
@@ -193,6 +194,32 @@ class RunResult:
 # Instances
 
 
+_LOG_ROUTES: dict[int, "_Instance"] = {}  # componentEnvironment key -> instance (FMI 2 logging)
+_LOG_KEYS = itertools.count(1)
+_FMI2_LOGGER: list[Any] = []  # the one FMI 2 logger callback, created on first use and never freed
+
+
+def _route_log(inst: "_Instance") -> int:
+    key = next(_LOG_KEYS)
+    _LOG_ROUTES[key] = inst
+    return key
+
+
+def _fmi2_logger() -> Any:
+    """The process-wide FMI 2 logger: forwards a message to the instance registered under its env key."""
+    with _EXTRACT_LOCK:
+        if not _FMI2_LOGGER:
+            from fmpy.fmi2 import fmi2CallbackLoggerTYPE
+
+            def route(env, instance, status, category, message):  # noqa: ANN001
+                inst = _LOG_ROUTES.get(env or 0)
+                if inst is not None:
+                    inst._record(status, category, message)
+
+            _FMI2_LOGGER.append(fmi2CallbackLoggerTYPE(route))
+        return _FMI2_LOGGER[0]
+
+
 @dataclass
 class _Var:
     name: str
@@ -233,6 +260,8 @@ class _Instance:
         self.f = self.slave._functions  # the raw ctypes functions with argtypes set by fmpy
         self.instantiated = False
         self.failed = 0  # worst status a step-loop call returned (3 Error, 4 Fatal)
+        self.initialized = False
+        self._log_key = 0
 
     # logging ------------------------------------------------------------------------------------------
     def _record(self, status: int, category: bytes | None, message: bytes | None) -> None:
@@ -251,15 +280,16 @@ class _Instance:
                 from fmpy import calloc, free
                 from fmpy.logging import addLoggerProxy
 
-                def logger(env, instance, status, category, message):  # noqa: ANN001
-                    self._record(status, category, message)
-
                 cb = fmi2CallbackFunctions()
-                cb.logger = fmi2CallbackLoggerTYPE(logger)
+                cb.logger = _fmi2_logger()
                 cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
                 cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+                # fmpy's native proxy keeps one global logger (the last added): every FMI 2 instance shares
+                # one never-freed logger that routes each message by its componentEnvironment key.
+                self._log_key = _route_log(self)
+                cb.componentEnvironment = self._log_key
                 addLoggerProxy(ctypes.byref(cb))
-                self._callbacks = (cb, logger)
+                self._callbacks = (cb,)
                 self.slave.instantiate(callbacks=cb, loggingOn=False)
             else:
 
@@ -270,6 +300,8 @@ class _Instance:
                 self.slave.instantiate(loggingOn=False, logMessage=log_message)
         except Exception as exc:  # noqa: BLE001
             raise FMUCallError(f"{self.name} ({self.fmu.name}): instantiation failed ({exc}){self.last_messages()}") from None
+        if not self.slave.component:
+            raise FMUCallError(f"{self.name} ({self.fmu.name}): instantiation returned NULL{self.last_messages()}")
         self.instantiated = True
         self.handle = self.slave.component
 
@@ -313,9 +345,11 @@ class _Instance:
                 s.enterInitializationMode(startTime=start_time)
                 s.exitInitializationMode()
         except Exception as exc:  # noqa: BLE001
+            self.failed = 3
             raise FMUCallError(
                 f"{self.name} ({self.fmu.name}): initialisation failed ({exc}){self.last_messages()}"
             ) from None
+        self.initialized = True
 
     def free(self) -> None:
         if not self.instantiated:
@@ -324,7 +358,8 @@ class _Instance:
         if self.failed >= 4:
             return  # FMI: after Fatal no function of the FMU may be called (the instance is leaked, not freed)
         try:
-            if self.failed < 3:  # FMI: in the Error state only freeInstance (and reset) are allowed
+            # terminate only what was initialised and is not in the Error state (there only freeInstance)
+            if self.initialized and self.failed < 3:
                 self.slave.terminate()
         except Exception:  # noqa: BLE001 - an instance in the error state may refuse terminate
             pass
@@ -332,6 +367,8 @@ class _Instance:
             self.slave.freeInstance()
         except Exception:  # noqa: BLE001
             pass
+        finally:
+            _LOG_ROUTES.pop(self._log_key, None)
 
 
 # --------------------------------------------------------------------------------------------------------
