@@ -141,6 +141,7 @@ def load_fmu(path: str | Path) -> tuple[Path, Any]:
             dest = Path(tempfile.mkdtemp(prefix="fmu-", dir=_tmp_root()))
             try:
                 safe_extract(path, dest)
+                _refuse_dtd(dest / "modelDescription.xml", path)
                 try:
                     md = read_model_description(str(dest))
                 except Exception as exc:  # noqa: BLE001 - fmpy raises plain Exceptions
@@ -153,6 +154,16 @@ def load_fmu(path: str | Path) -> tuple[Path, Any]:
                 raise
             _EXTRACTED[key] = (dest, md)
         return _EXTRACTED[key]
+
+
+def _refuse_dtd(md_path: Path, fmu: Path) -> None:
+    """Refuse a modelDescription.xml with a DTD (entity expansion bombs), as SSP files (cosim.ssp)."""
+    try:
+        head = md_path.read_bytes()
+    except OSError:
+        return  # fmpy names the missing file
+    if b"<!DOCTYPE" in head or b"<!ENTITY" in head:
+        raise ValueError(f"{fmu}: modelDescription.xml: DTDs and entity declarations are not accepted")
 
 
 def binary_path(folder: Path, md: Any, what: str) -> Path:

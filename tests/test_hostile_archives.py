@@ -356,3 +356,17 @@ def test_component_names_that_are_not_file_names_are_refused_when_writing_an_ssp
     with pytest.raises(ValueError, match=r"component name '\.\./\.\./evil': expected 1-128 ASCII letters"):
         system_to_ssp(evil, tmp_path / "e.ssp")
     assert not (tmp_path / "e.ssp").exists() and list(tmp_path.iterdir()) == []
+
+
+def test_a_model_description_with_entities_is_refused(fmus2, tmp_path):
+    """An entity-expansion bomb in modelDescription.xml is refused before the XML parser sees it."""
+    with zipfile.ZipFile(fmus2["runway"]) as zf:
+        md = zf.read("modelDescription.xml").decode()
+    ents = '<!DOCTYPE fmiModelDescription [<!ENTITY a0 "xxxxxxxxxx">' + "".join(
+        f'<!ENTITY a{i} "' + f"&a{i - 1};" * 10 + '">' for i in range(1, 10)) + "]>"
+    bomb = md.replace("?>", "?>" + ents, 1).replace('description="', 'description="&a9;', 1)
+    path = _copy_zip(fmus2["runway"], tmp_path / "laughs.fmu", replace={"modelDescription.xml": bomb.encode()})
+    before = _tmp_listing()
+    with pytest.raises(ValueError, match=r"laughs.fmu: modelDescription.xml: DTDs and entity declarations are not"):
+        load_fmu(path)
+    assert _tmp_listing() == before
