@@ -134,7 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--coupling", choices=["gauss-seidel", "jacobi"], default=None,
                    help="master coupling scheme (default gauss-seidel, or the SSP package's)")
     p.add_argument("--fixed-duration", action="store_true",
-                   help="run to t_max and accept a run that does not stop (default: not stopping is an error)")
+                   help="accept a run that reaches t_max without stopping (default: that is an error)")
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("campaign", help="run the paper's experiments (Tables II and III)")

@@ -83,20 +83,22 @@ class RunNotStoppedError(ValueError):
         self.result = result
 
 
-#: Default cap on the communication steps of one run (stop_time / step): 50 M steps (our loop does about
-#: 1-2 M steps/s, so a run at the cap takes under a minute; a paper scenario takes ~10 k steps).
+#: Default cap on the communication steps of one run (stop_time / step): 50 M steps. A paper scenario takes
+#: 7-45 k steps; the braking system runs at about 0.04-0.3 M steps/s (native loop, MLP to oracle), so a run at
+#: the cap would take minutes to tens of minutes. For the braking system (17-22 recorded slots) the record
+#: cap below binds first, at about 12-16 M steps.
 MAX_STEPS = 50_000_000
-#: Default cap on the memory of one run's record (rows x bus slots x 8 bytes), allocated up front: 2 GiB.
+#: Default cap on the memory of one run's record ((steps + 1) x bus slots x 8 bytes, checked up front): 2 GiB.
 MAX_RECORD_BYTES = 2 * 1024 ** 3
 ENV_MAX_STEPS = "OPTISLIP_MAX_STEPS"
 ENV_MAX_RECORD_BYTES = "OPTISLIP_MAX_RECORD_BYTES"
 
 
-def run_limits(max_steps: int | None = None, max_record_bytes: int | None = None) -> tuple[int, int]:
+def run_limits(step_limit: int | None = None, record_limit: int | None = None) -> tuple[int, int]:
     """The (steps, record bytes) caps in force: the keyword, else the environment variable, else the default."""
     out = []
-    for value, env, default in ((max_steps, ENV_MAX_STEPS, MAX_STEPS),
-                                (max_record_bytes, ENV_MAX_RECORD_BYTES, MAX_RECORD_BYTES)):
+    for value, env, default in ((step_limit, ENV_MAX_STEPS, MAX_STEPS),
+                                (record_limit, ENV_MAX_RECORD_BYTES, MAX_RECORD_BYTES)):
         if value is None:
             raw = os.environ.get(env, "").strip()
             try:
@@ -399,7 +401,7 @@ class Master:
     ``RunNotStoppedError`` (docs/contracts.md: the run must stop), unless ``fixed_duration`` is true (the
     result then has ``stopped`` false) or ``run(max_steps=...)`` cut the run short on purpose.
 
-    ``max_steps`` / ``max_record_bytes``: caps checked before anything is instantiated (``RunLimitError``):
+    ``step_limit`` / ``record_limit`` (bytes): caps checked before anything is instantiated (``RunLimitError``):
     the steps ``stop_time / step`` and the record ``(steps + 1) x bus slots x 8`` bytes (default
     ``MAX_STEPS``, ``MAX_RECORD_BYTES``, or the environment variables ``OPTISLIP_MAX_STEPS``,
     ``OPTISLIP_MAX_RECORD_BYTES``). A non-finite recorded output ends the run with ``FMUCallError``
@@ -410,13 +412,13 @@ class Master:
 
     def __init__(self, system: System, *, record: Iterable[str] = (), log: Callable[[str], None] | None = None,
                  jacobi_init_passes: int | None = None, capacity: int | None = None, backend: str = "auto",
-                 fixed_duration: bool = False, max_steps: int | None = None,
-                 max_record_bytes: int | None = None) -> None:
+                 fixed_duration: bool = False, step_limit: int | None = None,
+                 record_limit: int | None = None) -> None:
         if backend not in self.BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(self.BACKENDS)}, got {backend!r}")
         self.backend = backend
         self.fixed_duration = bool(fixed_duration)
-        self.step_limit, self.record_limit = run_limits(max_steps, max_record_bytes)
+        self.step_limit, self.record_limit = run_limits(step_limit, record_limit)
         self.backend_used = ""  # the backend of the last run
         self.system = system
         self.capacity = capacity  # initial record rows (default: 60 s of steps); grows by doubling
@@ -463,8 +465,9 @@ class Master:
         if (not result.stopped and sysm.stop_signal is not None and not bare and not self.fixed_duration
                 and max_steps is None):
             what = ", ".join(f"{k} {sysm.metadata[k]}" for k in ("controller", "estimator") if k in sysm.metadata)
+            label = f"system {sysm.name!r}" + (f" ({what})" if what else "")
             raise RunNotStoppedError(
-                f"system {sysm.name!r}{f' ({what})' if what else ''}: the stop signal {'.'.join(sysm.stop_signal)} was not true by stop_time ="
+                f"{label}: the stop signal {'.'.join(sysm.stop_signal)} was not true by stop_time ="
                 f" {sysm.stop_time:g} s ({result.steps} steps of {sysm.step:g} s); the scenario's t_max is too"
                 " short for it to stop (ask for a fixed-duration run to accept this: fixed_duration=True,"
                 " CLI --fixed-duration)", result)

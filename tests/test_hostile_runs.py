@@ -83,10 +83,10 @@ def test_a_record_too_big_for_memory_is_refused_before_it_starts(fmus2):
 def test_run_limits_are_keywords_and_environment_variables(fmus2, monkeypatch):
     system = braking_system(scenario(t_max=5.0), controller="smc", estimator="oracle", fmus=fmus2)
     with pytest.raises(RunLimitError, match="= 5000 communication steps, more than the limit of 4999 steps"):
-        Master(system, max_steps=4999).run()
+        Master(system, step_limit=4999).run()
     with pytest.raises(RunLimitError, match=r"more than the limit of 1000 bytes"):
-        Master(system, max_record_bytes=1000).run()
-    assert Master(system, max_steps=5000).run().stopped  # at the limit: runs
+        Master(system, record_limit=1000).run()
+    assert Master(system, step_limit=5000).run().stopped  # at the limit: runs
     monkeypatch.setenv("OPTISLIP_MAX_STEPS", "100")
     with pytest.raises(RunLimitError, match="limit of 100 steps"):
         Master(system).run()
