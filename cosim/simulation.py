@@ -98,9 +98,10 @@ def simulate(
     see ``cosim.metrics``). ``out_dir``: write ``<scenario>_<controller>_<estimator>.csv`` (time series)
     and ``.png`` (plot) there; created only once the run succeeded. ``coupling``: ``gauss-seidel``
     (default) or ``jacobi``. ``fixed_duration``: accept a run that reaches ``t_max`` without stopping
-    (metrics ``stopped`` false, distance and time NaN); by default that raises
-    ``cosim.master.RunNotStoppedError`` (docs/contracts.md: a scenario run must stop). Returns a ``Simulation`` whose ``metrics`` hold at least scenario, controller, estimator,
-    rmse_slip_opt, stopping_distance_m, braking_time_s, oracle_distance_m, limit_distance_m.
+    (metrics ``stopped`` false, distance and time null); by default that raises
+    ``cosim.master.RunNotStoppedError`` (docs/contracts.md: a scenario run must stop). Returns a
+    ``Simulation`` whose ``metrics`` hold at least scenario, controller, estimator, rmse_slip_opt,
+    stopping_distance_m, braking_time_s, oracle_distance_m, limit_distance_m.
     """
     from optislip.cosim.scenarios import load_scenario
     from optislip.cosim.ssp import is_ssp
