@@ -174,34 +174,49 @@ def safe_extract(archive: str | Path, dest: str | Path, *, max_bytes: int | None
         checked = _budget(zf, str(archive), root, limits, [0, 0], tuple(n.lower() for n in nested))
         existed = dest.exists()
         dest.mkdir(parents=True, exist_ok=True)  # only once every entry passed
-        before = set(os.listdir(root))
+        created: list[Path] = []  # files and folders this extraction made, in creation order
         try:
-            _write_all(zf, str(archive), root, checked, limits[0])
+            _write_all(zf, str(archive), root, checked, limits[0], created)
         except BaseException:
-            for name in set(os.listdir(root)) - before:  # remove what this extraction wrote
-                p = root / name
-                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink(missing_ok=True)
+            for p in reversed(created):  # remove exactly what this extraction wrote
+                try:
+                    p.rmdir() if p.is_dir() and not p.is_symlink() else p.unlink()
+                except OSError:
+                    pass
             if not existed:
                 shutil.rmtree(root, ignore_errors=True)
             raise
     return dest
 
 
-def _write_all(zf: zipfile.ZipFile, archive: str, root: Path,
-               checked: list[tuple[zipfile.ZipInfo, PurePosixPath]], max_bytes: int) -> None:
-    """Write the checked entries, counting the bytes really produced (entries may lie about their size)."""
+def _mkdirs(folder: Path, root: Path, created: list[Path]) -> None:
+    """Create ``folder`` (under ``root``) and its missing parents, recording each one made."""
+    missing = []
+    while folder != root and not folder.exists():
+        missing.append(folder)
+        folder = folder.parent
+    for d in reversed(missing):
+        d.mkdir()
+        created.append(d)
+
+
+def _write_all(zf: zipfile.ZipFile, archive: str, root: Path, checked: list[tuple[zipfile.ZipInfo, PurePosixPath]],
+               max_bytes: int, created: list[Path]) -> None:
+    """Write the checked entries, counting the bytes really produced. (CPython's zipfile already stops an
+    entry at its declared size and then fails its CRC; the count keeps the cap whatever the reader does.)"""
     total = 0
     for info, rel in checked:
         target = root / rel
         try:
             if info.is_dir():
-                target.mkdir(parents=True, exist_ok=True)
+                _mkdirs(target, root, created)
                 continue
-            target.parent.mkdir(parents=True, exist_ok=True)
+            _mkdirs(target.parent, root, created)
             if root not in target.parent.resolve().parents and target.parent.resolve() != root:
                 raise UnsafeArchiveError(f"{archive}: refused entry {info.filename!r}: resolves outside the folder")
             written = 0
             with zf.open(info) as src, open(target, "xb") as out:
+                created.append(target)
                 while True:
                     chunk = src.read(_CHUNK)
                     if not chunk:

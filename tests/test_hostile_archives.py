@@ -370,3 +370,15 @@ def test_a_model_description_with_entities_is_refused(fmus2, tmp_path):
     with pytest.raises(ValueError, match=r"laughs.fmu: modelDescription.xml: DTDs and entity declarations are not"):
         load_fmu(path)
     assert _tmp_listing() == before
+
+
+def test_a_refused_extraction_into_an_existing_folder_removes_only_what_it_wrote(fmus2, tmp_path):
+    """The user's files stay; the refused archive's files (even inside the user's folders) are removed."""
+    path = _copy_zip(fmus2["runway"], tmp_path / "liar.fmu", extra=[("resources/zlie.bin", bytes(1 << 20))])
+    _patch(path, "resources/zlie.bin", local=22, central=24, value=1000)
+    dest = tmp_path / "mine"
+    (dest / "resources").mkdir(parents=True)
+    (dest / "resources" / "keep.txt").write_text("mine")
+    with pytest.raises(UnsafeArchiveError, match="'resources/zlie.bin': corrupt data"):
+        safe_extract(path, dest)
+    assert sorted(str(p.relative_to(dest)) for p in dest.rglob("*")) == ["resources", "resources/keep.txt"]
