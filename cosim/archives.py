@@ -31,7 +31,8 @@ from pathlib import Path, PurePosixPath
 from typing import IO
 
 #: Default cap on the total uncompressed size of one archive (nested FMUs of an SSP included): 256 MiB.
-#: The project's largest FMU (the estimator, with sources) expands to well under 1 MiB.
+#: The project's largest FMU (the MLP estimator, with its sources) expands to about 3.6 MB, an SSP of the
+#: closed loop with its FMUs to about 4 MB: the cap leaves a margin of ~70x and stops a bomb early.
 MAX_ARCHIVE_BYTES = 256 * 1024 * 1024
 #: Default cap on the number of entries of one archive (nested FMUs of an SSP included).
 MAX_ARCHIVE_ENTRIES = 10_000
