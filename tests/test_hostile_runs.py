@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
+import pickle
 import re
 import shutil
 import subprocess
@@ -208,6 +208,8 @@ def test_a_run_that_does_not_stop_is_an_error(fmus2, tmp_path):
         " stop_time = 0.5 s (500 steps of 0.001 s)")
     assert "fixed_duration=True" in str(exc.value) and "--fixed-duration" in str(exc.value)
     assert exc.value.result.steps == 500 and not exc.value.result.stopped
+    again = pickle.loads(pickle.dumps(exc.value))  # campaign workers send it back to the parent process
+    assert type(again) is RunNotStoppedError and str(again) == str(exc.value) and again.result.steps == 500
     assert not out.exists()  # nothing written for a failed run
     sim = cosim.simulate(sc, controller="smc", estimator="oracle", fmus=fmus2, fixed_duration=True)
     assert sim.metrics["stopped"] is False and sim.metrics["steps"] == 500
