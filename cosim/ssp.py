@@ -488,7 +488,8 @@ def read_ssp(path: str | Path, *, extract_dir: str | Path | None = None) -> Syst
     if de is not None and de.get("stopTime"):
         stop_time = _experiment_value(de.get("stopTime"), f"{path}: DefaultExperiment stopTime")
     else:
-        stop_time = _experiment_value(info.get("stop_time", 300.0), f"{path}: {OPTISLIP_ANNOTATION} annotation stop_time")
+        stop_time = _experiment_value(info.get("stop_time", 300.0),
+                                      f"{path}: {OPTISLIP_ANNOTATION} annotation stop_time")
     if de is not None and de.get("startTime"):
         start = _experiment_value(de.get("startTime"), f"{path}: DefaultExperiment startTime", zero=True)
         if start != 0.0:

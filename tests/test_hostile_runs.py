@@ -113,7 +113,8 @@ def test_a_huge_stop_time_runs_when_cut_short_on_purpose(fmus2):
                                        ("stop_time", math.nan), ("stop_time", -5.0)])
 def test_systems_with_non_finite_or_non_positive_times_are_refused(fmus2, key, value):
     system = braking_system(scenario(), controller="smc", estimator="oracle", fmus=fmus2)
-    with pytest.raises(ValueError, match=re.escape(f"invalid system: {key} must be a finite number > 0 s, got {value!r}")):
+    expected = f"invalid system: {key} must be a finite number > 0 s, got {value!r}"
+    with pytest.raises(ValueError, match=re.escape(expected)):
         replace(system, **{key: value})
 
 
