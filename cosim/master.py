@@ -28,26 +28,35 @@ same calls in the same order, in a small C interpreter (``cosim.native``, compil
 C compiler), so no Python runs per step and the results are bit-identical; ``auto`` (default) is native
 when the kernel builds, else python. Bare runs (benchmarks) always use the Python loop.
 
-FMU archives are extracted with a check of every entry: absolute paths, ``..`` components and links are
-refused, so nothing is written outside the extraction folder.
+FMU archives are extracted by ``cosim.archives.safe_extract`` (absolute paths, ``..`` components, links,
+duplicates refused; total size and entry count capped before anything is written), and the binary is
+loaded only when the ``modelIdentifier`` is a plain C identifier whose library lies inside the extraction
+folder.
+
+Untrusted runs: the number of steps (stop_time / step) and the memory of the record are checked against
+``MAX_STEPS`` / ``MAX_RECORD_BYTES`` before anything is instantiated (``RunLimitError``); a non-finite
+recorded output ends the run with ``FMUCallError`` (instance, variable, time); a run whose stop signal is
+not true by the stop time raises ``RunNotStoppedError`` unless ``Master(fixed_duration=True)``.
 """
 
 from __future__ import annotations
 
 import atexit
 import ctypes
+import itertools
+import math
+import os
 import shutil
-import stat
 import tempfile
 import threading
 import time
-import zipfile
 from dataclasses import dataclass, field
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
+from optislip.cosim.archives import UnsafeArchiveError, model_identifier_path, safe_extract
 from optislip.cosim.system import System
 
 _STATUS = ["OK", "Warning", "Discard", "Error", "Fatal", "Pending"]
@@ -60,46 +69,50 @@ class FMUCallError(RuntimeError):
     """An FMI call returned Discard, Error or Fatal (or failed otherwise) during a run."""
 
 
-class UnsafeArchiveError(ValueError):
-    """An FMU/SSP archive holds an entry that would be written outside the extraction folder."""
+class RunLimitError(ValueError):
+    """A run would take more communication steps, or record more bytes, than the limits allow."""
+
+
+class RunNotStoppedError(ValueError):
+    """The stop signal was not true by the stop time (docs/contracts.md: the scenario is too short).
+
+    ``result`` holds the ``RunResult`` of the run as far as it went."""
+
+    def __init__(self, message: str, result: "RunResult | None" = None) -> None:
+        super().__init__(message)
+        self.result = result
+
+
+#: Default cap on the communication steps of one run (stop_time / step): 50 M steps. A paper scenario takes
+#: 7-45 k steps; the braking system runs at about 0.04-0.3 M steps/s (native loop, MLP to oracle), so a run at
+#: the cap would take minutes to tens of minutes. For the braking system (17-22 recorded slots) the record
+#: cap below binds first, at about 12-16 M steps.
+MAX_STEPS = 50_000_000
+#: Default cap on the memory of one run's record ((steps + 1) x bus slots x 8 bytes, checked up front): 2 GiB.
+MAX_RECORD_BYTES = 2 * 1024 ** 3
+ENV_MAX_STEPS = "OPTISLIP_MAX_STEPS"
+ENV_MAX_RECORD_BYTES = "OPTISLIP_MAX_RECORD_BYTES"
+
+
+def run_limits(step_limit: int | None = None, record_limit: int | None = None) -> tuple[int, int]:
+    """The (steps, record bytes) caps in force: the keyword, else the environment variable, else the default."""
+    out = []
+    for value, env, default in ((step_limit, ENV_MAX_STEPS, MAX_STEPS),
+                                (record_limit, ENV_MAX_RECORD_BYTES, MAX_RECORD_BYTES)):
+        if value is None:
+            raw = os.environ.get(env, "").strip()
+            try:
+                value = int(raw) if raw else default
+            except ValueError:
+                raise ValueError(f"{env} = {raw!r}: expected a positive integer") from None
+        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+            raise ValueError(f"run limit {value!r} ({env}): expected a positive integer")
+        out.append(value)
+    return out[0], out[1]
 
 
 # --------------------------------------------------------------------------------------------------------
-# Safe extraction and loading
-
-
-def safe_extract(archive: str | Path, dest: str | Path) -> Path:
-    """Extract the ZIP ``archive`` into ``dest``, refusing any entry that could escape ``dest``.
-
-    Refused (``UnsafeArchiveError`` naming the entry): absolute paths, drive letters, ``..`` components,
-    symbolic links, and names that resolve outside ``dest``. Nothing is extracted when any entry is refused.
-    """
-    archive = Path(archive)
-    dest = Path(dest)
-    try:
-        zf = zipfile.ZipFile(archive)
-    except (zipfile.BadZipFile, OSError) as exc:
-        raise ValueError(f"{archive}: not a readable ZIP archive ({exc})") from None
-    with zf:
-        root = dest.resolve()
-        infos = zf.infolist()
-        for info in infos:
-            name = info.filename
-            pure = PurePosixPath(name.replace("\\", "/"))
-            mode = info.external_attr >> 16
-            if name.startswith(("/", "\\")) or pure.is_absolute() or (len(name) > 1 and name[1] == ":"):
-                raise UnsafeArchiveError(f"{archive}: refused entry {name!r}: absolute path")
-            if ".." in pure.parts:
-                raise UnsafeArchiveError(f"{archive}: refused entry {name!r}: '..' component")
-            if stat.S_ISLNK(mode):
-                raise UnsafeArchiveError(f"{archive}: refused entry {name!r}: symbolic link")
-            target = (root / pure).resolve()
-            if target != root and root not in target.parents:
-                raise UnsafeArchiveError(f"{archive}: refused entry {name!r}: resolves outside the folder")
-        dest.mkdir(parents=True, exist_ok=True)
-        for info in infos:
-            zf.extract(info, root)
-    return dest
+# Safe extraction and loading (the checks live in cosim.archives)
 
 
 _EXTRACTED: dict[tuple[str, int, int], tuple[Path, Any]] = {}
@@ -127,16 +140,41 @@ def load_fmu(path: str | Path) -> tuple[Path, Any]:
     key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
     with _EXTRACT_LOCK:
         if key not in _EXTRACTED:
-            dest = Path(tempfile.mkdtemp(prefix=path.stem + "-", dir=_tmp_root()))
-            safe_extract(path, dest)
+            dest = Path(tempfile.mkdtemp(prefix="fmu-", dir=_tmp_root()))
             try:
-                md = read_model_description(str(dest))
-            except Exception as exc:  # noqa: BLE001 - fmpy raises plain Exceptions
-                raise ValueError(f"{path}: cannot read modelDescription.xml ({exc})") from None
-            if md.coSimulation is None:
-                raise ValueError(f"{path}: not a co-simulation FMU")
+                safe_extract(path, dest)
+                _refuse_dtd(dest / "modelDescription.xml", path)
+                try:
+                    md = read_model_description(str(dest))
+                except Exception as exc:  # noqa: BLE001 - fmpy raises plain Exceptions
+                    raise ValueError(f"{path}: cannot read modelDescription.xml ({exc})") from None
+                if md.coSimulation is None:
+                    raise ValueError(f"{path}: not a co-simulation FMU")
+                binary_path(dest, md, str(path))  # refuses a modelIdentifier that is not a plain name
+            except BaseException:
+                shutil.rmtree(dest, ignore_errors=True)
+                raise
             _EXTRACTED[key] = (dest, md)
         return _EXTRACTED[key]
+
+
+def _refuse_dtd(md_path: Path, fmu: Path) -> None:
+    """Refuse a modelDescription.xml with a DTD (entity expansion bombs), as SSP files (cosim.ssp)."""
+    try:
+        head = md_path.read_bytes()
+    except OSError:
+        return  # fmpy names the missing file
+    if b"<!DOCTYPE" in head or b"<!ENTITY" in head:
+        raise ValueError(f"{fmu}: modelDescription.xml: DTDs and entity declarations are not accepted")
+
+
+def binary_path(folder: Path, md: Any, what: str) -> Path:
+    """The co-simulation binary of the FMU extracted in ``folder``: ``cosim.archives.model_identifier_path``
+    (a plain C identifier whose library lies inside ``folder``), the platform folder as fmpy loads it."""
+    from fmpy import platform, platform_tuple, sharedLibraryExtension
+
+    plat = platform_tuple if str(md.fmiVersion).startswith("3") else platform
+    return model_identifier_path(folder, md.coSimulation.modelIdentifier, plat, sharedLibraryExtension, what)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -167,6 +205,32 @@ class RunResult:
 
 # --------------------------------------------------------------------------------------------------------
 # Instances
+
+
+_LOG_ROUTES: dict[int, "_Instance"] = {}  # componentEnvironment key -> instance (FMI 2 logging)
+_LOG_KEYS = itertools.count(1)
+_FMI2_LOGGER: list[Any] = []  # the one FMI 2 logger callback, created on first use and never freed
+
+
+def _route_log(inst: "_Instance") -> int:
+    key = next(_LOG_KEYS)
+    _LOG_ROUTES[key] = inst
+    return key
+
+
+def _fmi2_logger() -> Any:
+    """The process-wide FMI 2 logger: forwards a message to the instance registered under its env key."""
+    with _EXTRACT_LOCK:
+        if not _FMI2_LOGGER:
+            from fmpy.fmi2 import fmi2CallbackLoggerTYPE
+
+            def route(env, instance, status, category, message):  # noqa: ANN001
+                inst = _LOG_ROUTES.get(env or 0)
+                if inst is not None:
+                    inst._record(status, category, message)
+
+            _FMI2_LOGGER.append(fmi2CallbackLoggerTYPE(route))
+        return _FMI2_LOGGER[0]
 
 
 @dataclass
@@ -208,6 +272,9 @@ class _Instance:
             raise FMUCallError(f"{name} ({self.fmu.name}): cannot load the binary ({exc})") from None
         self.f = self.slave._functions  # the raw ctypes functions with argtypes set by fmpy
         self.instantiated = False
+        self.failed = 0  # worst status a step-loop call returned (3 Error, 4 Fatal)
+        self.initialized = False
+        self._log_key = 0
 
     # logging ------------------------------------------------------------------------------------------
     def _record(self, status: int, category: bytes | None, message: bytes | None) -> None:
@@ -226,15 +293,16 @@ class _Instance:
                 from fmpy import calloc, free
                 from fmpy.logging import addLoggerProxy
 
-                def logger(env, instance, status, category, message):  # noqa: ANN001
-                    self._record(status, category, message)
-
                 cb = fmi2CallbackFunctions()
-                cb.logger = fmi2CallbackLoggerTYPE(logger)
+                cb.logger = _fmi2_logger()
                 cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
                 cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+                # fmpy's native proxy keeps one global logger (the last added): every FMI 2 instance shares
+                # one never-freed logger that routes each message by its componentEnvironment key.
+                self._log_key = _route_log(self)
+                cb.componentEnvironment = self._log_key
                 addLoggerProxy(ctypes.byref(cb))
-                self._callbacks = (cb, logger)
+                self._callbacks = (cb,)
                 self.slave.instantiate(callbacks=cb, loggingOn=False)
             else:
 
@@ -245,6 +313,8 @@ class _Instance:
                 self.slave.instantiate(loggingOn=False, logMessage=log_message)
         except Exception as exc:  # noqa: BLE001
             raise FMUCallError(f"{self.name} ({self.fmu.name}): instantiation failed ({exc}){self.last_messages()}") from None
+        if not self.slave.component:
+            raise FMUCallError(f"{self.name} ({self.fmu.name}): instantiation returned NULL{self.last_messages()}")
         self.instantiated = True
         self.handle = self.slave.component
 
@@ -288,22 +358,30 @@ class _Instance:
                 s.enterInitializationMode(startTime=start_time)
                 s.exitInitializationMode()
         except Exception as exc:  # noqa: BLE001
+            self.failed = 3
             raise FMUCallError(
                 f"{self.name} ({self.fmu.name}): initialisation failed ({exc}){self.last_messages()}"
             ) from None
+        self.initialized = True
 
     def free(self) -> None:
         if not self.instantiated:
             return
         self.instantiated = False
+        if self.failed >= 4:
+            return  # FMI: after Fatal no function of the FMU may be called (the instance is leaked, not freed)
         try:
-            self.slave.terminate()
+            # terminate only what was initialised and is not in the Error state (there only freeInstance)
+            if self.initialized and self.failed < 3:
+                self.slave.terminate()
         except Exception:  # noqa: BLE001 - an instance in the error state may refuse terminate
             pass
         try:
             self.slave.freeInstance()
         except Exception:  # noqa: BLE001
             pass
+        finally:
+            _LOG_ROUTES.pop(self._log_key, None)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -318,15 +396,29 @@ class Master:
 
     ``backend``: ``"auto"`` (native when the C kernel builds, else python), ``"python"`` or ``"native"``
     (required: ``cosim.native.NativeBackendError`` when the kernel cannot be built). See the module docstring.
+
+    ``fixed_duration``: a run of a system with a stop signal that reaches ``stop_time`` without it raises
+    ``RunNotStoppedError`` (docs/contracts.md: the run must stop), unless ``fixed_duration`` is true (the
+    result then has ``stopped`` false) or ``run(max_steps=...)`` cut the run short on purpose.
+
+    ``step_limit`` / ``record_limit`` (bytes): caps checked before anything is instantiated (``RunLimitError``):
+    the steps ``stop_time / step`` and the record ``(steps + 1) x bus slots x 8`` bytes (default
+    ``MAX_STEPS``, ``MAX_RECORD_BYTES``, or the environment variables ``OPTISLIP_MAX_STEPS``,
+    ``OPTISLIP_MAX_RECORD_BYTES``). A non-finite recorded output ends the run with ``FMUCallError``
+    naming the instance, the variable and the time.
     """
 
     BACKENDS = ("auto", "python", "native")
 
     def __init__(self, system: System, *, record: Iterable[str] = (), log: Callable[[str], None] | None = None,
-                 jacobi_init_passes: int | None = None, capacity: int | None = None, backend: str = "auto") -> None:
+                 jacobi_init_passes: int | None = None, capacity: int | None = None, backend: str = "auto",
+                 fixed_duration: bool = False, step_limit: int | None = None,
+                 record_limit: int | None = None) -> None:
         if backend not in self.BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(self.BACKENDS)}, got {backend!r}")
         self.backend = backend
+        self.fixed_duration = bool(fixed_duration)
+        self.step_limit, self.record_limit = run_limits(step_limit, record_limit)
         self.backend_used = ""  # the backend of the last run
         self.system = system
         self.capacity = capacity  # initial record rows (default: 60 s of steps); grows by doubling
@@ -349,23 +441,58 @@ class Master:
         messages: list = []
         insts: dict[str, _Instance] = {}
         t0 = time.perf_counter()
+        if max_steps is not None and (isinstance(max_steps, bool) or int(max_steps) < 0):
+            raise ValueError(f"max_steps must be a non-negative integer, got {max_steps!r}")
+        kmax = self._steps(max_steps)
         try:
             for comp in sysm.components:
                 inst = _Instance(comp.name, comp.fmu, messages, self.log)
                 insts[comp.name] = inst
             plan = self._plan(insts)
+            if not bare:
+                self._check_record(kmax, plan["n"])
             for comp in sysm.components:
                 inst = insts[comp.name]
                 inst.instantiate()
                 inst.set_start_values(dict(comp.start_values))
             for comp in sysm.components:
                 insts[comp.name].initialize(0.0, sysm.stop_time)
-            result = self._execute(insts, plan, messages, bare, max_steps)
+            result = self._execute(insts, plan, messages, bare, kmax)
         finally:
             for inst in insts.values():
                 inst.free()
         result.wall_s = time.perf_counter() - t0
+        if (not result.stopped and sysm.stop_signal is not None and not bare and not self.fixed_duration
+                and max_steps is None):
+            what = ", ".join(f"{k} {sysm.metadata[k]}" for k in ("controller", "estimator") if k in sysm.metadata)
+            label = f"system {sysm.name!r}" + (f" ({what})" if what else "")
+            raise RunNotStoppedError(
+                f"{label}: the stop signal {'.'.join(sysm.stop_signal)} was not true by stop_time ="
+                f" {sysm.stop_time:g} s ({result.steps} steps of {sysm.step:g} s); the scenario's t_max is too"
+                " short for it to stop (ask for a fixed-duration run to accept this: fixed_duration=True,"
+                " CLI --fixed-duration)", result)
         return result
+
+    def _steps(self, max_steps: int | None) -> int:
+        """The steps of the run (stop_time / step, or ``max_steps``), refused beyond the step limit."""
+        sysm = self.system
+        ratio = sysm.stop_time / sysm.step
+        if max_steps is not None:
+            ratio = min(ratio, float(max_steps))
+        if not math.isfinite(ratio) or round(ratio) > self.step_limit:
+            raise RunLimitError(
+                f"system {sysm.name!r}: stop_time = {sysm.stop_time:g} s / step = {sysm.step:g} s = {ratio:.4g}"
+                f" communication steps, more than the limit of {self.step_limit} steps ({ENV_MAX_STEPS})")
+        return int(round(ratio))
+
+    def _check_record(self, kmax: int, n_bus: int) -> None:
+        """Refuse a run whose record ((kmax + 1) rows of the bus) would exceed the record limit."""
+        need = (kmax + 1) * n_bus * 8
+        if need > self.record_limit:
+            raise RunLimitError(
+                f"system {self.system.name!r}: recording {n_bus} signals x {kmax + 1} points x 8 bytes ="
+                f" {need} bytes ({need / 2**20:.1f} MiB), more than the limit of {self.record_limit} bytes"
+                f" ({ENV_MAX_RECORD_BYTES}); use a larger step or a shorter stop_time")
 
     # ------------------------------------------------------------------------------------------------
     def _plan(self, insts: dict[str, _Instance]) -> dict[str, Any]:
@@ -447,7 +574,7 @@ class Master:
 
     # ------------------------------------------------------------------------------------------------
     def _execute(self, insts: dict[str, _Instance], plan: dict[str, Any], messages: list, bare: bool,
-                 max_steps: int | None) -> RunResult:
+                 kmax: int) -> RunResult:
         sysm = self.system
         h = float(sysm.step)
         n_bus = plan["n"]
@@ -463,9 +590,6 @@ class Master:
         lines_set: dict[str, dict[str, list[str]]] = {}
         lines_step: list[str] = []
         stop_line: dict[str, str] = {}
-        kmax = int(round(sysm.stop_time / h))
-        if max_steps is not None:
-            kmax = min(kmax, int(max_steps))
         sizes: dict[int, str] = {}
 
         def size(n: int) -> str:
@@ -550,13 +674,19 @@ class Master:
                 lines_step.append(f"st = {p}DS({p}H, tt, HH, TRUE2)")
                 lines_step += check("fmi2DoStep", name)
         ns["HH"] = ctypes.c_double(h)
+        # slot -> 'instance.variable' (outputs come first, so an input copy is named by its source)
+        slot_names = {slot: name for name, slot in reversed(list(plan["slots"].items()))}
 
         def failer(st: int, inst: str, call: str, k: int) -> None:
             label = _STATUS[st] if 0 <= st < len(_STATUS) else str(st)
             i = insts[inst]
+            i.failed = max(i.failed, st)  # Error/Fatal restrict what may still be called (free)
+            # A set refused for a non-finite value: name the output it came from (the bus holds it).
+            bad = [j for j in range(n_bus) if not math.isfinite(bus[j])]
+            cause = f"; non-finite value {bus[bad[0]]} from {slot_names.get(bad[0], f'slot {bad[0]}')}" if bad else ""
             raise FMUCallError(
                 f"{inst} ({i.fmu.name}): {call} returned {label} at t = {k * h:.6g} s (step {k}) in system"
-                f" {sysm.name!r}{i.last_messages()}"
+                f" {sysm.name!r}{cause}{i.last_messages()}"
             )
 
         ns["fail"] = failer
@@ -636,7 +766,10 @@ class Master:
         k = 0
         while True:
             kend = min(kmax, rec.shape[0] - 1)
+            k0 = k
             k, code = loop(k, kend, memoryview(rec).cast("B"))
+            if not bare:
+                self._check_finite(rec, k0, k, slot_names, h)
             if code == 1 or k >= kmax:
                 break
             grown = np.zeros((min(kmax, 2 * max(1, rec.shape[0] - 1)) + 1, n_bus))
@@ -649,6 +782,21 @@ class Master:
         signals = {name: rows[:, slot] for name, slot in plan["slots"].items()}
         return RunResult(system=sysm.name, t=t, signals=signals, stopped=stopped, steps=k, wall_s=0.0, messages=messages,
                          loop_s=t_loop, backend=backend)
+
+    def _check_finite(self, rec: np.ndarray, k0: int, k: int, names: dict[int, str], h: float) -> None:
+        """FMUCallError naming the first recorded value in rows k0..k that is NaN or infinite."""
+        chunk = rec[k0:k + 1]
+        bad = ~np.isfinite(chunk)
+        if not bad.any():
+            return
+        row, col = np.argwhere(bad)[0]  # rows in time order, outputs before input copies within a row
+        name = names.get(int(col), f"slot {col}")
+        inst = name.split(".", 1)[0]
+        fmu = self.system.component(inst).fmu.name if inst in {c.name for c in self.system.components} else "?"
+        kk = k0 + int(row)
+        raise FMUCallError(
+            f"{name} ({fmu}) is {chunk[row, col]} at t = {kk * h:.6g} s (step {kk}) in system {self.system.name!r}:"
+            " an FMU output must be finite")
 
     def _resolve_backend(self, bare: bool) -> str:
         """The backend of this run: bare runs are Python-only; ``auto`` falls back to python quietly."""
