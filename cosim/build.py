@@ -187,7 +187,8 @@ def load_model(model_dir: str | os.PathLike) -> Model:
                 problems.append(f"{where}: a {caus} needs a start value")
         elif "start" in var and caus != "output":
             problems.append(f"{where}: a {caus} takes no start value (it is calculated)")
-        # an output with a start value has initial="exact": it holds that value until the model writes it
+        # an output's start value is what it holds before the model first writes it (C only: every output
+        # is initial="calculated" in the model description, the framework calculates it at initialization)
         if "start" in var:
             start = var["start"]
             ok = (isinstance(start, bool) if typ == "Boolean" else
@@ -366,8 +367,10 @@ def _variable_attrs(v: dict) -> list[str]:
     """The XML attributes of a variable common to FMI 2 ``ScalarVariable`` and FMI 3 variable elements."""
     attrs = [f"name={quoteattr(v['name'])}", f'valueReference="{v["vr"]}"',
              f'causality="{v["causality"]}"', f'variability="{v["variability"]}"']
-    if v["causality"] == "parameter" or (v["causality"] == "output" and "start" in v):
+    if v["causality"] == "parameter":
         attrs.append('initial="exact"')
+    # outputs are always initial="calculated" (the default): the framework computes every output at the
+    # exit of initialization mode, so a start value is only what the C struct holds before that
     if v.get("description"):
         attrs.append(f"description={quoteattr(v['description'])}")
     return attrs
@@ -376,7 +379,7 @@ def _variable_attrs(v: dict) -> list[str]:
 def _value_attrs(v: dict) -> list[str]:
     """start, unit, min, max: on the type element in FMI 2, on the variable element in FMI 3."""
     attrs = []
-    if "start" in v:
+    if "start" in v and v["causality"] != "output":  # outputs are calculated: no start in the XML
         attrs.append(f'start="{_xml_value(v["start"], v["type"])}"')
     if v.get("unit"):
         attrs.append(f"unit={quoteattr(v['unit'])}")
@@ -442,11 +445,9 @@ def generate_model_description(model: Model, fmi_version: int, *, identifier: st
                     deps = ' dependencies="' + " ".join(str(index[d]) for d in v["depends"]) + '"'
                 lines.append(f'      <Unknown index="{index[v["name"]]}"{deps}/>')
             lines.append("    </Outputs>")
-            calculated = [v for v in outputs if "start" not in v]
-            if calculated:
-                lines.append("    <InitialUnknowns>")
-                lines += [f'      <Unknown index="{index[v["name"]]}"/>' for v in calculated]
-                lines.append("    </InitialUnknowns>")
+            lines.append("    <InitialUnknowns>")  # every output is calculated at initialization
+            lines += [f'      <Unknown index="{index[v["name"]]}"/>' for v in outputs]
+            lines.append("    </InitialUnknowns>")
         lines.append("  </ModelStructure>")
     else:
         lines.append(f'<fmiModelDescription fmiVersion="3.0" modelName={quoteattr(identifier)} '
@@ -476,9 +477,8 @@ def generate_model_description(model: Model, fmi_version: int, *, identifier: st
             if "depends" in v:
                 deps = ' dependencies="' + " ".join(str(model.by_name(d)["vr"]) for d in v["depends"]) + '"'
             lines.append(f'    <Output valueReference="{v["vr"]}"{deps}/>')
-        for v in outputs:
-            if "start" not in v:  # initial="exact" outputs are known, not initial unknowns
-                lines.append(f'    <InitialUnknown valueReference="{v["vr"]}"/>')
+        for v in outputs:  # every output is calculated at initialization
+            lines.append(f'    <InitialUnknown valueReference="{v["vr"]}"/>')
         lines.append("  </ModelStructure>")
         if annotations:
             lines.append("  <Annotations>")
@@ -510,7 +510,8 @@ def variables_table_html(model: Model) -> str:
             rng = f"[{v.get('min', '-inf')}, {v.get('max', 'inf')}]"
         rows.append(
             "<tr>" + "".join(f"<td>{esc(str(c))}</td>" for c in (
-                v["name"], v["vr"], v["type"], v["causality"], v["variability"], v.get("start", ""),
+                v["name"], v["vr"], v["type"], v["causality"], v["variability"],
+                "" if v["causality"] == "output" else v.get("start", ""),  # outputs: calculated
                 v.get("unit", ""), rng, v.get("description", ""))) + "</tr>")
     return ("<table><tr><th>name</th><th>vr</th><th>type</th><th>causality</th><th>variability</th><th>start</th>"
             "<th>unit</th><th>range</th><th>description</th></tr>\n" + "\n".join(rows) + "\n</table>")

@@ -65,6 +65,21 @@ static void reset_sampling(Variables *v, ModelState *s) {
     v->window_fill = 0;
 }
 
+/* An unusable sample (what = the reason): warning, fallback output, the inversion restarts from here. */
+static SampleKind drop_sample(ModelInstance *inst, double t, const char *what, double vm, double wm, double tbar) {
+    Variables *v = model_variables(inst);
+    ModelState *s = model_state(inst);
+    s->n_invalid++;
+    model_log_warning(inst,
+                      "estimator inputs at t = %.6g s are not usable (v_meas = %g m/s, omega_meas = %g rad/s, "
+                      "mean brake_torque = %g N.m; %s): sample dropped, output falls back to %g",
+                      t, vm, wm, tbar, what, v->fallback_slip_opt);
+    restart_inversion(s);
+    v->valid = false;
+    v->slip_opt_hat = v->fallback_slip_opt;
+    return SAMPLE_INVALID;
+}
+
 /* The sample due at t: schedule the next one, and invert v_meas, omega_meas and the mean torque since
  * the last sample into (lambda, mu) = (*lam, *mu) when the kind is SAMPLE_PAIR. */
 static SampleKind invert_sample(ModelInstance *inst, double t, double *lam, double *mu) {
@@ -76,20 +91,13 @@ static SampleKind invert_sample(ModelInstance *inst, double t, double *lam, doub
     s->next_index = floor(t / v->sample_period + SCHEDULE_EPS) + 1.0;
     if (!isfinite(vm) || !isfinite(wm) || !isfinite(tbar) || vm < 0.0 || wm < 0.0 || tbar < 0.0) {
         /* never let these values near the estimate; the inversion restarts from here */
-        s->n_invalid++;
-        model_log_warning(inst,
-                          "estimator inputs at t = %.6g s are not usable (v_meas = %g m/s, omega_meas = %g rad/s, "
-                          "mean brake_torque = %g N.m; expected finite values >= 0): sample dropped, "
-                          "output falls back to %g",
-                          t, vm, wm, tbar, v->fallback_slip_opt);
-        restart_inversion(s);
-        v->valid = false;
-        v->slip_opt_hat = v->fallback_slip_opt;
-        return SAMPLE_INVALID;
+        return drop_sample(inst, t, "expected finite values >= 0", vm, wm, tbar);
     }
     if (vm < v->min_speed || vm == 0.0) return SAMPLE_HELD;
 
     *lam = (vm - v->radius * wm) / vm;
+    /* huge (finite) inputs can overflow the inversion: its outputs must stay finite */
+    if (!isfinite(*lam)) return drop_sample(inst, t, "the slip (v - r omega) / v is not finite", vm, wm, tbar);
     v->slip_meas = *lam;
     if (!s->have_prev) {
         s->have_prev = true;
@@ -102,13 +110,12 @@ static SampleKind invert_sample(ModelInstance *inst, double t, double *lam, doub
     {
         const double dt = t - s->t_prev;
         const double raw = (wm - s->w_prev) / dt;
-        if (!s->have_d) {
-            s->d = raw;
-            s->have_d = true;
-        } else {
-            s->d += dt / (v->derivative_tau + dt) * (raw - s->d);
-        }
-        *mu = (v->inertia * s->d + tbar) / (v->radius * v->mass * v->g);
+        const double d = !s->have_d ? raw : s->d + dt / (v->derivative_tau + dt) * (raw - s->d);
+        const double m = (v->inertia * d + tbar) / (v->radius * v->mass * v->g);
+        if (!isfinite(m)) return drop_sample(inst, t, "the friction (J domega/dt + Tw) / (r M g) is not finite", vm, wm, tbar);
+        s->d = d;
+        s->have_d = true;
+        *mu = m;
         s->t_prev = t;
         s->w_prev = wm;
         s->torque_int = 0.0;

@@ -212,13 +212,43 @@ int fw_enter_initialization_mode(ModelInstance *inst) {
     return FW_OK;
 }
 
+/* After every model calculation: a Float64 output that is NaN or infinite is an error, never an OK value
+ * handed to the importer (the model left its valid range). The caller then moves to the error state. */
+static int check_outputs_finite(ModelInstance *inst, const char *function) {
+    size_t i;
+    for (i = 0; i < N_VARIABLES; i++) {
+        const VariableInfo *info = &variable_table[i];
+        double x;
+        if (info->causality != CA_OUTPUT || info->type != VT_FLOAT64) continue;
+        memcpy(&x, (const char *)&inst->core.v + info->offset, sizeof x);
+        if (!isfinite(x)) {
+            fw_log(inst, FW_ERROR, "logStatusError",
+                   "%s: output '%s' = %g at t = %.17g: expected a finite value (the inputs or parameters drove the "
+                   "model outside its valid range); the instance is in the error state", function, info->name, x,
+                   inst->core.time);
+            return FW_ERROR;
+        }
+    }
+    return FW_OK;
+}
+
+/* model_calculate_outputs() plus the finite-output check: the worse of the two statuses. */
+static int calculate_outputs(ModelInstance *inst, const char *function) {
+    int status = (int)model_calculate_outputs(inst);
+    if (status < FW_ERROR) {
+        int s2 = check_outputs_finite(inst, function);
+        if (s2 > status) status = s2;
+    }
+    return status;
+}
+
 int fw_exit_initialization_mode(ModelInstance *inst) {
     int status;
     if (!fw_allowed(inst, "exitInitializationMode", ST_INIT)) return FW_ERROR;
     status = (int)model_initialize(inst);
     if (status >= FW_ERROR) return fw_result(inst, status);
     {
-        int s2 = (int)model_calculate_outputs(inst);
+        int s2 = calculate_outputs(inst, "exitInitializationMode");
         if (s2 > status) status = s2;
     }
     if (status >= FW_ERROR) return fw_result(inst, status);
@@ -239,10 +269,10 @@ int fw_reset(ModelInstance *inst) {
     return FW_OK;
 }
 
-static int calculate_if_dirty(ModelInstance *inst) {
+static int calculate_if_dirty(ModelInstance *inst, const char *function) {
     int status = FW_OK;
     if (inst->core.outputs_dirty && (inst->core.machine_state & (ST_STEP | ST_EVENT))) {
-        status = (int)model_calculate_outputs(inst);
+        status = calculate_outputs(inst, function);
         if (status < FW_ERROR) inst->core.outputs_dirty = 0;
     }
     return status;
@@ -270,13 +300,13 @@ int fw_do_step(ModelInstance *inst, double t, double h) {
         return fw_result(inst, FW_ERROR);
     }
     c->time = t; /* snap to the master's time (removes the accepted roundoff) */
-    status = calculate_if_dirty(inst);
+    status = calculate_if_dirty(inst, "doStep");
     if (status >= FW_ERROR) return fw_result(inst, status);
     s2 = (int)model_do_step(inst, t, h);
     if (s2 > status) status = s2;
     if (status >= FW_ERROR) return fw_result(inst, status);
     c->time = t + h;
-    s2 = (int)model_calculate_outputs(inst);
+    s2 = calculate_outputs(inst, "doStep");
     if (s2 > status) status = s2;
     if (status >= FW_ERROR) return fw_result(inst, status);
     c->outputs_dirty = 0;
@@ -350,7 +380,7 @@ int fw_get(ModelInstance *inst, const char *function, const uint32_t *vr, size_t
         return FW_ERROR;
     if (!check_vrs(inst, function, vr, nvr, values, kind, false)) return fw_result(inst, FW_ERROR);
     if (nvr == 0) return FW_OK;
-    status = calculate_if_dirty(inst);
+    status = calculate_if_dirty(inst, function);
     if (status >= FW_ERROR) return fw_result(inst, status);
     for (i = 0; i < nvr; i++) {
         const VariableInfo *info;

@@ -8,8 +8,12 @@
 #include <math.h>
 
 #include "model.h"
+#include "friction_check.h"
 
 #define SUBSTEP_MAX 1e-4       /* longest internal substep, s */
+/* h / SUBSTEP_MAX within this relative distance of an integer n takes n substeps: a time built by
+ * repeated addition (h = 1e-3 + 2e-10) must not add a substep and make the results jump */
+#define SUBSTEP_REL_TOL 1e-6
 #define NEWTON_MAX_ITER 50
 #define NEWTON_REL_TOL 1e-10
 #define PEAK_GRID 200          /* Magic Formula peak: grid intervals on [0, 1] before golden section */
@@ -259,6 +263,14 @@ ModelStatus model_calculate_outputs(ModelInstance *inst) {
     /* the peak is recomputed only when the friction inputs change (the numeric one costs ~300 evaluations) */
     for (i = 0; i < 5 && same; i++) same = key[i] == s->peak_key[i];
     if (!same) {
+        char problem[512];
+        /* checked once per new curve, like the peak: mu < 0 would accelerate the car while braking */
+        if (friction_negative_problem(f.model, f.p, problem, sizeof problem)) {
+            s->peak_valid = false;
+            model_log_error(inst, "quarter_car: inputs %s (friction_model = %d): %s",
+                            f.model == 0 ? "c1, c2, c3" : "mf_B, mf_C, mf_D, mf_E", (int)f.model, problem);
+            return MODEL_ERROR;
+        }
         friction_peak(&f, &s->peak_slip, &s->peak_mu);
         for (i = 0; i < 5; i++) s->peak_key[i] = key[i];
         s->peak_valid = true;
@@ -273,7 +285,10 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
     ModelState *s = model_state(inst);
     const Friction f = current_friction(p);
     const double Tw = p->brake_torque; /* finite and >= 0: checked by the framework on set */
-    const double nd = fmax(1.0, ceil(h / SUBSTEP_MAX - 1e-9));
+    const double ratio = h / SUBSTEP_MAX;
+    const double nearest = floor(ratio + 0.5);
+    /* ceil(ratio), except that a ratio within SUBSTEP_REL_TOL of an integer is that integer */
+    const double nd = fmax(1.0, fabs(ratio - nearest) <= SUBSTEP_REL_TOL * ratio ? nearest : ceil(ratio));
     int n, k;
     double dt;
     if (s->stopped) return MODEL_OK;

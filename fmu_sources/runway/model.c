@@ -2,12 +2,14 @@
  * runway -- friction-surface schedule (docs/contracts.md "runway FMU").
  * Segment i (1..n_segments) is in force until t >= seg{i}_end (end_kind 1, time) or
  * x >= seg{i}_end (end_kind 2, distance); the index only moves forward. Outputs are the
- * coefficients of the segment in force; the other family's outputs keep their start values.
+ * coefficients of the segment in force; the other family's outputs keep their start values (model.toml).
+ * Every output is calculated at initialization (never initial="exact" in the model description).
  * Evaluated on every get after x is set (direct feedthrough on x) and at the end of each step.
  */
 #include <math.h>
 
 #include "model.h"
+#include "friction_check.h"
 
 #define MAX_SEGMENTS 8
 /* time-ended segments: accept the master's roundoff in t = k h (as the framework's time check) */
@@ -85,6 +87,14 @@ ModelStatus model_initialize(ModelInstance *inst) {
             model_log_error(inst, "runway: Magic Formula segment %d: B, C, D = %g, %g, %g must be >= 0", i, s.p[0],
                             s.p[1], s.p[2]);
             return MODEL_ERROR;
+        }
+        {
+            char problem[512];
+            /* the plant refuses such a curve too; refusing the schedule names the segment */
+            if (friction_negative_problem(s.model, s.p, problem, sizeof problem)) {
+                model_log_error(inst, "runway: segment %d (parameters seg%d_p1..p4): %s", i, i, problem);
+                return MODEL_ERROR;
+            }
         }
         if (i < v->n_segments && s.end_kind == 0) {
             model_log_error(inst,

@@ -79,7 +79,6 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
     ModelState *s = model_state(inst);
     const double rho = schedule_ratio(p);
     const double e = p->slip_ref - p->slip;
-    (void)t;
     if (p->mode == 1) {
         /* conditional integration: only when unsaturated, or when the error drives out of saturation */
         const double u_raw = raw_command(p, s, rho);
@@ -89,6 +88,14 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
         const double eps = p->smc_eps / rho;
         const double sl = e + p->smc_k0 * s->sigma;
         s->sigma += h * (-p->smc_k0 * s->sigma + eps * sat(sl / eps));
+    }
+    /* a huge step can overflow the integrators: an error, not a state that later turns the output NaN */
+    if (!isfinite(s->integral) || !isfinite(s->sigma)) {
+        model_log_error(inst,
+                        "slip_controller: integrator state (integral = %g, sigma = %g) is not finite after the step "
+                        "t = %g s, h = %g s (slip = %g, slip_ref = %g): expected a shorter communication step",
+                        s->integral, s->sigma, t, h, p->slip, p->slip_ref);
+        return MODEL_ERROR;
     }
     return MODEL_OK;
 }
