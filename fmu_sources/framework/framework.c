@@ -450,19 +450,14 @@ int fw_set(ModelInstance *inst, const char *function, const uint32_t *vr, size_t
                    info->name, state_name(st));
             return fw_result(inst, FW_ERROR);
         }
-        if (!info->accept_invalid && kind == VK_DOUBLE) {
-            if (!isfinite(x)) {
-                fw_log(inst, FW_ERROR, "logStatusError", "%s: variable '%s' = %g: expected a finite value", function,
-                       info->name, x);
-                return fw_result(inst, FW_ERROR);
-            }
-        }
-        if (!info->accept_invalid && ((info->has_min && x < info->min) || (info->has_max && x > info->max))) {
-            char range[96];
-            if (info->has_min && info->has_max) snprintf(range, sizeof range, "in [%.17g, %.17g]", info->min, info->max);
-            else if (info->has_min) snprintf(range, sizeof range, ">= %.17g", info->min);
-            else snprintf(range, sizeof range, "<= %.17g", info->max);
-            fw_log(inst, FW_ERROR, "logStatusError", "%s: variable '%s' = %.17g: expected a value %s", function,
+        if (!info->accept_invalid &&
+            ((kind == VK_DOUBLE && !isfinite(x)) || (info->has_min && x < info->min) || (info->has_max && x > info->max))) {
+            /* the message names the variable, the value and the valid range (model.toml min/max) */
+            char range[96] = "";
+            if (info->has_min && info->has_max) snprintf(range, sizeof range, " in [%.17g, %.17g]", info->min, info->max);
+            else if (info->has_min) snprintf(range, sizeof range, " >= %.17g", info->min);
+            else if (info->has_max) snprintf(range, sizeof range, " <= %.17g", info->max);
+            fw_log(inst, FW_ERROR, "logStatusError", "%s: variable '%s' = %.17g: expected a finite value%s", function,
                    info->name, x, range);
             return fw_result(inst, FW_ERROR);
         }
