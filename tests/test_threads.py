@@ -15,7 +15,7 @@ from optislip.cosim.master import Master
 from optislip.cosim.scenarios import paper_scenario
 from optislip.cosim.system import braking_system
 from tests.harness.fixtures import MODELS, all_fmus
-from tests.harness.fuzz import Runner, load_info
+from tests.harness.fuzz import Runner, load_info, plausible_inputs
 
 STEPS = 3000
 
@@ -31,7 +31,7 @@ def drive_and_record(info, seed: int, barrier: threading.Barrier | None) -> np.n
     vr_in = (ctypes.c_uint32 * max(1, nin))(*info.real_inputs)
     vr_out = (ctypes.c_uint32 * len(info.reals))(*info.reals)
     out = (ctypes.c_double * len(info.reals))()
-    base = [rng.uniform(10.0, 80.0) for _ in range(nin)]
+    base, scale = plausible_inputs(info, rng, 10.0, 80.0)
     rows = np.empty((STEPS, len(info.reals)))
     extra_in = (nin,) if r.v3 else ()
     extra_out = (len(info.reals),) if r.v3 else ()
@@ -39,7 +39,7 @@ def drive_and_record(info, seed: int, barrier: threading.Barrier | None) -> np.n
         barrier.wait()
     for k in range(STEPS):
         if nin:
-            vals = (ctypes.c_double * nin)(*[b * (1 - 1e-4 * k) + rng.random() for b in base])
+            vals = (ctypes.c_double * nin)(*[b * (1 - 1e-4 * k) + sc * rng.random() for b, sc in zip(base, scale)])
             assert r.call("setr", inst, vr_in, nin, vals, *extra_in) <= 1
         r.do(("do_step", 0, r.clock[0], 1e-3))
         assert r.last is not None and r.last <= 1, f"doStep status {r.last} at step {k}"

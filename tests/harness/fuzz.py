@@ -72,6 +72,20 @@ class FMUInfo:
     bools: list[int] = field(default_factory=list)
     inputs: list[int] = field(default_factory=list)  # settable reals (inputs and tunable parameters)
     real_inputs: list[int] = field(default_factory=list)  # Float64 inputs only
+    real_input_starts: list[float] = field(default_factory=list)  # their declared start values
+
+
+def plausible_inputs(info: FMUInfo, rng: random.Random, lo: float, hi: float) -> tuple[list[float], list[float]]:
+    """(base values, variation scales) of the Float64 inputs for a plausible drive: within 10 % of the declared
+    start where it is non-zero (friction coefficients must keep a non-negative curve, which the plant checks),
+    else uniform in [lo, hi]; the scale (1 % of the start, else 1) sizes any additive variation."""
+    base, scale = [], []
+    for start in info.real_input_starts:
+        u = rng.uniform(lo, hi)  # one draw per input, whatever the kind
+        nonzero = start != 0.0
+        base.append(start * (0.9 + 0.2 * (u - lo) / (hi - lo)) if nonzero else u)
+        scale.append(0.01 * abs(start) if nonzero else 1.0)
+    return base, scale
 
 
 def load_info(fmu: str | Path, workdir: str | Path | None = None) -> FMUInfo:
@@ -96,6 +110,7 @@ def load_info(fmu: str | Path, workdir: str | Path | None = None) -> FMUInfo:
                 info.inputs.append(v.valueReference)
             if v.causality == "input":
                 info.real_inputs.append(v.valueReference)
+                info.real_input_starts.append(float(v.start) if v.start is not None else 0.0)
         elif v.type in ("Integer", "Int32", "Enumeration"):
             info.ints.append(v.valueReference)
         elif v.type == "Boolean":
@@ -597,7 +612,7 @@ class Runner:
             rng = random.Random(rseed)
             vr = (ctypes.c_uint32 * max(1, len(self.info.real_inputs)))(*self.info.real_inputs)
             nin = len(self.info.real_inputs)
-            base = [rng.uniform(1.0, 100.0) for _ in range(nin)]
+            base, _ = plausible_inputs(self.info, rng, 1.0, 100.0)
             for k in range(n):
                 vals = (ctypes.c_double * max(1, nin))(*[b * (1 - 0.002 * k) for b in base])
                 extra = (nin,) if self.v3 else ()

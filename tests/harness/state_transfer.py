@@ -15,7 +15,7 @@ import random
 import sys
 from pathlib import Path
 
-from tests.harness.fuzz import Runner, load_info
+from tests.harness.fuzz import Runner, load_info, plausible_inputs
 
 N1, N2 = 200, 200
 
@@ -23,8 +23,8 @@ N1, N2 = 200, 200
 def inputs(info, k: int, seed: int = 7) -> list[float]:
     """Plausible, varying inputs at step k (v_meas/omega_meas/torque-like magnitudes, all > 0)."""
     rng = random.Random(seed)
-    base = [rng.uniform(5.0, 80.0) for _ in info.real_inputs]
-    return [b * (1.0 - 0.001 * k) + 0.5 * ((k * 7 + i) % 5) for i, b in enumerate(base)]
+    base, scale = plausible_inputs(info, rng, 5.0, 80.0)
+    return [b * (1.0 - 0.001 * k) + 0.5 * scale[i] * ((k * 7 + i) % 5) for i, b in enumerate(base)]
 
 
 def drive(r: Runner, k0: int, n: int, record: bool) -> list[list[str]]:
