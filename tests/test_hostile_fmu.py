@@ -134,7 +134,7 @@ def test_range_corners_and_hostile_inputs_never_give_an_ok_non_finite_output(bui
     s = Slave(path, model)
     outputs = _float_outputs(s)
     outcomes = {"ok": 0, "refused": 0}
-    for trial in range(12):
+    for trial in range(16):
         params = {r["name"]: _hostile_value(rng, r) for r in rows if r["causality"] == "parameter"}
         if model == "runway":
             params["n_segments"] = rng.randint(1, 8)
@@ -142,11 +142,13 @@ def test_range_corners_and_hostile_inputs_never_give_an_ok_non_finite_output(bui
                 params[f"seg{i}_model"] = rng.randint(0, 1)
                 params[f"seg{i}_end_kind"] = 1
                 params[f"seg{i}_end"] = 0.05 * i
+        # range-checked inputs: one corner per run (a curve must stay valid); accept_invalid ones: every step
+        fixed = {r["name"]: _hostile_value(rng, r) for r in inputs if not r.get("accept_invalid")}
         try:
             s.init(params)
             t = 0.0
             for k in range(15):
-                s.set(**{r["name"]: _hostile_value(rng, r) for r in inputs})
+                s.set(**fixed, **{r["name"]: _hostile_value(rng, r) for r in inputs if r.get("accept_invalid")})
                 h = rng.choice([H, H, 0.01, 1.0])
                 s.step(t, h)
                 t += h
@@ -158,9 +160,9 @@ def test_range_corners_and_hostile_inputs_never_give_an_ok_non_finite_output(bui
             outcomes["refused"] += 1
         s.reset()
     s.close()
-    assert sum(outcomes.values()) == 12
-    if model in ("slip_controller", "rls_estimator", "slip_estimator"):
-        assert outcomes["ok"] > 0, outcomes  # their corners are all valid: the runs must complete
+    assert sum(outcomes.values()) == 16
+    if model != "runway":  # random corners of up to 8 segments are mostly refused; the others must run too
+        assert outcomes["ok"] > 0, outcomes
 
 
 # ---- outputs that overflow during a step: error state, not an OK NaN ----

@@ -321,7 +321,12 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
 }
 
 const char *model_state_problem(const Variables *v, const ModelState *s) {
-    (void)v;
+    char problem[512];
+    const Friction f = current_friction(v);
     (void)s;
-    return NULL; /* no index or size in the state: every bit pattern is safe to run on */
+    /* no index or size in the state; a NaN anywhere surfaces as a non-finite output (framework check), but a
+     * restored curve with mu < 0 could be integrated without being recalculated first */
+    if (v->friction_model != 0 && v->friction_model != 1) return "friction_model outside 0..1";
+    if (friction_negative_problem(f.model, f.p, problem, sizeof problem)) return "friction inputs give mu < 0 on 0 <= slip <= 1";
+    return NULL;
 }
