@@ -27,7 +27,8 @@ import numpy as np
 from .friction import Burckhardt, MagicFormula
 
 FrictionLike = Union[Burckhardt, MagicFormula, Callable[[float, float], Union[Burckhardt, MagicFormula]]]
-SUBSTEP_MAX = 1e-4          # contract: n = max(1, ceil(h / 1e-4 - 1e-9)) substeps per communication step
+SUBSTEP_MAX = 1e-4          # contract: n = ceil(h / 1e-4), or the nearest integer within 1e-6 relative, >= 1
+SUBSTEP_REL_TOL = 1e-6      # h = 1e-3 + 2e-10 (a time built by repeated addition) still takes 10 substeps
 NEWTON_MAX_ITER = 50
 NEWTON_RTOL = 1e-10
 CONTROLLERS = {"none": 0, "pi": 1, "smc": 2}
@@ -53,8 +54,10 @@ class Vehicle:
 
 
 def substeps(step: float) -> int:
-    """Number of plant substeps per communication step (contract)."""
-    return max(1, math.ceil(step / SUBSTEP_MAX - 1e-9))
+    """Number of plant substeps per communication step (contract; the quarter_car FMU uses the same rule)."""
+    ratio = step / SUBSTEP_MAX
+    nearest = math.floor(ratio + 0.5)
+    return max(1, int(nearest if abs(ratio - nearest) <= SUBSTEP_REL_TOL * ratio else math.ceil(ratio)))
 
 
 def controller_defaults() -> dict[str, Any]:

@@ -444,3 +444,10 @@ def test_substep_count_ignores_roundoff_in_the_step(built_fmus, v):
     added = _one_step(built_fmus, v, [b - a for a, b in zip(grid, grid[1:])])
     exact = _one_step(built_fmus, v, [H] * 200)
     assert max(abs(a - b) / max(1.0, abs(b)) for a, b in zip(added, exact)) < 1e-9
+
+
+def test_reference_substep_rule_matches_the_plant():
+    """estimator/reference.py uses the plant's rule (docs/contracts.md "The plant integration scheme")."""
+    from optislip.estimator.reference import substeps
+
+    assert [substeps(h) for h in (H, H + 2e-10, H - 2e-10, 1.00001e-3, 5e-5, 0.0333)] == [10, 10, 10, 11, 1, 333]
