@@ -45,10 +45,12 @@ def _model_code(model: int | str) -> int:
 def _coefficients(code: int, params: Sequence[float] | Mapping[str, float]) -> list[float]:
     names = PARAMETER_NAMES[code]
     if isinstance(params, Mapping):
-        missing = [n for n in names if n not in params]
+        # Magic Formula coefficients by their plant input names (mf_B, ...) too
+        keyed = {n: params[n] if n in params else params.get(f"mf_{n}") for n in names}
+        missing = [n for n, value in keyed.items() if value is None]
         if missing:
             raise ValueError(f"friction parameters {dict(params)!r}: missing {missing} (expected {list(names)})")
-        values = [params[n] for n in names]
+        values = [keyed[n] for n in names]
     else:
         values = list(params)
         # the plant's 4-slot layout: Burckhardt (c1, c2, c3, unused)
@@ -68,7 +70,7 @@ def negative_friction_problems(model: int | str, params: Sequence[float] | Mappi
 
     ``model``: 0 / ``"burckhardt"`` (``params`` c1, c2, c3; a 4th unused slot is allowed) or
     1 / ``"magic_formula"`` (``params`` B, C, D, E); ``params`` as a sequence in that order or a mapping by
-    those names. Raises ValueError for an unknown model or a wrong number / type of parameters.
+    those names (Magic Formula also by the plant's input names mf_B, mf_C, mf_D, mf_E). Raises ValueError for an unknown model or a wrong number / type of parameters.
     """
     code = _model_code(model)
     names = PARAMETER_NAMES[code]

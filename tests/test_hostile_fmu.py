@@ -375,6 +375,7 @@ def test_friction_criterion_is_exact_against_a_dense_grid():
 
 def test_friction_check_api():
     assert negative_friction_problems("magic_formula", {"B": 10.0, "C": 1.9, "D": 1.0, "E": 0.97}) == []
+    assert "> pi" in negative_friction_problems(1, {"mf_B": 10.0, "mf_C": 3.0, "mf_D": 1.0, "mf_E": 0.0})[0]
     assert negative_friction_problems(0, (1.2801, 23.99, 0.52, 0.0)) == []  # the plant's 4-slot layout
     assert "c1 = nan" in negative_friction_problems(0, (math.nan, 1.0, 0.0))[0]
     assert "expected B, C, D >= 0" in negative_friction_problems(1, (-1.0, 1.9, 1.0, 0.0))[0]
