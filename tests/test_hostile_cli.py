@@ -108,11 +108,11 @@ def scenario(tmp_path: Path, text: str, name: str = "s.toml") -> Path:
 
 @pytest.mark.parametrize("text, needle", [
     # the case that accelerated the car to 1845 m/s while braking: mu < 0 beyond the peak
-    ('[[segments]]\nburckhardt = [0.2, 30.0, 1.5]\n', "segments[0].burckhardt: Burckhardt [0.2, 30.0, 1.5] gives mu(1)"),
-    ('[[segments]]\nburckhardt = [-1.0, 30.0, 0.0]\n', "c1 = -1.0 < 0"),
+    ('[[segments]]\nburckhardt = [0.2, 30.0, 1.5]\n', "segments[0].burckhardt: Burckhardt c1 = 0.2, c2 = 30.0, c3 = 1.5 give mu(slip = 1) = -1.3 < 0"),
+    ('[[segments]]\nburckhardt = [-1.0, 30.0, 0.0]\n', "Burckhardt c1 = -1.0, c2 = 30.0: expected c1 >= 0 and c2 >= 0"),
     ('[[segments]]\nmagic_formula = { B = 10.0, C = 1.9, D = -1.0, E = 0.97 }\n', "segments[0].magic_formula"),
     # C > 2 drives sin() below 0 for large slip although mu(0) = 0 and mu is positive at first
-    ('[[segments]]\nmagic_formula = { B = 10.0, C = 3.5, D = 1.0, E = 0.0 }\n', "< 0 (expected mu >= 0"),
+    ('[[segments]]\nmagic_formula = { B = 10.0, C = 3.5, D = 1.0, E = 0.0 }\n', "mu = D sin(C atan(phi)) < 0 there"),
     ('v0 = 1000.5\n[[segments]]\nsurface = "snow"\n', "v0: must be at most 1000 m/s, got 1000.5"),
     ('v0 = inf\n[[segments]]\nsurface = "snow"\n', "v0: must be a positive finite number, got inf"),
     ('step = nan\n[[segments]]\nsurface = "snow"\n', "step: must be a positive finite number, got nan"),
@@ -155,7 +155,8 @@ def test_friction_check_accepts_every_shipped_surface_and_the_paper_scenarios():
     c3 = c1 * (1 - __import__("math").exp(-c2))
     assert negative_friction_problems(0, (c1, c2, c3)) == []
     assert negative_friction_problems(0, (c1, c2, c3 + 1e-6)) != []
-    assert negative_friction_problems(2, (1, 2, 3)) == ["friction model must be 0 (Burckhardt) or 1 (Magic Formula), got 2"]
+    with pytest.raises(ValueError, match="friction model 2: expected 0 / 'burckhardt' or 1 / 'magic_formula'"):
+        negative_friction_problems(2, (1, 2, 3))
     for name in ("D", "D-S-D"):
         paper_scenario(name)  # built-ins pass __post_init__'s checks
 
