@@ -27,6 +27,7 @@ import tomllib
 import zipfile
 from collections.abc import Callable, Iterable, Mapping
 from concurrent.futures import ThreadPoolExecutor
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
@@ -627,7 +628,7 @@ def build_fmu(model_dir: str | os.PathLike, out_path: str | os.PathLike, fmi_ver
               resources: Mapping[str, FileData] | None = None, documentation: Mapping[str, FileData] | None = None,
               extra_files: Mapping[str, FileData] | None = None, annotations: Mapping[str, str] | None = None,
               description: str | None = None, start_values: Mapping[str, float] | None = None,
-              log: Log = None) -> Path:
+              token: str | None = None, log: Log = None) -> Path:
     """Build one co-simulation FMU from a model folder and return its path.
 
     Parameters:
@@ -645,12 +646,17 @@ def build_fmu(model_dir: str | os.PathLike, out_path: str | os.PathLike, fmi_ver
         description: model description text (default: model.toml's).
         start_values: ``{parameter name: value}`` replacing model.toml's start values of Float64 parameters
             (checked against their min/max), e.g. a default the packaged model was validated with.
+        token: the guid / instantiationToken (default: model.toml's), e.g. one derived from the packaged data.
         log: called with one line per built FMU (None: silent).
     """
     _check_version(fmi_version)
     model = load_model(model_dir)
     if start_values:
         model = with_start_values(model, start_values)
+    if token is not None:
+        if not re.fullmatch(r"\{[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}\}", token):
+            raise ValueError(f"token = {token!r}: expected a GUID like {{01234567-89ab-cdef-0123-456789abcdef}}")
+        model = dataclasses.replace(model, token=token)
     identifier = identifier or model.identifier
     if not _IDENT.match(identifier):
         raise ValueError(f"identifier = {identifier!r}: expected a C identifier")

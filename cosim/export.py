@@ -15,7 +15,6 @@ cached build for any ONNX file (``cosim.build.ensure_fmus`` uses the same route 
 from __future__ import annotations
 
 import hashlib
-import html
 import json
 import math
 import os
@@ -23,8 +22,9 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
+from optislip.common import escape
 from optislip.estimator import codegen
-from optislip.estimator.onnx_guard import load_onnx_untrusted
+from optislip.estimator.onnx_guard import OnnxFileNotFoundError, parse_onnx_untrusted, read_onnx_bytes
 from optislip.estimator.onnx_model import declared_start_values, min_window_pairs
 
 Log = Callable[[str], None] | None
@@ -41,6 +41,7 @@ __all__ = [
     "ensure_estimator_fmu",
     "read_estimator_metadata",
     "estimator_config_h",
+    "instantiation_token",
     "MANIFEST_NAME",
 ]
 
@@ -77,10 +78,11 @@ def _sha256(path: Path) -> str:
 # ------------------------------------------------------------------------------------------- metadata
 
 
-def read_estimator_metadata(onnx_path: str | os.PathLike, metadata_path: str | os.PathLike | None = None
-                            ) -> dict[str, Any] | None:
+def read_estimator_metadata(onnx_path: str | os.PathLike, metadata_path: str | os.PathLike | None = None,
+                            *, onnx_sha256: str | None = None) -> dict[str, Any] | None:
     """The training metadata JSON of an ONNX model (``<name>.json`` beside it unless given), or None.
 
+    ``onnx_sha256``: the model's SHA-256 when the caller has already read it (the file is not read again).
     Raises ValueError when the JSON exists but contradicts the ONNX file (SHA-256, window length, layout).
     """
     onnx_path = Path(onnx_path)
@@ -96,9 +98,10 @@ def read_estimator_metadata(onnx_path: str | os.PathLike, metadata_path: str | o
     if not isinstance(meta, dict):
         raise ValueError(f"metadata {str(mpath)!r}: expected a JSON object, got {type(meta).__name__}")
     sha = meta.get("onnx_sha256")
-    if sha is not None and sha != _sha256(onnx_path):
-        raise ValueError(f"metadata {str(mpath)!r} describes an ONNX file with SHA-256 {sha}, but "
-                         f"{str(onnx_path)!r} has {_sha256(onnx_path)}: the model and its metadata do not match")
+    actual = onnx_sha256 or (_sha256(onnx_path) if sha is not None else None)
+    if sha is not None and sha != actual:
+        raise ValueError(f"metadata {str(mpath)!r} describes an ONNX file with SHA-256 {str(sha)[:80]!r}, but "
+                         f"{str(onnx_path)!r} has {actual}: the model and its metadata do not match")
     return meta
 
 
@@ -108,18 +111,25 @@ def _window_and_envelope(program: codegen.NetworkProgram, meta: dict | None, onn
     the training envelope (or None) and the minimum window fill the model estimates from
     (``estimator.onnx_model.min_window_pairs``)."""
     width = program.n_inputs
+    shape = list(program.input_shape)
     if width % 2 or width < 2:
-        raise ValueError(f"ONNX model {str(onnx_path)!r} takes {width} inputs; an estimator takes 2P inputs "
-                         "(lambda_1, mu_1, ..., lambda_P, mu_P), an even number >= 2")
+        raise ValueError(f"ONNX model {str(onnx_path)!r} takes {width} inputs (input shape {shape}); an estimator "
+                         "takes 2P inputs (lambda_1, mu_1, ..., lambda_P, mu_P), an even number >= 2: expected "
+                         "shape [N, 2P]")
+    if len(shape) != 2 or shape[0] not in ("N", 1):
+        raise ValueError(f"ONNX model {str(onnx_path)!r} has input shape {shape}; expected [N, {width}] "
+                         f"(batch, 2P features: P = {width // 2} interleaved (lambda, mu) pairs)")
     if program.n_outputs != 1:
-        raise ValueError(f"ONNX model {str(onnx_path)!r} gives {program.n_outputs} outputs; an estimator gives "
-                         "exactly one (the optimal slip)")
+        raise ValueError(f"ONNX model {str(onnx_path)!r} gives {program.n_outputs} outputs (output shape "
+                         f"{list(program.output_shape)}); an estimator gives exactly one (the optimal slip): "
+                         "expected shape [N, 1]")
     window = width // 2
     if "window" in props and props["window"].strip() != str(window):
-        raise ValueError(f"ONNX model {str(onnx_path)!r} declares window = {props['window']!r} pairs in its "
-                         f"metadata_props but takes {width} inputs (P = {window}); expected 2P inputs")
+        raise ValueError(f"ONNX model {str(onnx_path)!r} declares window = {props['window'][:40]!r} pairs in its "
+                         f"metadata_props but takes {width} inputs (input shape {shape}, P = {window}); "
+                         "expected 2P inputs")
     if "layout" in props and not props["layout"].replace(" ", "").startswith("lam_1,mu_1"):
-        raise ValueError(f"ONNX model {str(onnx_path)!r} declares input layout {props['layout']!r}; the FMU "
+        raise ValueError(f"ONNX model {str(onnx_path)!r} declares input layout {props['layout'][:80]!r}; the FMU "
                          f"feeds {LAYOUT!r}")
     min_pairs = min_window_pairs(props, window, onnx_path)
     if window > 512:
@@ -202,7 +212,7 @@ def _documentation(identifier: str, fmi_version: int, manifest: dict, model: Any
                    ) -> str:
     from optislip.cosim.build import variables_table_html
 
-    esc = html.escape
+    esc = escape.html_text  # every string from the model or its metadata is cleaned and escaped here
     env = manifest["envelope"]
     if env is None:
         env_text = ("No training ranges were given with the model, so only physical checks apply: "
@@ -214,7 +224,7 @@ def _documentation(identifier: str, fmi_version: int, manifest: dict, model: Any
     ts = manifest.get("training_summary") or {}
     prov_rows = [("ONNX file", f"resources/{ONNX_RESOURCE} (original name {manifest['onnx_source_name']})"),
                  ("ONNX SHA-256", manifest["onnx_sha256"]),
-                 ("network", "; ".join(program.summary())),
+                 ("network", "; ".join(program.summary(name=escape.safe_label))),
                  ("precision", f"{program.c_type} ({manifest['network']['parameters']} parameters)"),
                  ("optislip version", manifest["optislip_version"]),
                  ("manifest", f"resources/{MANIFEST_NAME}")]
@@ -334,20 +344,23 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
     if not identifier.isidentifier() or not identifier.isascii():
         raise ValueError(f"identifier = {identifier!r}: expected a C identifier (letters, digits, underscores)")
     onnx_path = Path(onnx_path)
-    if not onnx_path.is_file():
-        raise FileNotFoundError(f"ONNX model {str(onnx_path)!r} does not exist")
     out_path = Path(out_path) if out_path is not None else Path.cwd() / f"{identifier}.fmu"
     if out_path.suffix != ".fmu":
         raise ValueError(f"out_path = {str(out_path)!r}: expected a file name ending in .fmu")
 
-    _log(log, f"export: reading {onnx_path}")
-    program = codegen.lower_model(onnx_path)
-    meta = read_estimator_metadata(onnx_path, metadata_path)
-    props = {p.key: p.value for p in load_onnx_untrusted(onnx_path).metadata_props}  # "window", "layout", ...
+    _log(log, f"export: reading {escape.safe_label(str(onnx_path), 200)}")
+    # read once (size-capped), check once, lower once; the C, the SHA-256 and the FMU's copy of the model
+    # all come from these bytes, so a file changed during the export cannot slip in unchecked
+    data = read_onnx_bytes(onnx_path)
+    sha = hashlib.sha256(data).hexdigest()
+    proto = parse_onnx_untrusted(data, onnx_path.name)
+    source_name = escape.file_name_component(onnx_path.name)  # the only form the file name takes in the FMU
+    program = codegen.lower_model(proto, sha256=sha, source_name=source_name)
+    meta = read_estimator_metadata(onnx_path, metadata_path, onnx_sha256=sha)
+    props = {p.key: p.value for p in proto.metadata_props}  # "window", "layout", ...
     window, envelope, min_pairs = _window_and_envelope(program, meta, onnx_path, props)
     start_values = declared_start_values(props, onnx_path)
-    sha = _sha256(onnx_path)
-    network_h = codegen.generate_c(onnx_path, prefix="network")
+    network_h = codegen.emit_c(program, prefix="network")
     _log(log, f"export: {'; '.join(program.summary())}; P = {window}, {program.c_type}, "
               f"{program.n_parameters} parameters, envelope {'from metadata' if envelope else 'physical only'}")
 
@@ -355,12 +368,15 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
     model = build.load_model(model_dir)
     if start_values:
         model = build.with_start_values(model, start_values)   # checked here, before anything is built
+    config_h = estimator_config_h(window, envelope, min_pairs)
+    token = instantiation_token(sha, identifier, fmi_version, model, config_h)
     manifest = {
         "format": MANIFEST_FORMAT,
         "identifier": identifier,
         "fmi_version": f"{fmi_version}.0",
+        "instantiation_token": token,
         "onnx_file": f"resources/{ONNX_RESOURCE}",
-        "onnx_source_name": onnx_path.name,
+        "onnx_source_name": source_name,
         "onnx_sha256": sha,
         "window_pairs": window,
         "min_window_pairs": min_pairs,
@@ -371,27 +387,42 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
         "training_input_ranges": (meta or {}).get("training_input_ranges"),
         "envelope": envelope,
         "training_summary": _training_summary(meta),
-        "network": {"steps": program.summary(), "precision": program.c_type, "parameters": program.n_parameters,
-                    "opset": program.opset, "producer": program.producer, "generator": "optislip estimator.codegen"},
+        "network": {"steps": program.summary(name=escape.safe_label), "precision": program.c_type,
+                    "parameters": program.n_parameters, "opset": program.opset,
+                    "producer": escape.safe_label(program.producer), "generator": "optislip estimator.codegen"},
         "optislip_version": optislip_version(),
     }
     docs = {"index.html": _documentation(identifier, fmi_version, manifest, model, program)}
-    resources: dict[str, Any] = {ONNX_RESOURCE: onnx_path,
+    resources: dict[str, Any] = {ONNX_RESOURCE: data,
                                  MANIFEST_NAME: json.dumps(manifest, indent=2, allow_nan=False) + "\n"}
     if meta is not None:
         resources["model_metadata.json"] = json.dumps(meta, indent=2) + "\n"
-    annotation = (f'<Estimator onnxSha256="{sha}" windowPairs="{window}" minWindowPairs="{min_pairs}" inputWidth="{program.n_inputs}" '
-                  f'layout="lambda_1,mu_1,...,lambda_P,mu_P oldest first" precision="{program.c_type}" '
-                  f'manifest="resources/{MANIFEST_NAME}" optislipVersion="{html.escape(optislip_version())}"/>')
-    description = f"{model.description}. ONNX model {onnx_path.name}, SHA-256 {sha}, P = {window}" + (
+    attr = escape.xml_attribute
+    annotation = (f'<Estimator onnxSha256={attr(sha)} windowPairs="{int(window)}" minWindowPairs="{int(min_pairs)}" '
+                  f'inputWidth="{int(program.n_inputs)}" layout="lambda_1,mu_1,...,lambda_P,mu_P oldest first" '
+                  f'precision={attr(program.c_type)} manifest="resources/{MANIFEST_NAME}" '
+                  f'optislipVersion={attr(optislip_version())}/>')
+    description = f"{model.description}. ONNX model {source_name}, SHA-256 {sha}, P = {window}" + (
         f", estimates from {min_pairs} pairs on (partial windows padded with their oldest pair)." if min_pairs < window
         else ".")
     path = build.build_fmu(model_dir, out_path, fmi_version, identifier=identifier,
-                           generated_sources={"network.h": network_h,
-                                              "estimator_config.h": estimator_config_h(window, envelope, min_pairs)},
+                           generated_sources={"network.h": network_h, "estimator_config.h": config_h},
                            resources=resources, documentation=docs, annotations={"optislip": annotation},
-                           description=description, start_values=start_values, log=log)
+                           description=description, start_values=start_values, token=token, log=log)
     return path
+
+
+def instantiation_token(onnx_sha256: str, identifier: str, fmi_version: int, model: Any, config_h: str) -> str:
+    """The FMU's guid / instantiationToken: a UUID-shaped digest of the ONNX bytes' SHA-256 and the interface
+    (identifier, FMI version, the variable table with its start values, the estimator configuration), so the
+    same export is reproducible and different networks or interfaces never share a token (the token also
+    guards FMU states: a state saved by one network is refused by another)."""
+    table = [[v["name"], v["vr"], v["type"], v["causality"], v["variability"], v.get("start")]
+             for v in model.variables]
+    blob = json.dumps(["optislip-estimator-token/1", onnx_sha256, identifier, int(fmi_version), table, config_h],
+                      sort_keys=True, allow_nan=False)
+    h = hashlib.sha256(blob.encode()).hexdigest()
+    return f"{{{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:32]}}}"
 
 
 def build_project_estimators(out_dir: str | os.PathLike, fmi_versions: Iterable[int] = (2, 3), log: Log = print
@@ -440,7 +471,7 @@ def ensure_estimator_fmu(onnx_path: str | os.PathLike | None = None, fmi_version
         onnx_path = DEFAULT_MODEL
     onnx_path = Path(onnx_path)
     if not onnx_path.is_file():
-        raise FileNotFoundError(f"ONNX model {str(onnx_path)!r} does not exist")
+        raise OnnxFileNotFoundError(f"ONNX model {str(onnx_path)!r} does not exist or is not a file")
     h = hashlib.sha256()
     h.update(_generator_hash(fmi_version).encode())
     h.update(identifier.encode() + b"\0" + _sha256(onnx_path).encode())

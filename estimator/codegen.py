@@ -14,12 +14,26 @@ non-float type is refused with an error naming the node and its operator. Nodes 
 not depend on are dropped. ``validate_model`` returns the same findings as a list of readable problems
 instead of raising.
 
+The ONNX file is untrusted input (``optislip export`` builds FMUs other people load). Before anything is
+lowered the graph's structure is checked in one linear pass (at most :data:`MAX_NODES` nodes; every tensor
+name written once; every node input defined by an earlier node, an initializer or the graph input: no
+self-loops, cycles or dangling inputs; positive, bounded input dims), stored weights are counted from their
+declared dims before any array is built (:data:`MAX_PARAMETERS`), every activation is at most
+:data:`MAX_TENSOR_WIDTH` wide and the forward function's stack buffers together at most
+:data:`MAX_STACK_BYTES`. Every refusal names the node or tensor and the limit. No string from the model
+reaches the C code except through ``optislip.common.escape`` (comments hold only whitelisted labels; every C
+identifier is ours).
+
+The export path loads and checks a file once (``onnx_guard``), lowers it once (:func:`lower_model`) and
+prints C from the lowered program (:func:`emit_c`); :func:`generate_c` does both for other callers.
+
 Only ``onnx`` and ``numpy`` are imported (the estimator package never depends on the co-simulation side).
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Union
@@ -27,6 +41,8 @@ from typing import Union
 import numpy as np
 import onnx
 from onnx import numpy_helper
+
+from optislip.common import escape
 
 __all__ = [
     "SUPPORTED_OPS",
@@ -36,8 +52,25 @@ __all__ = [
     "lower_model",
     "validate_model",
     "generate_c",
+    "emit_c",
     "run_program",
+    "MAX_NODES",
+    "MAX_TENSOR_WIDTH",
+    "MAX_PARAMETERS",
+    "MAX_STACK_BYTES",
 ]
+
+#: Most nodes a graph may have (lowering and the generated C grow with it; a feature front-end plus an MLP
+#: needs a few dozen; the shipped model has 30).
+MAX_NODES = 1000
+#: Widest activation vector (elements at batch 1) any tensor may have; the shipped model's widest is 256.
+MAX_TENSOR_WIDTH = 16384
+#: Most stored numbers (initializers and Constant values, counted from their declared dims before any
+#: array is built; also the lowered program's weights + biases + constants). The shipped model has 148 315.
+MAX_PARAMETERS = 1 << 20
+#: Most bytes of stack the activation buffers of the forward function may take together (the FMU runs on
+#: the importer's thread, whose stack may be as small as 512 KiB-1 MiB; the shipped model needs ~3 KiB).
+MAX_STACK_BYTES = 256 * 1024
 
 #: Operators the code generator understands.
 SUPPORTED_OPS: tuple[str, ...] = (
@@ -119,6 +152,8 @@ class NetworkProgram:
     producer: str = ""
     tensor_sizes: list[int] = field(default_factory=list)  # elements of each tensor (batch 1), by id
     output_tensor: int = 0
+    sha256: str = ""  # of the serialized model the program was lowered from
+    source_name: str = ""  # the file name it was read from ("" for an in-memory model)
 
     @property
     def max_width(self) -> int:
@@ -150,20 +185,22 @@ class NetworkProgram:
             prev = s.dst
         return prev == self.output_tensor
 
-    def summary(self) -> list[str]:
-        """One human-readable line per step (a DAG's lines also name the tensors, ``t<id>``)."""
+    def summary(self, name=escape.safe_label) -> list[str]:
+        """One human-readable line per step (a DAG's lines also name the tensors, ``t<id>``); node names
+        pass through ``name`` (default: the whitelisted :func:`optislip.common.escape.safe_label`)."""
         chain = self.is_chain
         lines = []
         for s in self.steps:
+            label = name(s.node)
             if s.kind == "dense":
-                line = f"dense {s.n_in}->{s.n_out} ({s.node})"
+                line = f"dense {s.n_in}->{s.n_out} ({label})"
             elif s.kind == "binary":
-                line = f"{s.op} const[{s.const.size}] ({s.node})"
+                line = f"{s.op} const[{s.const.size}] ({label})"
             elif s.kind == "binary2":
                 shape = {"": "", "a": " (first operand broadcast)", "b": " (second operand broadcast)"}[s.bcast]
-                line = f"{s.op} [{s.n_out}]{shape} ({s.node})"
+                line = f"{s.op} [{s.n_out}]{shape} ({label})"
             else:
-                line = f"{s.kind} [{s.n_out}] ({s.node})"
+                line = f"{s.kind} [{s.n_out}] ({label})"
             if not chain:
                 line += f" {','.join(f't{v}' for v in s.inputs)}->t{s.dst}"
             lines.append(line)
@@ -174,28 +211,34 @@ class NetworkProgram:
 # Reading
 
 
-def _load(model: ModelLike) -> onnx.ModelProto:
-    if isinstance(model, onnx.ModelProto):
-        return model
-    if isinstance(model, (bytes, bytearray)):
-        return onnx.load_from_string(bytes(model))
-    path = Path(model)
-    if not path.is_file():
-        raise FileNotFoundError(f"ONNX model {str(path)!r} does not exist (expected a .onnx file)")
-    from optislip.estimator.onnx_guard import load_onnx_untrusted
+def _load(model: ModelLike) -> tuple[onnx.ModelProto, str, str]:
+    """(model, SHA-256 of its serialized bytes, source file name or ""): files and bytes go through the
+    untrusted-input guard (size, external data, tensor sizes, protobuf and NaN/Inf checks), read once."""
+    from optislip.estimator.onnx_guard import parse_onnx_untrusted, read_onnx_bytes
 
-    # untrusted input: size, external data, tensor sizes, protobuf and NaN/Inf checks before loading
-    return load_onnx_untrusted(path)
+    if isinstance(model, onnx.ModelProto):
+        return model, hashlib.sha256(model.SerializeToString()).hexdigest(), ""
+    if isinstance(model, (bytes, bytearray)):
+        data, name = bytes(model), ""
+    else:
+        data, name = read_onnx_bytes(model), Path(model).name
+    proto = parse_onnx_untrusted(data, name or "<in-memory model>")
+    return proto, hashlib.sha256(data).hexdigest(), name
+
+
+def _show(text: str, max_len: int = 80) -> str:
+    """A model string in an error message: repr (control characters escaped), capped."""
+    return repr(text if len(text) <= max_len else text[:max_len - 3] + "...")
 
 
 def _describe(node: onnx.NodeProto, index: int) -> str:
     if node.name:
-        name = repr(node.name)
+        name = _show(node.name)
     elif node.output:
-        name = f"#{index} (unnamed, output {node.output[0]!r})"
+        name = f"#{index} (unnamed, output {_show(node.output[0])})"
     else:
         name = f"#{index} (unnamed)"
-    return f"node {name!s} (operator {node.op_type})"
+    return f"node {name!s} (operator {_show(node.op_type, 40)[1:-1]})"
 
 
 def _shape_of(value_info: onnx.ValueInfoProto) -> tuple | None:
@@ -258,44 +301,130 @@ def _attrs(node: onnx.NodeProto) -> dict:
 # Lowering
 
 
-def lower_model(model: ModelLike) -> NetworkProgram:
-    """Lower an ONNX model to a :class:`NetworkProgram`; raise :class:`UnsupportedModelError` otherwise."""
-    program, problems = _lower(_load(model))
+def lower_model(model: ModelLike, *, sha256: str | None = None, source_name: str | None = None
+                ) -> NetworkProgram:
+    """Lower an ONNX model (a path, the file's bytes or a ``ModelProto`` already loaded and checked) to a
+    :class:`NetworkProgram`; raise :class:`UnsupportedModelError` listing every problem otherwise.
+
+    ``sha256`` / ``source_name``: recorded in the program (default: of the bytes / file read here).
+    """
+    proto, digest, name = _load(model)
+    program, problems = _lower(proto)
     if problems:
         raise UnsupportedModelError(problems)
     assert program is not None
-    return program
+    return replace(program, sha256=sha256 or digest, source_name=source_name if source_name is not None else name)
 
 
 def validate_model(model: ModelLike) -> list[str]:
     """All problems that keep the model from being turned into C code (an empty list: it can be)."""
     try:
-        proto = _load(model)
+        proto = _load(model)[0]
     except (OSError, ValueError) as exc:
         return [str(exc)]
     return _lower(proto)[1]
+
+
+def _graph_problems(graph: onnx.GraphProto, init_names: set[str]) -> list[str]:
+    """Structural problems, found in one linear pass before anything is lowered: too many nodes, a tensor
+    name written twice, a node input that no earlier node, initializer or graph input defines (its own
+    output: a self-loop; a later node's: a cycle or nodes out of order; nobody's: dangling)."""
+    if len(graph.node) > MAX_NODES:
+        return [f"the graph has {len(graph.node)} nodes, more than the limit of {MAX_NODES} "
+                "(estimator.codegen.MAX_NODES)"]
+    problems: list[str] = []
+    outs = [o.name for o in graph.output]
+    if len(set(outs)) != len(outs):
+        problems.append(f"duplicate graph output names {[_show(o) for o in outs]}")
+    written: dict[str, str] = {}
+    for t in graph.initializer:
+        if t.name in written:
+            problems.append(f"initializer {_show(t.name)} is defined twice")
+        written[t.name] = "an initializer"
+    for vi in graph.input:
+        if vi.name not in init_names:
+            if vi.name in written:
+                problems.append(f"graph input {_show(vi.name)} is defined twice")
+            written[vi.name] = "the graph input"
+    made_by: dict[str, int] = {}
+    for i, node in enumerate(graph.node):
+        for o in node.output:
+            if not o:
+                continue
+            if o in written or o in made_by:
+                first = written.get(o) or _describe(graph.node[made_by[o]], made_by[o])
+                problems.append(f"{_describe(node, i)} writes tensor {_show(o)}, which {first} already defines "
+                                "(every tensor name must be written once)")
+            else:
+                made_by[o] = i
+    for i, node in enumerate(graph.node):
+        for n in node.input:
+            if not n or n in written:
+                continue
+            j = made_by.get(n)
+            if j is None:
+                problems.append(f"{_describe(node, i)}: dangling input {_show(n)} (neither the graph input, "
+                                "an initializer nor the output of any node)")
+            elif j == i:
+                problems.append(f"{_describe(node, i)} reads its own output {_show(n)} (a self-loop)")
+            elif j > i:
+                problems.append(f"{_describe(node, i)} reads {_show(n)}, written by the later "
+                                f"{_describe(graph.node[j], j)}: a cycle, or nodes not in topological order")
+        if len(problems) >= 20:  # enough to act on; the message stays short for a huge hostile graph
+            problems.append("(further problems not listed)")
+            break
+    return problems
+
+
+def _stored_elements(graph: onnx.GraphProto) -> tuple[int, list[str]]:
+    """Numbers stored in initializers and Constant values, from their declared dims (no array built)."""
+    total, problems = 0, []
+    tensors = [(t, f"initializer {_show(t.name)}") for t in graph.initializer]
+    for i, node in enumerate(graph.node):
+        if node.op_type == "Constant":
+            tensors += [(a.t, _describe(node, i)) for a in node.attribute if a.HasField("t")]
+            total += sum(len(a.floats) + len(a.ints) for a in node.attribute)
+    for t, where in tensors:
+        n = 1
+        for d in t.dims:
+            n *= max(int(d), 0)
+        if n > MAX_PARAMETERS:
+            problems.append(f"{where} holds {n} numbers (dims {list(t.dims)}), more than the limit of "
+                            f"{MAX_PARAMETERS} (estimator.codegen.MAX_PARAMETERS)")
+        total += n
+    if total > MAX_PARAMETERS and not problems:
+        problems.append(f"the model stores {total} numbers in its initializers and constants, more than the "
+                        f"limit of {MAX_PARAMETERS} (estimator.codegen.MAX_PARAMETERS)")
+    return total, problems
 
 
 def _lower(model: onnx.ModelProto) -> tuple[NetworkProgram | None, list[str]]:
     graph = model.graph
     problems: list[str] = []
     init_names = {t.name for t in graph.initializer}
+    structural = _graph_problems(graph, init_names)
+    if structural:
+        return None, structural
+    stored_problems = _stored_elements(graph)[1]
+    if stored_problems:
+        return None, stored_problems
     inputs = [i for i in graph.input if i.name not in init_names]  # IR < 4 lists initializers as inputs
     if len(inputs) != 1:
         problems.append(f"the graph must have exactly one input, it has {len(inputs)}: "
-                        f"{[i.name for i in inputs]}")
+                        f"{[_show(i.name) for i in inputs[:10]]}")
     if len(graph.output) != 1:
         problems.append(f"the graph must have exactly one output, it has {len(graph.output)}: "
-                        f"{[o.name for o in graph.output]}")
+                        f"{[_show(o.name) for o in graph.output[:10]]}")
     for vi, role in [(v, "input") for v in inputs] + [(v, "output") for v in graph.output]:
         et = vi.type.tensor_type.elem_type
         if et not in _FLOAT_TYPES:
-            problems.append(f"graph {role} {vi.name!r} has element type "
-                            f"{onnx.TensorProto.DataType.Name(et) if et else 'unknown'}; "
+            tname = onnx.TensorProto.DataType.Name(et) if et in onnx.TensorProto.DataType.values() else \
+                (f"code {et}" if et else "unknown")
+            problems.append(f"graph {role} {_show(vi.name)} has element type {tname}; "
                             "expected FLOAT (float32) or DOUBLE (float64)")
     for i, node in enumerate(graph.node):
         if node.domain not in ("", "ai.onnx"):
-            problems.append(f"{_describe(node, i)} is in domain {node.domain!r}; only the default ONNX "
+            problems.append(f"{_describe(node, i)} is in domain {_show(node.domain)}; only the default ONNX "
                             "domain is supported")
         elif node.op_type not in SUPPORTED_OPS:
             problems.append(f"{_describe(node, i)} is not supported; supported operators: "
@@ -311,11 +440,21 @@ def _lower(model: onnx.ModelProto) -> tuple[NetworkProgram | None, list[str]]:
         return None, [f"graph input is {np.dtype(dtype).name} but output is {np.dtype(out_dtype).name}; "
                       "mixed precision is not supported"]
     in_shape = _shape_of(inputs[0])
+    in_name = _show(inputs[0].name)
     if in_shape is None or len(in_shape) == 0:
-        return None, [f"graph input {inputs[0].name!r} has no ranked shape; expected e.g. [batch, features]"]
+        return None, [f"graph input {in_name} has no ranked shape; expected e.g. [batch, features]"]
+    if len(in_shape) > 8:
+        return None, [f"graph input {in_name} has rank {len(in_shape)}; expected e.g. [batch, features]"]
     if in_shape.count("N") > 1:
-        return None, [f"graph input {inputs[0].name!r} has shape {list(in_shape)} with more than one "
+        return None, [f"graph input {in_name} has shape {list(in_shape)} with more than one "
                       "symbolic axis; only the batch axis may be symbolic"]
+    bad_dims = [d for d in in_shape if d != "N" and d <= 0]
+    if bad_dims:
+        return None, [f"graph input {in_name} has shape {list(in_shape)}: dimension {bad_dims[0]} is not "
+                      "positive (zero-width or negative dims are refused)"]
+    if _size(in_shape) > MAX_TENSOR_WIDTH:
+        return None, [f"graph input {in_name} has shape {list(in_shape)} ({_size(in_shape)} features), more "
+                      f"than the limit of {MAX_TENSOR_WIDTH} (estimator.codegen.MAX_TENSOR_WIDTH)"]
 
     opset = max([o.version for o in model.opset_import if o.domain in ("", "ai.onnx")] or [0])
     consts: dict[str, np.ndarray] = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
@@ -334,9 +473,14 @@ def _lower(model: onnx.ModelProto) -> tuple[NetworkProgram | None, list[str]]:
         where = _describe(node, i)
         try:
             _lower_node(node, where, consts, st, dtype, opset)
+            _check_width(node, st)
         except _NodeError as exc:
             # only a problem if the graph output depends on this node (checked below)
             failed[i] = f"{where}: {exc}"
+            poisoned.update(o for o in node.output if o)
+        except (ValueError, TypeError, IndexError, KeyError, AttributeError, ArithmeticError) as exc:
+            # a malformed attribute or operand the checks above did not anticipate: a refusal, not a crash
+            failed[i] = f"{where}: malformed node ({type(exc).__name__}: {str(exc)[:200]})"
             poisoned.update(o for o in node.output if o)
 
     out_name = graph.output[0].name
@@ -364,8 +508,45 @@ def _lower(model: onnx.ModelProto) -> tuple[NetworkProgram | None, list[str]]:
     for s in steps:
         for arr, what in ((s.weight, "weight"), (s.bias, "bias"), (s.const, "constant")):
             if arr is not None and not np.all(np.isfinite(arr)):
-                problems.append(f"node {s.node}: {what} holds NaN or Inf values")
+                problems.append(f"node {_show(s.node)}: {what} holds NaN or Inf values")
+        if s.kind == "leaky_relu" and not np.isfinite(s.alpha):
+            problems.append(f"node {_show(s.node)}: LeakyRelu alpha {s.alpha} is not finite")
+    problems += _limit_problems(program)
     return (None, problems) if problems else (program, [])
+
+
+def _check_width(node: onnx.NodeProto, st: "_Lowering") -> None:
+    """Every tensor a node writes is 1 .. MAX_TENSOR_WIDTH elements wide (at batch 1)."""
+    for o in node.output:
+        if o and o in st.dyn:
+            n = _size(st.dyn[o])
+            if n == 0:
+                raise _NodeError(f"output {_show(o)} has shape {list(st.dyn[o])}: zero width")
+            if n > MAX_TENSOR_WIDTH:
+                raise _NodeError(f"output {_show(o)} has shape {list(st.dyn[o])} ({n} elements), more than "
+                                 f"the limit of {MAX_TENSOR_WIDTH} (estimator.codegen.MAX_TENSOR_WIDTH)")
+
+
+def _stack_bytes(p: NetworkProgram) -> int:
+    """Bytes of stack one forward function takes for its buffers (+ one tile of accumulators)."""
+    is_double = p.dtype == np.float64
+    item = 8 if is_double else 4
+    return (sum(_buffers(p, _tile(is_double))[1]) + _tile(is_double)) * item
+
+
+def _limit_problems(p: NetworkProgram) -> list[str]:
+    """The lowered program's weights and stack use against MAX_PARAMETERS and MAX_STACK_BYTES."""
+    problems = []
+    if p.n_parameters > MAX_PARAMETERS:
+        problems.append(f"the network has {p.n_parameters} parameters, more than the limit of {MAX_PARAMETERS} "
+                        "(estimator.codegen.MAX_PARAMETERS)")
+    stack = _stack_bytes(p)
+    if stack > MAX_STACK_BYTES:
+        widest = max(p.steps, key=lambda s: s.n_out) if p.steps else None
+        at = f"; widest layer {_show(widest.node)} ({widest.n_out} wide)" if widest else ""
+        problems.append(f"the network's activation buffers need {stack} bytes of stack{at}, more than the limit "
+                        f"of {MAX_STACK_BYTES} bytes (estimator.codegen.MAX_STACK_BYTES)")
+    return problems
 
 
 @dataclass
@@ -661,6 +842,13 @@ def _fold(op, node, ins, consts, attrs, where) -> np.ndarray:
         return vals[0]
     if op in _ELEMENTWISE_BINARY:
         a, b = vals
+        try:
+            n = math.prod(np.broadcast_shapes(a.shape, b.shape))
+        except ValueError:
+            raise _NodeError(f"constants of shapes {list(a.shape)} and {list(b.shape)} do not broadcast") from None
+        if n > MAX_PARAMETERS:
+            raise _NodeError(f"folding constants of shapes {list(a.shape)} and {list(b.shape)} gives {n} numbers, "
+                             f"more than the limit of {MAX_PARAMETERS} (estimator.codegen.MAX_PARAMETERS)")
         return {"Add": np.add, "Sub": np.subtract, "Mul": np.multiply, "Div": np.divide}[op](a, b)
     if op == "Reshape":
         t = [int(v) for v in vals[1].reshape(-1)]
@@ -735,24 +923,36 @@ def _c_array(name: str, arr: np.ndarray, c_type: str, is_double: bool, per_line:
     return f"static const {c_type} {name}[{flat.size}] = {{\n    {body}\n}};\n"
 
 
-def generate_c(model: ModelLike, *, prefix: str = "network", source_name: str | None = None) -> str:
+def generate_c(model: ModelLike | NetworkProgram, *, prefix: str = "network", source_name: str | None = None
+               ) -> str:
     """C source text of ``<prefix>.h``: weights + ``void <prefix>_forward(const T *in, T *out)``.
 
-    T is ``float`` for float32 models and ``double`` for float64 models (typedef ``<prefix>_real_t``).
-    Macros: ``<PREFIX>_INPUTS``, ``<PREFIX>_OUTPUTS``, ``<PREFIX>_MAX_WIDTH``, ``<PREFIX>_IS_DOUBLE``,
-    ``<PREFIX>_SHA256`` (of the serialized model). The function uses fixed-size stack buffers (one
-    per tensor alive at the same time), no heap and no I/O; it includes only <math.h>.
+    ``model``: a path, bytes or ``ModelProto`` (loaded, checked and lowered once here) or a program
+    :func:`lower_model` returned. T is ``float`` for float32 models and ``double`` for float64 models
+    (typedef ``<prefix>_real_t``). Macros: ``<PREFIX>_INPUTS``, ``<PREFIX>_OUTPUTS``, ``<PREFIX>_MAX_WIDTH``,
+    ``<PREFIX>_IS_DOUBLE``, ``<PREFIX>_SHA256`` (of the serialized model). The function uses fixed-size stack
+    buffers (one per tensor alive at the same time, together at most :data:`MAX_STACK_BYTES`), no heap and no
+    I/O; it includes only <math.h>.
     """
-    if not prefix.isidentifier():
-        raise ValueError(f"prefix {prefix!r} is not a C identifier")
-    proto = _load(model)
-    program = lower_model(proto)
-    if isinstance(model, (str, Path)):
-        digest = hashlib.sha256(Path(model).read_bytes()).hexdigest()
-        source_name = source_name or Path(model).name
-    else:
-        digest = hashlib.sha256(proto.SerializeToString()).hexdigest()
-    return _emit(program, prefix, source_name or "<in-memory model>", digest)
+    escape.c_identifier(prefix)  # before any work: a bad prefix is the caller's error
+    program = model if isinstance(model, NetworkProgram) else lower_model(model)
+    return emit_c(program, prefix=prefix, source_name=source_name)
+
+
+def emit_c(program: NetworkProgram, *, prefix: str = "network", source_name: str | None = None) -> str:
+    """The C text of ``<prefix>.h`` for a lowered program (see :func:`generate_c`); no file is read.
+
+    ``prefix`` must be a C identifier (it names every generated symbol); ``source_name`` (default: the
+    program's) appears in a comment only as a whitelisted label. The program's limits are checked again
+    (a caller may have built or changed it).
+    """
+    escape.c_identifier(prefix, max_len=40)
+    problems = _limit_problems(program)
+    if problems:
+        raise UnsupportedModelError(problems)
+    name = source_name if source_name is not None else (program.source_name or "<in-memory model>")
+    digest = program.sha256 if all(c in "0123456789abcdef" for c in program.sha256) else ""
+    return _emit(program, prefix, name, digest or "unknown")
 
 
 def _dot_form(s: Step) -> bool:
@@ -780,13 +980,15 @@ def _emit(p: NetworkProgram, prefix: str, source_name: str, digest: str) -> str:
     ct = p.c_type
     is_double = ct == "double"
     tile = _tile(is_double)
-    safe_name = source_name.replace("*/", "* /")
+    # model text (file name, producer, node names) enters the C only as whitelisted comment labels
+    safe_name = escape.c_comment_text(source_name)
+    producer = escape.c_comment_text(p.producer or "unknown")
     buffers = _buffers(p, tile)
     out: list[str] = [
         f"/* {prefix}.h: generated by optislip estimator.codegen from {safe_name}; do not edit.\n"
-        f" * ONNX SHA-256 {digest}, opset {p.opset}, producer {p.producer or 'unknown'}.\n"
+        f" * ONNX SHA-256 {digest}, opset {int(p.opset)}, producer {producer}.\n"
         f" * {p.n_inputs} inputs -> {p.n_outputs} outputs, {ct} precision, {p.n_parameters} parameters.\n"
-        " * Steps:\n" + "".join(f" *   {line.replace('*/', '* /')}\n" for line in p.summary()) +
+        " * Steps:\n" + "".join(f" *   {line}\n" for line in p.summary(name=escape.c_comment_text)) +
         " * No heap allocation and no I/O: weights are static const, scratch buffers live on the stack.\n"
         " * Every sum is accumulated in input order (no reassociation), in the model's precision.\n"
         " */\n",
@@ -799,13 +1001,14 @@ def _emit(p: NetworkProgram, prefix: str, source_name: str, digest: str) -> str:
     for j, s in enumerate(p.steps):
         if s.kind == "dense":
             if _dot_form(s):
-                out.append(f"/* step {j}: dense {s.n_in}->{s.n_out} ({s.node}); weight laid out [out][in] */\n")
+                out.append(f"/* step {j}: dense {s.n_in}->{s.n_out} ({escape.c_comment_text(s.node)}); "
+                           "weight laid out [out][in] */\n")
                 out.append(_c_array(f"{prefix}_w{j}", s.weight.T, T, is_double))
                 if s.bias is not None:
                     out.append(_c_array(f"{prefix}_b{j}", s.bias, T, is_double))
             else:
                 nt = -(-s.n_out // tile)
-                out.append(f"/* step {j}: dense {s.n_in}->{s.n_out} ({s.node}); weight laid out "
+                out.append(f"/* step {j}: dense {s.n_in}->{s.n_out} ({escape.c_comment_text(s.node)}); weight laid out "
                            f"[{nt} tiles][{s.n_in} in][{tile} out], zero-padded */\n")
                 out.append(_c_array(f"{prefix}_w{j}", _packed(s.weight, tile), T, is_double))
                 bias = np.zeros(nt * tile, dtype=s.weight.dtype)
@@ -814,7 +1017,7 @@ def _emit(p: NetworkProgram, prefix: str, source_name: str, digest: str) -> str:
                 out.append(_c_array(f"{prefix}_b{j}", bias, T, is_double))
         elif s.kind == "binary":
             if not np.all(s.const == s.const[0]):
-                out.append(f"/* step {j}: {s.op} with a constant vector ({s.node}) */\n")
+                out.append(f"/* step {j}: {s.op} with a constant vector ({escape.c_comment_text(s.node)}) */\n")
                 out.append(_c_array(f"{prefix}_c{j}", s.const, T, is_double))
     out.append("\n")
     # Two versions of the same function: a portable one (plain C, auto-vectorised) and, on x86-64 with
@@ -897,7 +1100,7 @@ def _forward_body(p: NetworkProgram, prefix: str, buffers: tuple[dict[int, int],
     out.append(f"    for (i = 0; i < {p.n_inputs}; ++i) buf0[i] = in[i];\n")
     out.append("    (void)k; (void)j;\n")
     for j, s in enumerate(p.steps):
-        out.append(f"    /* step {j}: {s.kind}{' ' + s.op if s.op else ''} ({s.node.replace('*/', '* /')}) */\n")
+        out.append(f"    /* step {j}: {s.kind}{' ' + s.op if s.op else ''} ({escape.c_comment_text(s.node)}) */\n")
         n = s.n_out
         x, y = f"buf{buf[s.src]}", f"buf{buf[s.dst]}"
         if s.kind == "dense":

@@ -129,48 +129,101 @@ def _check_tensor(t, where: str, max_elements: int, problems: list[str]) -> int:
     return n
 
 
+class OnnxFileError(ValueError):
+    """An ONNX file that cannot be used: unreadable, not a regular file, too large, malformed or unsafe.
+    The message names the file and every problem found."""
+
+
+class OnnxFileNotFoundError(OnnxFileError, FileNotFoundError):
+    """The ONNX path does not exist (a ValueError like every refusal, and a FileNotFoundError)."""
+
+
+def read_onnx_bytes(path: str | os.PathLike, max_bytes: int = DEFAULT_MAX_BYTES) -> bytes:
+    """The bytes of the ONNX file ``path``, read once, at most ``max_bytes`` (checked with ``stat`` before
+    reading and again while reading). Raises :class:`OnnxFileNotFoundError` for a missing path and
+    :class:`OnnxFileError` for a directory, a special file (FIFO, device), an empty or too large file."""
+    data, problem = _read(Path(path), max_bytes)
+    if problem:
+        if not Path(path).exists() and not Path(path).is_symlink():
+            raise OnnxFileNotFoundError(f"ONNX model {str(path)!r} does not exist (expected a .onnx file)")
+        raise OnnxFileError(f"refusing ONNX model {str(path)!r}: {problem}")
+    return data
+
+
+def _read(path: Path, max_bytes: int) -> tuple[bytes, str]:
+    """(bytes, "") or (b"", the problem)."""
+    try:
+        st = path.stat()
+    except OSError as exc:
+        return b"", f"{path}: cannot be read ({exc.strerror or exc})"
+    if not stat.S_ISREG(st.st_mode):
+        kind = "a directory" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+        return b"", f"{path}: {kind}, expected an ONNX file"
+    if st.st_size > max_bytes:
+        return b"", f"{path}: {st.st_size} bytes, more than the limit of {max_bytes} bytes"
+    if st.st_size == 0:
+        return b"", f"{path}: empty file, not an ONNX model"
+    try:
+        # O_NONBLOCK: a file swapped for a FIFO after the stat cannot block the open
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+        with os.fdopen(fd, "rb") as fh:
+            if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
+                return b"", f"{path}: not a regular file, expected an ONNX file"
+            data = fh.read(min(st.st_size, max_bytes) + 1)  # never a buffer larger than the file
+    except OSError as exc:
+        return b"", f"{path}: cannot be read ({exc.strerror or exc})"
+    if len(data) > max_bytes:  # the file grew between stat and read
+        return b"", f"{path}: more than the limit of {max_bytes} bytes"
+    if len(data) != st.st_size:
+        return b"", f"{path}: the file changed while it was read"
+    return data, ""
+
+
 def check_onnx_file(path: str | os.PathLike, max_bytes: int = DEFAULT_MAX_BYTES,
                     max_tensor_elements: int = DEFAULT_MAX_TENSOR_ELEMENTS,
                     max_total_elements: int = DEFAULT_MAX_TOTAL_ELEMENTS) -> list[str]:
     """The problems that make ``path`` unsafe to load (empty list: none). Never raises for a bad file."""
-    return _inspect(path, max_bytes, max_tensor_elements, max_total_elements)[1]
+    data, problem = _read(Path(path), max_bytes)
+    if problem:
+        return [problem]
+    return _parse(data, Path(path).name, max_tensor_elements, max_total_elements)[1]
 
 
-def _inspect(path: str | os.PathLike, max_bytes: int, max_tensor_elements: int, max_total_elements: int
-             ) -> tuple[object | None, list[str]]:
-    """(the parsed model or None, problems): the file is read and parsed once."""
-    problems: list[str] = []
-    path = Path(path)
-    try:
-        st = path.stat()
-    except OSError as exc:
-        return None, [f"{path}: cannot be read ({exc.strerror or exc})"]
-    if not stat.S_ISREG(st.st_mode):
-        return None, [f"{path}: not a regular file"]
-    if st.st_size > max_bytes:
-        return None, [f"{path}: {st.st_size} bytes, more than the limit of {max_bytes} bytes"]
-    if st.st_size == 0:
-        return None, [f"{path}: empty file, not an ONNX model"]
-    with open(path, "rb") as fh:
-        data = fh.read(min(st.st_size, max_bytes) + 1)  # never a buffer larger than the file
-    if len(data) > max_bytes:  # the file grew between stat and read
-        return None, [f"{path}: more than the limit of {max_bytes} bytes"]
+def _parse(data: bytes, name: str, max_tensor_elements: int, max_total_elements: int
+           ) -> tuple[object | None, list[str]]:
+    """(the parsed model or None, problems) of the bytes of an ONNX file called ``name``."""
     import onnx
     from google.protobuf.message import DecodeError
 
+    problems: list[str] = []
     model = onnx.ModelProto()
     try:
         model.ParseFromString(data)
     except (DecodeError, RecursionError, ValueError) as exc:
-        return None, [f"{path}: malformed ONNX protobuf ({type(exc).__name__}: {exc})"]
+        return None, [f"{name}: malformed ONNX protobuf ({type(exc).__name__}: {str(exc)[:200]}), not an ONNX model"]
     if not model.HasField("graph"):
-        return None, [f"{path}: the protobuf has no graph: not an ONNX model"]
+        return None, [f"{name}: the protobuf has no graph: not an ONNX model"]
     total = 0
     for t, where in _tensors(model.graph, ""):
-        total += _check_tensor(t, f"{path.name}: {where}", max_tensor_elements, problems)
+        total += _check_tensor(t, f"{name}: {where}", max_tensor_elements, problems)
     if total > max_total_elements:
-        problems.append(f"{path.name}: {total} tensor elements in all, more than the limit of {max_total_elements}")
+        problems.append(f"{name}: {total} tensor elements in all, more than the limit of {max_total_elements}")
     return model, problems
+
+
+def parse_onnx_untrusted(data: bytes, name: str = "<in-memory model>",
+                         max_tensor_elements: int = DEFAULT_MAX_TENSOR_ELEMENTS,
+                         max_total_elements: int = DEFAULT_MAX_TOTAL_ELEMENTS, *,
+                         max_bytes: int = DEFAULT_MAX_BYTES):
+    """The ``onnx.ModelProto`` of the bytes ``data`` (an ONNX file called ``name``), after the checks of
+    :func:`check_onnx_file`; :class:`OnnxFileError` listing every problem otherwise."""
+    if len(data) > max_bytes:
+        raise OnnxFileError(f"refusing ONNX model {name!r}: {len(data)} bytes, more than the limit of "
+                            f"{max_bytes} bytes")
+    model, problems = _parse(bytes(data), name, max_tensor_elements, max_total_elements)
+    if problems or model is None:
+        raise OnnxFileError(f"refusing ONNX model {name!r}: " + "; ".join(problems or ["unreadable"]))
+    return model
 
 
 def load_onnx_untrusted(path: str | os.PathLike, max_bytes: int = DEFAULT_MAX_BYTES,
@@ -178,17 +231,18 @@ def load_onnx_untrusted(path: str | os.PathLike, max_bytes: int = DEFAULT_MAX_BY
                         max_total_elements: int = DEFAULT_MAX_TOTAL_ELEMENTS):
     """The model in ``path`` as an ``onnx.ModelProto``, after :func:`check_onnx_file` found no problem.
 
-    Raises ``FileNotFoundError`` for a missing file, ``ValueError`` listing every problem otherwise.
-    External data is never loaded (it is refused).
+    Raises :class:`OnnxFileNotFoundError` (a ``FileNotFoundError``) for a missing file,
+    :class:`OnnxFileError` (a ``ValueError``) listing every problem otherwise. External data is never
+    loaded (it is refused). The file is read once.
     """
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"ONNX model {str(path)!r} does not exist")
-    model, problems = _inspect(path, max_bytes, max_tensor_elements, max_total_elements)
-    if problems or model is None:
-        raise ValueError(f"refusing ONNX model {str(path)!r}: " + "; ".join(problems or ["unreadable"]))
-    return model
+    data = read_onnx_bytes(path, max_bytes)
+    try:
+        return parse_onnx_untrusted(data, Path(path).name, max_tensor_elements, max_total_elements,
+                                    max_bytes=max_bytes)
+    except OnnxFileError as exc:  # name the path as given, not only the file name
+        raise OnnxFileError(str(exc).replace(repr(Path(path).name), repr(str(path)), 1)) from None
 
 
-__all__ = ["check_onnx_file", "load_onnx_untrusted", "DEFAULT_MAX_BYTES", "DEFAULT_MAX_TENSOR_ELEMENTS",
+__all__ = ["check_onnx_file", "load_onnx_untrusted", "read_onnx_bytes", "parse_onnx_untrusted", "OnnxFileError",
+           "OnnxFileNotFoundError", "DEFAULT_MAX_BYTES", "DEFAULT_MAX_TENSOR_ELEMENTS",
            "DEFAULT_MAX_TOTAL_ELEMENTS"]
