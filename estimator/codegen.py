@@ -379,7 +379,11 @@ def _graph_problems(graph: onnx.GraphProto, init_names: set[str]) -> list[str]:
 def _stored_elements(graph: onnx.GraphProto) -> tuple[int, list[str]]:
     """Numbers stored in initializers and Constant values, from their declared dims (no array built)."""
     total, problems = 0, []
-    tensors = [(t, f"initializer {_show(t.name)}") for t in graph.initializer]
+    users: dict[str, str] = {}  # initializer name -> the first node that reads it (the "layer")
+    for i, node in enumerate(graph.node):
+        for n in node.input:
+            users.setdefault(n, f" (read by {_describe(node, i)})")
+    tensors = [(t, f"initializer {_show(t.name)}{users.get(t.name, '')}") for t in graph.initializer]
     for i, node in enumerate(graph.node):
         if node.op_type == "Constant":
             tensors += [(a.t, _describe(node, i)) for a in node.attribute if a.HasField("t")]

@@ -74,22 +74,23 @@ def sha256_file(path: str | Path) -> str:
 
 def input_width(path: str | Path) -> int:
     """The fixed input width (2P) of an estimator ONNX file; ``ValueError`` if it is not ``[N, width]``."""
-    import onnx
+    from optislip.estimator.onnx_guard import load_onnx_untrusted
 
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"ONNX model {str(path)!r} does not exist")
-    try:
-        model = onnx.load(str(path), load_external_data=False)
-    except Exception as exc:  # onnx raises DecodeError and others for garbage files
-        raise ValueError(f"{str(path)!r} is not a readable ONNX model: {exc}") from None
+    # untrusted input: size cap, no external data, protobuf checked (OnnxFileError / OnnxFileNotFoundError)
+    return _input_width_of(load_onnx_untrusted(path), path)
+
+
+def _input_width_of(model: "onnx.ModelProto", path: str | Path) -> int:  # noqa: F821
     inputs = [i for i in model.graph.input if i.name not in {t.name for t in model.graph.initializer}]
+    """The fixed input width of a loaded model (``path`` only names it in messages)."""
     if len(inputs) != 1:
-        raise ValueError(f"ONNX model {str(path)!r} must have exactly one input, got {[i.name for i in inputs]}")
+        raise ValueError(f"ONNX model {str(path)!r} must have exactly one input, got "
+                         f"{[i.name[:40] for i in inputs[:10]]}")
     dims = inputs[0].type.tensor_type.shape.dim
-    if len(dims) != 2 or not dims[1].HasField("dim_value"):
-        raise ValueError(f"ONNX model {str(path)!r}: input {inputs[0].name!r} must have shape [N, 2P] "
-                         f"with a fixed width, got {len(dims)} dimensions")
+    if len(dims) != 2 or not dims[1].HasField("dim_value") or dims[1].dim_value <= 0:
+        raise ValueError(f"ONNX model {str(path)!r}: input {inputs[0].name[:40]!r} must have shape [N, 2P] "
+                         f"with a fixed positive width, got {len(dims)} dimensions")
     return int(dims[1].dim_value)
 
 
@@ -149,15 +150,19 @@ class OnnxSlipModel:
     def __init__(self, path: str | Path):
         import onnxruntime as ort
 
+        from optislip.estimator.onnx_guard import read_onnx_bytes, parse_onnx_untrusted
+
         self.path = Path(path)
-        self.width = input_width(self.path)
+        data = read_onnx_bytes(self.path)  # read once; the session is built from these checked bytes, so
+        proto = parse_onnx_untrusted(data, self.path.name)  # onnxruntime never resolves external data paths
+        self.width = _input_width_of(proto, self.path)
         if self.width % 2:
             raise ValueError(f"ONNX model {str(self.path)!r} has odd input width {self.width}; expected 2P")
         self.window = self.width // 2
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = 1
         opts.inter_op_num_threads = 1
-        self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
+        self.session = ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
         self.input_name = self.session.get_inputs()[0].name
         props = self.session.get_modelmeta().custom_metadata_map
         self.min_window_pairs = min_window_pairs(props, self.window, self.path)
