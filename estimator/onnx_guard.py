@@ -200,7 +200,8 @@ def _parse(data: bytes, name: str, max_tensor_elements: int, max_total_elements:
     try:
         model.ParseFromString(data)
     except (DecodeError, RecursionError, ValueError) as exc:
-        return None, [f"{name}: malformed ONNX protobuf ({type(exc).__name__}: {str(exc)[:200]}), not an ONNX model"]
+        return None, [f"{name}: not a readable ONNX model (malformed protobuf; {type(exc).__name__}: "
+                      f"{str(exc)[:200]})"]
     if not model.HasField("graph"):
         return None, [f"{name}: the protobuf has no graph: not an ONNX model"]
     total = 0
