@@ -111,7 +111,7 @@ def min_window_pairs(props: dict[str, str], window: int, path: str | Path = "<mo
         return window
     raw = str(props["min_window_pairs"]).strip()
     if not (raw.isdigit() and 1 <= int(raw) <= window):
-        raise ValueError(f"ONNX model {str(path)!r} declares min_window_pairs = {raw!r}; expected an integer "
+        raise ValueError(f"ONNX model {str(path)!r} declares min_window_pairs = {raw[:40]!r}; expected an integer "
                          f"in 1 .. P = {window}")
     return int(raw)
 
@@ -124,13 +124,20 @@ def declared_start_values(props: dict[str, str], path: str | Path = "<model>") -
     """FMU parameter defaults the model declares, metadata props ``fmu_start.<parameter> = value`` (e.g.
     ``fmu_start.min_speed = 5.0``: the speed down to which it was validated); names are checked against the
     estimator's variable table when an FMU is built."""
+    import re
+
     out = {}
     for key, value in props.items():
         if key.startswith(START_PREFIX):
+            name = key[len(START_PREFIX):]
+            if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]{0,63}", name):
+                raise ValueError(f"ONNX model {str(path)!r} declares {key[:80]!r}; expected {START_PREFIX}<parameter "
+                                 "name> (a plain identifier)")
             try:
-                out[key[len(START_PREFIX):]] = float(value)
+                out[name] = float(value)
             except ValueError:
-                raise ValueError(f"ONNX model {str(path)!r} declares {key} = {value!r}; expected a number") from None
+                raise ValueError(f"ONNX model {str(path)!r} declares {key} = {value[:40]!r}; expected a "
+                                 "number") from None
     return out
 
 
