@@ -348,12 +348,12 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
     if out_path.suffix != ".fmu":
         raise ValueError(f"out_path = {str(out_path)!r}: expected a file name ending in .fmu")
 
-    _log(log, f"export: reading {escape.safe_label(str(onnx_path), 200)}")
+    _log(log, f"export: reading {str(onnx_path)[:300]!r}")
     # read once (size-capped), check once, lower once; the C, the SHA-256 and the FMU's copy of the model
     # all come from these bytes, so a file changed during the export cannot slip in unchecked
     data = read_onnx_bytes(onnx_path)
     sha = hashlib.sha256(data).hexdigest()
-    proto = parse_onnx_untrusted(data, onnx_path.name)
+    proto = parse_onnx_untrusted(data, str(onnx_path))
     source_name = escape.file_name_component(onnx_path.name)  # the only form the file name takes in the FMU
     program = codegen.lower_model(proto, sha256=sha, source_name=source_name)
     meta = read_estimator_metadata(onnx_path, metadata_path, onnx_sha256=sha)

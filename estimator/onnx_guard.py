@@ -46,23 +46,23 @@ _TYPED_FIELD = {1: "float_data", 11: "double_data", 6: "int32_data", 7: "int64_d
 def _tensors(graph, where: str) -> Iterator[tuple[object, str]]:
     """Every TensorProto of ``graph`` and its subgraphs, with a description of where it is."""
     for t in graph.initializer:
-        yield t, f"{where}initializer {t.name!r}"
+        yield t, f"{where}initializer {t.name[:80]!r}"
     for sp in graph.sparse_initializer:
-        yield sp.values, f"{where}sparse initializer {sp.values.name!r} (values)"
-        yield sp.indices, f"{where}sparse initializer {sp.values.name!r} (indices)"
+        yield sp.values, f"{where}sparse initializer {sp.values.name[:80]!r} (values)"
+        yield sp.indices, f"{where}sparse initializer {sp.values.name[:80]!r} (indices)"
     for i, node in enumerate(graph.node):
-        label = f"{where}node {i} ({node.op_type} {node.name!r})"
+        label = f"{where}node {i} ({node.op_type[:40]} {node.name[:80]!r})"
         for a in node.attribute:
             if a.HasField("t"):
-                yield a.t, f"{label} attribute {a.name!r}"
+                yield a.t, f"{label} attribute {a.name[:40]!r}"
             for j, t in enumerate(a.tensors):
-                yield t, f"{label} attribute {a.name!r}[{j}]"
+                yield t, f"{label} attribute {a.name[:40]!r}[{j}]"
             if a.HasField("sparse_tensor"):
-                yield a.sparse_tensor.values, f"{label} attribute {a.name!r} (sparse values)"
+                yield a.sparse_tensor.values, f"{label} attribute {a.name[:40]!r} (sparse values)"
             if a.HasField("g"):
-                yield from _tensors(a.g, f"{label} subgraph {a.name!r}: ")
+                yield from _tensors(a.g, f"{label} subgraph {a.name[:40]!r}: ")
             for j, g in enumerate(a.graphs):
-                yield from _tensors(g, f"{label} subgraph {a.name!r}[{j}]: ")
+                yield from _tensors(g, f"{label} subgraph {a.name[:40]!r}[{j}]: ")
 
 
 def _outside(location: str) -> bool:
@@ -86,10 +86,10 @@ def _check_tensor(t, where: str, max_elements: int, problems: list[str]) -> int:
     if external:
         loc = next((e.value for e in t.external_data if e.key == "location"), "")
         if _outside(loc):
-            problems.append(f"{where}: external data location {loc!r} points outside the model's folder "
+            problems.append(f"{where}: external data location {loc[:200]!r} points outside the model's folder "
                             "(absolute path or '..'); external data is refused")
         else:
-            problems.append(f"{where}: external data (location {loc!r}) is refused: the model must be "
+            problems.append(f"{where}: external data (location {loc[:200]!r}) is refused: the model must be "
                             "self-contained")
         return n
     dtype = _RAW_DTYPES.get(t.data_type)
@@ -209,6 +209,8 @@ def _parse(data: bytes, name: str, max_tensor_elements: int, max_total_elements:
         total += _check_tensor(t, f"{name}: {where}", max_tensor_elements, problems)
     if total > max_total_elements:
         problems.append(f"{name}: {total} tensor elements in all, more than the limit of {max_total_elements}")
+    if len(problems) > 20:  # a hostile file can hold a million bad tensors: keep the message readable
+        problems[20:] = [f"{name}: ... and {len(problems) - 20} more problems"]
     return model, problems
 
 
