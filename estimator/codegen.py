@@ -211,13 +211,14 @@ class NetworkProgram:
 # Reading
 
 
-def _load(model: ModelLike) -> tuple[onnx.ModelProto, str, str]:
+def _load(model: ModelLike, digest: bool = True) -> tuple[onnx.ModelProto, str, str]:
     """(model, SHA-256 of its serialized bytes, source file name or ""): files and bytes go through the
-    untrusted-input guard (size, external data, tensor sizes, protobuf and NaN/Inf checks), read once."""
+    untrusted-input guard (size, external data, tensor sizes, protobuf and NaN/Inf checks), read once.
+    ``digest`` False: a ``ModelProto`` is not serialized again to hash it (the caller knows its hash)."""
     from optislip.estimator.onnx_guard import parse_onnx_untrusted, read_onnx_bytes
 
     if isinstance(model, onnx.ModelProto):
-        return model, hashlib.sha256(model.SerializeToString()).hexdigest(), ""
+        return model, hashlib.sha256(model.SerializeToString()).hexdigest() if digest else "", ""
     if isinstance(model, (bytes, bytearray)):
         data, name = bytes(model), ""
     else:
@@ -308,7 +309,7 @@ def lower_model(model: ModelLike, *, sha256: str | None = None, source_name: str
 
     ``sha256`` / ``source_name``: recorded in the program (default: of the bytes / file read here).
     """
-    proto, digest, name = _load(model)
+    proto, digest, name = _load(model, digest=sha256 is None)
     program, problems = _lower(proto)
     if problems:
         raise UnsupportedModelError(problems)
@@ -319,7 +320,7 @@ def lower_model(model: ModelLike, *, sha256: str | None = None, source_name: str
 def validate_model(model: ModelLike) -> list[str]:
     """All problems that keep the model from being turned into C code (an empty list: it can be)."""
     try:
-        proto = _load(model)[0]
+        proto = _load(model, digest=False)[0]
     except (OSError, ValueError) as exc:
         return [str(exc)]
     return _lower(proto)[1]
