@@ -7,6 +7,11 @@ ONNX file itself and a manifest (ONNX SHA-256, P and input layout, training inpu
 summary, optislip version) in ``resources/``, the SHA-256 also in the model description, and an
 integrator's guide in ``documentation/index.html``.
 
+The ONNX file is untrusted: it is read once (``onnx_guard.read_onnx_bytes``, size-capped), checked once,
+lowered once; the C, the SHA-256 and the FMU's copy of the model all come from those bytes. Strings from the
+model reach C, XML and HTML only through ``optislip.common.escape``. The guid / instantiationToken is
+:func:`instantiation_token` of the ONNX SHA-256 and the interface, so different networks never share one.
+
 :func:`build_project_estimators` is what ``optislip build`` (``cosim.build.build_all``) calls: it exports the
 shipped model (``models.DEFAULT_MODEL``) as ``slip_estimator.fmu``. :func:`ensure_estimator_fmu` gives a
 cached build for any ONNX file (``cosim.build.ensure_fmus`` uses the same route for the shipped model).
