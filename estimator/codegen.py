@@ -60,6 +60,8 @@ __all__ = [
     "MAX_STACK_BYTES",
 ]
 
+_MAX_LISTED = 20  # structural problems listed in one message
+
 #: Most nodes a graph may have (lowering and the generated C grow with it; a feature front-end plus an MLP
 #: needs a few dozen; the shipped model has 30).
 MAX_NODES = 1000
@@ -94,7 +96,9 @@ class UnsupportedModelError(ValueError):
 
     def __init__(self, problems: list[str]):
         self.problems = list(problems)
-        super().__init__("unsupported ONNX model:\n  - " + "\n  - ".join(self.problems))
+        shown = self.problems[:_MAX_LISTED] + (
+            [f"... and {len(self.problems) - _MAX_LISTED} more"] if len(self.problems) > _MAX_LISTED else [])
+        super().__init__("unsupported ONNX model:\n  - " + "\n  - ".join(shown))
 
 
 class _NodeError(Exception):
@@ -350,7 +354,7 @@ def _graph_problems(graph: onnx.GraphProto, init_names: set[str]) -> list[str]:
     made_by: dict[str, int] = {}
     for i, node in enumerate(graph.node):
         for o in node.output:
-            if not o:
+            if not o or len(problems) > _MAX_LISTED:
                 continue
             if o in written or o in made_by:
                 first = written.get(o) or _describe(graph.node[made_by[o]], made_by[o])
@@ -360,7 +364,7 @@ def _graph_problems(graph: onnx.GraphProto, init_names: set[str]) -> list[str]:
                 made_by[o] = i
     for i, node in enumerate(graph.node):
         for n in node.input:
-            if not n or n in written:
+            if not n or n in written or len(problems) > _MAX_LISTED:
                 continue
             j = made_by.get(n)
             if j is None:
@@ -371,9 +375,8 @@ def _graph_problems(graph: onnx.GraphProto, init_names: set[str]) -> list[str]:
             elif j > i:
                 problems.append(f"{_describe(node, i)} reads {_show(n)}, written by the later "
                                 f"{_describe(graph.node[j], j)}: a cycle, or nodes not in topological order")
-        if len(problems) >= 20:  # enough to act on; the message stays short for a huge hostile graph
-            problems.append("(further problems not listed)")
-            break
+    if len(problems) > _MAX_LISTED:  # enough to act on; the message stays short for a huge hostile graph
+        problems[_MAX_LISTED:] = ["(further problems not listed)"]
     return problems
 
 
@@ -951,7 +954,7 @@ def emit_c(program: NetworkProgram, *, prefix: str = "network", source_name: str
     program's) appears in a comment only as a whitelisted label. The program's limits are checked again
     (a caller may have built or changed it).
     """
-    escape.c_identifier(prefix, max_len=40)
+    escape.c_identifier(prefix)
     problems = _limit_problems(program)
     if problems:
         raise UnsupportedModelError(problems)

@@ -196,7 +196,7 @@ def test_hostile_text_in_every_field_exports_a_clean_fmu(payload, tmp_path, clea
         for bad in ("optislip_pwn", "fopen(\"" + str(marker)):
             assert bad not in src, (name, bad)
     root = ET.fromstring(md)  # (c) the XML parses ...
-    assert root.get("description").startswith("Optimal-slip") or root.get("description")
+    assert "ONNX model evil.onnx, SHA-256" in root.get("description")
     assert "<script" not in md.decode().lower()
     parser = _Tags()
     parser.feed(doc)
