@@ -12,6 +12,7 @@ helpers :func:`load_model`, :func:`generate_variables_h`, :func:`generate_model_
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import html
 import importlib
@@ -27,7 +28,6 @@ import tomllib
 import zipfile
 from collections.abc import Callable, Iterable, Mapping
 from concurrent.futures import ThreadPoolExecutor
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from xml.sax.saxutils import quoteattr

@@ -338,8 +338,11 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
             it gives the training input ranges (the validity envelope) and the provenance.
 
     Raises ``codegen.UnsupportedModelError`` (naming node and operator) for graphs the generator cannot lower
-    (operators outside ``codegen.SUPPORTED_OPS``, computed weights, unsupported broadcasts),
-    ``ValueError`` for a wrong input width or metadata that contradicts the model.
+    (operators outside ``codegen.SUPPORTED_OPS``, computed weights, unsupported broadcasts, malformed graphs,
+    sizes above the ``codegen.MAX_*`` limits), ``onnx_guard.OnnxFileError`` for a path that is not a readable,
+    safe ONNX file (``OnnxFileNotFoundError``, also a ``FileNotFoundError``, when it is missing), ``ValueError``
+    for a wrong input shape or metadata that contradicts the model. All are ``ValueError``s; nothing is
+    compiled for a refused model.
     """
     from optislip.cosim import build
 
