@@ -29,7 +29,7 @@ from typing import Any, Callable, Iterable, Mapping
 
 from optislip.common import escape
 from optislip.estimator import codegen
-from optislip.estimator.onnx_guard import OnnxFileNotFoundError, parse_onnx_untrusted, read_onnx_bytes
+from optislip.estimator.onnx_guard import parse_onnx_untrusted, read_onnx_bytes
 from optislip.estimator.onnx_model import declared_start_values, min_window_pairs
 
 Log = Callable[[str], None] | None
@@ -325,7 +325,8 @@ also across processes.</p>
 
 def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLike | None = None,
                          fmi_version: int = 2, identifier: str | None = "slip_estimator", log: Log = print,
-                         *, metadata_path: str | os.PathLike | None = None) -> Path:
+                         *, metadata_path: str | os.PathLike | None = None, onnx_bytes: bytes | None = None
+                         ) -> Path:
     """Export an MLP-shaped ONNX model as a self-contained estimator FMU; return the FMU path.
 
     Parameters:
@@ -336,6 +337,8 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
         log: progress lines (None: silent).
         metadata_path: the training metadata JSON (default: ``<onnx name>.json`` beside the model, if any);
             it gives the training input ranges (the validity envelope) and the provenance.
+        onnx_bytes: the content of ``onnx_path`` when the caller has read it already (the file is then not
+            read again; the bytes are checked like the file's).
 
     Raises ``codegen.UnsupportedModelError`` (naming node and operator) for graphs the generator cannot lower
     (operators outside ``codegen.SUPPORTED_OPS``, computed weights, unsupported broadcasts, malformed graphs,
@@ -359,7 +362,7 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
     _log(log, f"export: reading {str(onnx_path)[:300]!r}")
     # read once (size-capped), check once, lower once; the C, the SHA-256 and the FMU's copy of the model
     # all come from these bytes, so a file changed during the export cannot slip in unchecked
-    data = read_onnx_bytes(onnx_path)
+    data = bytes(onnx_bytes) if onnx_bytes is not None else read_onnx_bytes(onnx_path)
     sha = hashlib.sha256(data).hexdigest()
     proto = parse_onnx_untrusted(data, str(onnx_path))
     source_name = escape.file_name_component(onnx_path.name)  # the only form the file name takes in the FMU
@@ -478,11 +481,10 @@ def ensure_estimator_fmu(onnx_path: str | os.PathLike | None = None, fmi_version
 
         onnx_path = DEFAULT_MODEL
     onnx_path = Path(onnx_path)
-    if not onnx_path.is_file():
-        raise OnnxFileNotFoundError(f"ONNX model {str(onnx_path)!r} does not exist or is not a file")
+    data = read_onnx_bytes(onnx_path)  # read once: the cache key and the export use the same bytes
     h = hashlib.sha256()
     h.update(_generator_hash(fmi_version).encode())
-    h.update(identifier.encode() + b"\0" + _sha256(onnx_path).encode())
+    h.update(identifier.encode() + b"\0" + hashlib.sha256(data).hexdigest().encode())
     meta = onnx_path.with_suffix(".json")
     if meta.is_file():
         h.update(meta.read_bytes())
@@ -492,6 +494,7 @@ def ensure_estimator_fmu(onnx_path: str | os.PathLike | None = None, fmi_version
         target.parent.mkdir(parents=True, exist_ok=True)
         # build beside the target and rename: concurrent callers never see a partial file
         with tempfile.TemporaryDirectory(prefix="optislip-export-", dir=target.parent) as tmp:
-            built = export_estimator_fmu(onnx_path, Path(tmp) / f"{identifier}.fmu", fmi_version, identifier, log)
+            built = export_estimator_fmu(onnx_path, Path(tmp) / f"{identifier}.fmu", fmi_version, identifier, log,
+                                         onnx_bytes=data)
             os.replace(built, target)
     return target

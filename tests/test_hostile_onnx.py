@@ -523,11 +523,15 @@ def test_export_reads_the_onnx_file_once_and_lowers_once(tmp_path, monkeypatch):
     monkeypatch.setattr(codegen, "_lower", lambda m: lowered.append(1) or real(m))
     try:
         fmu = export.export_estimator_fmu(path, tmp_path / "once.fmu", 2, log=None)
+        assert len(opened) == 1, opened
+        assert lowered == [1]
+        opened.clear()
+        cached = export.ensure_estimator_fmu(path, 2, cache_dir=tmp_path / "cache")  # cache key + export
+        assert len(opened) == 1, opened
+        assert lowered == [1, 1]
     finally:
         active[0] = False
-    assert fmu.is_file()
-    assert len(opened) == 1, opened
-    assert lowered == [1]
+    assert fmu.is_file() and cached.is_file()
     with zipfile.ZipFile(fmu) as z:
         assert z.read("resources/model.onnx") == path.read_bytes()
 
