@@ -12,6 +12,7 @@ helpers :func:`load_model`, :func:`generate_variables_h`, :func:`generate_model_
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import html
 import importlib
@@ -628,7 +629,7 @@ def build_fmu(model_dir: str | os.PathLike, out_path: str | os.PathLike, fmi_ver
               resources: Mapping[str, FileData] | None = None, documentation: Mapping[str, FileData] | None = None,
               extra_files: Mapping[str, FileData] | None = None, annotations: Mapping[str, str] | None = None,
               description: str | None = None, start_values: Mapping[str, float] | None = None,
-              log: Log = None) -> Path:
+              token: str | None = None, log: Log = None) -> Path:
     """Build one co-simulation FMU from a model folder and return its path.
 
     Parameters:
@@ -646,12 +647,17 @@ def build_fmu(model_dir: str | os.PathLike, out_path: str | os.PathLike, fmi_ver
         description: model description text (default: model.toml's).
         start_values: ``{parameter name: value}`` replacing model.toml's start values of Float64 parameters
             (checked against their min/max), e.g. a default the packaged model was validated with.
+        token: the guid / instantiationToken (default: model.toml's), e.g. one derived from the packaged data.
         log: called with one line per built FMU (None: silent).
     """
     _check_version(fmi_version)
     model = load_model(model_dir)
     if start_values:
         model = with_start_values(model, start_values)
+    if token is not None:
+        if not re.fullmatch(r"\{[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}\}", token):
+            raise ValueError(f"token = {token!r}: expected a GUID like {{01234567-89ab-cdef-0123-456789abcdef}}")
+        model = dataclasses.replace(model, token=token)
     identifier = identifier or model.identifier
     if not _IDENT.match(identifier):
         raise ValueError(f"identifier = {identifier!r}: expected a C identifier")
