@@ -1,7 +1,7 @@
 """Wall time of the paper campaign (15 scenarios × open loop MLP, RLS + PI and SMC × MLP, RLS, oracle)
 with 1 and 2 local worker processes, measured in the same run. Goal: ≤ 60 s on 2 cores.
 
-Usage: ``PYTHONPATH=. python3 benchmarks/bench_campaign.py [--scenarios paper] [--workers 1,2] [--fmi 2]``.
+Usage: ``python3 benchmarks/bench_campaign.py [--scenarios paper] [--workers 1,2] [--fmi 2]``.
 The FMUs are built (cached) before timing. Prints wall times, steps and the speed-up; asserts nothing.
 """
 

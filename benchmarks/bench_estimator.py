@@ -8,7 +8,7 @@
 
 Goal of issue 4: the FMU at most half of onnxruntime's batch-1 latency.
 
-Usage: ``PYTHONPATH=. python3 benchmarks/bench_estimator.py [--model PATH.onnx] [--n 20000] [--repeat 5]``
+Usage: ``python3 benchmarks/bench_estimator.py [--model PATH.onnx] [--n 20000] [--repeat 5]``
 (default model: the shipped ``models/slip_mlp.onnx``, else a random paper-shaped MLP). Asserts nothing.
 """
 

@@ -12,7 +12,7 @@ same run is printed too (see tests/test_libcosim.py for how the two schemes are 
 backend of ``Master`` (``python``: the generated ctypes loop; ``native``: the C kernel of ``cosim.native``,
 when it builds here); bare runs are always the Python loop.
 
-Usage: ``PYTHONPATH=. python3 benchmarks/bench_libcosim.py [--scenario D-W-S] [--controller smc]
+Usage: ``python3 benchmarks/bench_libcosim.py [--scenario D-W-S] [--controller smc]
 [--estimator rls] [--repeat 3]``. Prints; asserts nothing. Goal: ours >= 3x libcosim's steps/s.
 """
 
@@ -28,13 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from optislip.cosim.master import Master  # noqa: E402
-from optislip.cosim.scenarios import load_scenario  # noqa: E402
-from optislip.cosim.ssp import read_ssp, system_to_ssp  # noqa: E402
-from optislip.cosim.system import braking_system  # noqa: E402
-from tests.harness.libcosim_run import execution, run_libcosim, with_consistent_inputs  # noqa: E402
+from optislip.cosim.master import Master
+from optislip.cosim.scenarios import load_scenario
+from optislip.cosim.ssp import read_ssp, system_to_ssp
+from optislip.cosim.system import braking_system
+from optislip.cosim.libcosim import execution, run_libcosim, with_consistent_inputs
 
 
 def main(argv: list[str] | None = None) -> int:

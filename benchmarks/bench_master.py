@@ -5,7 +5,7 @@
   recording (the floor for a Python master making these calls),
 - a naive master on fmpy's Python wrappers (getReal/setReal/doStep per call, lists per call).
 
-Usage: ``PYTHONPATH=. python3 benchmarks/bench_master.py [--scenario D] [--controller smc]
+Usage: ``python3 benchmarks/bench_master.py [--scenario D] [--controller smc]
 [--estimator mlp|rls|oracle] [--fmi 2] [--repeat 3]``. Prints steps/s and ratios; asserts nothing.
 """
 

@@ -9,7 +9,7 @@ scenarios never used in training (other surfaces, vehicles, noise, distance swit
 ``lock-check any``: the open-loop rows where the wheel locks, and the estimates (of any estimator) that could
 beat the paper there (:func:`lock_check`; the model argument is ignored).
 
-Usage: ``PYTHONPATH=. python3 benchmarks/estimator_checks.py fmu-check models/slip_mlp.onnx --rls``.
+Usage: ``python3 benchmarks/estimator_checks.py fmu-check models/slip_mlp.onnx --rls``.
 """
 
 from __future__ import annotations
@@ -21,12 +21,10 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from optislip import cosim  # noqa: E402
-import optislip.cosim.export as export  # noqa: E402
-import optislip.cosim.scenarios as scen  # noqa: E402
-from optislip.estimator.improved import comparison_table, paper_comparison  # noqa: E402
+from optislip import cosim
+import optislip.cosim.export as export
+import optislip.cosim.scenarios as scen
+from optislip.estimator.improved import comparison_table, paper_comparison
 
 #: Samples after the lock before the window (P = 50) holds only locked pairs (lock-check).
 P_SETTLE = 50

@@ -1,14 +1,14 @@
 """The long call-sequence fuzzing run of every FMU (FMI 2 and 3) and the structured state-corruption sweep.
 
-    PYTHONPATH=. python3 benchmarks/fuzz_fmus.py --sequences 10000 [--calls 60] [--jobs 2] [--models a,b]
+    python3 benchmarks/fuzz_fmus.py --sequences 10000 [--calls 60] [--jobs 2] [--models a,b]
         [--fmi 2,3] [--out fuzz-report.json]
 
-Builds (or takes from the cache) every FMU; the slip_estimator comes from the shipped model, or from a
-small random MLP when models/slip_mlp.onnx is absent (tests/harness/tiny_mlp.py). Each FMU gets
-``--sequences`` seeded sequences of ``--calls`` FMI calls (tests/harness/fuzz.py: what is generated and
+Builds (or takes from the cache) every FMU of ``fmu_sources`` (the slip_estimator from the shipped model);
+runs with the package installed (``pip install -e .``). Each FMU gets
+``--sequences`` seeded sequences of ``--calls`` FMI calls (``optislip.cosim.fuzz``: what is generated and
 checked), run in child processes; crashes and hangs are isolated to their sequence and printed with it.
 Then every small-integer field of a serialized state (and a sample of the others) is corrupted and the
-state restored and simulated (tests/harness/state_corruption.py). Prints one line per FMU (sequences,
+state restored and simulated (``optislip.cosim.state_corruption``). Prints one line per FMU (sequences,
 calls, statuses, crashes, hangs, property violations, wall time) and totals; writes the JSON report.
 """
 
@@ -21,24 +21,14 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from tests.harness.fixtures import MODELS, tiny_slip_estimator  # noqa: E402
-from tests.harness.fuzz import run_campaign  # noqa: E402
+from optislip.cosim.build import ensure_fmus
+from optislip.cosim.fuzz import run_campaign
+from optislip.fmu_sources import model_names
 
 
 def fmus_for(version: int, models: list[str]) -> dict[str, Path]:
-    from optislip.cosim.build import ensure_fmus
-
-    plain = [m for m in models if m != "slip_estimator"]
-    out = {k: Path(v) for k, v in ensure_fmus(plain, version).items()}
-    if "slip_estimator" in models:
-        try:
-            out["slip_estimator"] = Path(ensure_fmus(["slip_estimator"], version)["slip_estimator"])
-        except FileNotFoundError:
-            out["slip_estimator"] = tiny_slip_estimator(version)
-    return out
+    """The cached FMUs of ``models`` for one FMI version (built on first use)."""
+    return {k: Path(v) for k, v in ensure_fmus(models, version).items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--calls", type=int, default=60)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--chunk", type=int, default=500)
-    ap.add_argument("--models", default=",".join(MODELS))
+    ap.add_argument("--models", default=",".join(model_names()))
     ap.add_argument("--fmi", default="2,3")
     ap.add_argument("--out", default="fuzz-report.json")
     args = ap.parse_args(argv)
@@ -59,9 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     for v in (int(x) for x in args.fmi.split(",")):
         for name, path in fmus_for(v, models).items():
             res = run_campaign(path, range(0, args.sequences), calls=args.calls, chunk=args.chunk, jobs=args.jobs)
-            p = subprocess.run([sys.executable, "-m", "tests.harness.state_corruption", str(path), "--stride", "8"],
-                               capture_output=True, text=True, cwd=str(ROOT),
-                               env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+            p = subprocess.run([sys.executable, "-m", "optislip.cosim.state_corruption", str(path), "--stride", "8"],
+                               capture_output=True, text=True)
             corr = json.loads(p.stdout.strip().splitlines()[-1]) if p.returncode == 0 else {
                 "cases": 0, "crashes": [["harness failed", p.stderr[-500:]]], "state_bytes": 0}
             entry = {"fmu": name, "fmi": v, "sequences": res.sequences, "calls": res.calls, "statuses": res.statuses,

@@ -18,7 +18,7 @@ from fmpy import extract, read_model_description
 from fmpy.validation import validate_fmu
 
 from optislip import fmu_sources
-from conftest import Slave
+from harness.slave import Slave
 from optislip.cosim import build
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -172,8 +172,6 @@ def test_ensure_fmus_caches_and_rebuilds_on_change(tmp_path, monkeypatch):
 def test_ensure_fmus_is_safe_with_two_processes(tmp_path):
     cache = tmp_path / "cache"
     code = textwrap.dedent(f"""
-        import sys
-        sys.path.insert(0, {str(ROOT)!r})
         from optislip.cosim.build import ensure_fmus
         print(ensure_fmus(["runway"], 3, cache_dir={str(cache)!r})["runway"])
     """)

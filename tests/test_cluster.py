@@ -8,6 +8,8 @@ import pytest
 
 pytest.importorskip("distributed")
 
+pytestmark = pytest.mark.cluster
+
 from optislip import cosim  # noqa: E402
 from optislip.cosim.campaign import local_cluster  # noqa: E402
 from optislip.cosim.metrics import json_safe  # noqa: E402

@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
-import sys
 import zipfile
 from pathlib import Path
 
@@ -16,7 +15,6 @@ import pytest
 from optislip.cosim import export
 from optislip.estimator import codegen
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_codegen import _conv_model, _lstm_model, ort_run, torch_mlp  # noqa: E402
 from test_slip_estimator_fmu import (ENVELOPE, FmuDriver, random_paper_mlp, signals_for_pairs,  # noqa: E402
                                      unzip)

@@ -15,7 +15,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from optislip import fmu_sources
-from conftest import FMICallException, Slave
+from harness.child import child_env
+from harness.slave import FMICallException, Slave
 
 VERSIONS = (2, 3)
 MODELS = ("quarter_car", "slip_controller", "runway")
@@ -224,10 +225,9 @@ def test_state_round_trip_every_model(built_fmus, v, model):
 
 CHILD = textwrap.dedent("""
     import json, sys
-    sys.path.insert(0, sys.argv[1])
-    from conftest import Slave
+    from harness.slave import Slave
     from test_fmu_framework import run_plant
-    path, state_file, k0, n = sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
+    path, state_file, k0, n = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
     p = Slave(path, "fresh")
     state = p.fmu.deserializeFMUState(open(state_file, "rb").read())
     p.fmu.setFMUState(state)
@@ -247,8 +247,8 @@ def test_serialized_state_continues_in_a_fresh_process(built_fmus, v, tmp_path):
     p.close()
     script = tmp_path / "child.py"
     script.write_text(CHILD)
-    proc = subprocess.run([sys.executable, str(script), str(Path(__file__).parent), str(built_fmus[("quarter_car", v)]),
-                           str(state_file), "500", "300"], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([sys.executable, str(script), str(built_fmus[("quarter_car", v)]),
+                           str(state_file), "500", "300"], capture_output=True, text=True, timeout=120, env=child_env())
     assert proc.returncode == 0, proc.stderr
     child = [tuple(float.fromhex(x) for x in r) for r in json.loads(proc.stdout.strip().splitlines()[-1])]
     assert child == uninterrupted

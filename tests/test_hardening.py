@@ -16,8 +16,11 @@ from pathlib import Path
 
 import pytest
 
-from tests.harness.fixtures import MODELS, all_fmus
-from tests.harness.fuzz import HEADER_BYTES, Runner, load_info, run_campaign
+from harness.child import child_env
+from harness.fixtures import MODELS, all_fmus
+from optislip.cosim.fuzz import HEADER_BYTES, Runner, load_info, run_campaign
+
+pytestmark = pytest.mark.slow  # call-sequence fuzzing and state corruption in child processes
 
 ROOT = Path(__file__).resolve().parents[1]
 CI_SEQUENCES = int(os.environ.get("OPTISLIP_FUZZ_SEQUENCES", "120"))
@@ -29,9 +32,8 @@ def _fmu(built_fmus, model, v) -> Path:
 
 
 def _child(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, timeout=timeout, env=env,
-                          cwd=str(ROOT))
+    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, timeout=timeout,
+                          env=child_env())
 
 
 @pytest.mark.parametrize("model,v", CASES)
@@ -73,7 +75,7 @@ def test_the_fuzzer_catches_and_reports_a_crash(tmp_path):
 def test_corrupted_state_fields_never_crash(built_fmus, model, v):
     """Every small-integer field (indices, counters) and a sample of the others set to extreme values in a
     serialized state: deserialize + set + simulate must refuse it or run on, never access out of bounds."""
-    p = _child("tests.harness.state_corruption", str(_fmu(built_fmus, model, v)), "--stride", "64")
+    p = _child("optislip.cosim.state_corruption", str(_fmu(built_fmus, model, v)), "--stride", "64")
     assert p.returncode == 0, p.stderr[-2000:]
     out = json.loads(p.stdout.strip().splitlines()[-1])
     assert out["cases"] > 10
@@ -139,9 +141,9 @@ def test_deserialize_refuses_bad_bytes(built_fmus, v):
 def test_state_restored_in_another_process_continues_bit_identically(built_fmus, tmp_path, model, v):
     fmu = str(_fmu(built_fmus, model, v))
     state, a, b = tmp_path / "state.bin", tmp_path / "a.json", tmp_path / "b.json"
-    p = _child("tests.harness.state_transfer", "write", fmu, str(state), str(a))
+    p = _child("harness.state_transfer", "write", fmu, str(state), str(a))
     assert p.returncode == 0, p.stderr[-2000:]
-    p = _child("tests.harness.state_transfer", "continue", fmu, str(state), str(b))
+    p = _child("harness.state_transfer", "continue", fmu, str(state), str(b))
     assert p.returncode == 0, p.stderr[-2000:]
     rows_a, rows_b = json.loads(a.read_text()), json.loads(b.read_text())
     assert len(rows_a) == 200 and len({tuple(r) for r in rows_a}) > 1  # the outputs move

@@ -21,11 +21,13 @@ import pytest
 
 pytest.importorskip("libcosimpy")
 
+pytestmark = pytest.mark.libcosim
+
 from optislip.cosim.master import Master  # noqa: E402
 from optislip.cosim.scenarios import paper_scenario  # noqa: E402
 from optislip.cosim.ssp import read_ssp, system_to_ssp, write_ssp  # noqa: E402
 from optislip.cosim.system import braking_system  # noqa: E402
-from tests.harness.libcosim_run import run_libcosim, to_ns, with_consistent_inputs  # noqa: E402
+from optislip.cosim.libcosim import run_libcosim, to_ns, with_consistent_inputs  # noqa: E402
 
 REL_TOL = 1e-9
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from conftest import FMICallException, Slave, braking_loop
+from harness.slave import FMICallException, Slave, braking_loop
 from optislip.estimator.friction import SURFACES, MagicFormula
 from optislip.estimator.reference import Vehicle, simulate_reference
 

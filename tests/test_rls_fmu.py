@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +12,6 @@ import pytest
 from optislip.estimator import rls
 from optislip.estimator.rls import RLSEstimator
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_slip_estimator_fmu import FmuDriver, smooth_signals, unzip  # noqa: E402
 
 pytestmark = pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")

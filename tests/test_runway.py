@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from optislip import fmu_sources
-from conftest import FMICallException, Slave, braking_loop
+from harness.slave import FMICallException, Slave, braking_loop
 from optislip.estimator.friction import SURFACES, Burckhardt, MagicFormula
 from optislip.estimator.reference import simulate_reference
 

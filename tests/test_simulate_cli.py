@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +12,6 @@ import pytest
 
 from optislip import cosim
 
-ROOT = Path(__file__).resolve().parents[1]
 
 SHORT = """
 name = "short-DS"
@@ -30,8 +28,7 @@ KEYS = {"scenario", "controller", "estimator", "rmse_slip_opt", "stopping_distan
 
 
 def optislip(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.run([sys.executable, "-m", "optislip.cosim.cli", *args], cwd=cwd, env=env, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "optislip.cosim.cli", *args], cwd=cwd, capture_output=True,
                           text=True, timeout=300)
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from optislip import fmu_sources
-from conftest import FMICallException, Slave, braking_loop, rel_err
+from harness.slave import FMICallException, Slave, braking_loop, rel_err
 from optislip.estimator.friction import SURFACES
 from optislip.estimator.reference import limit_distance, simulate_reference
 

@@ -376,9 +376,10 @@ def test_nan_input_in_a_separate_process_keeps_the_process_alive(fmus, tmp_path)
     import subprocess
     import sys
 
+    from harness.child import child_env
+
     script = f"""
-import math, sys
-sys.path.insert(0, {str(Path(__file__).parent)!r})
+import math
 from pathlib import Path
 from test_slip_estimator_fmu import FmuDriver, unzip
 fmu = FmuDriver(Path({str(fmus[2])!r}), unzip(Path({str(fmus[2])!r}), Path({str(tmp_path / 'u')!r})))
@@ -391,7 +392,7 @@ fmu.close()
 print("alive", o)
 """
     res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
-                         cwd=str(Path(__file__).resolve().parent.parent))
+                         env=child_env())
     assert res.returncode == 0, res.stderr[-3000:]
     assert "alive" in res.stdout
 

@@ -14,8 +14,8 @@ import pytest
 from optislip.cosim.master import Master
 from optislip.cosim.scenarios import paper_scenario
 from optislip.cosim.system import braking_system
-from tests.harness.fixtures import MODELS, all_fmus
-from tests.harness.fuzz import Runner, load_info
+from harness.fixtures import MODELS, all_fmus
+from optislip.cosim.fuzz import Runner, load_info
 
 STEPS = 3000
 

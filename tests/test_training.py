@@ -8,6 +8,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+pytestmark = pytest.mark.train
+
 from optislip.estimator.config import config_from_dict  # noqa: E402
 from optislip.estimator.dataset import build_dataset  # noqa: E402
 from optislip.estimator.onnx_model import OnnxSlipModel, sha256_file  # noqa: E402

@@ -19,9 +19,8 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from optislip.estimator.onnx_guard import check_onnx_file, load_onnx_untrusted
-from tests.harness.tiny_mlp import tiny_mlp_onnx
+from harness.tiny_mlp import tiny_mlp_onnx
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -64,10 +63,10 @@ def _refuses_without_opening(tmp_path: Path, location: str, fifo: Path, expect: 
     model_dir = tmp_path / "model"
     model_dir.mkdir(exist_ok=True)
     path = _save(_model([_external("w", location)]), model_dir / "m.onnx")
-    code = ("import sys; from estimator.onnx_guard import check_onnx_file; "
+    code = ("import sys; from optislip.estimator.onnx_guard import check_onnx_file; "
             f"p = check_onnx_file({str(path)!r}); print(p); sys.exit(0 if p else 1)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                          env=dict(os.environ, PYTHONPATH=str(ROOT)), cwd=str(ROOT))
+                          cwd=str(tmp_path))
     assert proc.returncode == 0, proc.stderr
     assert expect in proc.stdout, proc.stdout
 
@@ -250,6 +249,7 @@ def test_ssp_archives_with_escaping_entries_are_refused(built_fmus, tmp_path, en
 # Dask
 
 
+@pytest.mark.cluster
 def test_local_dask_cluster_listens_on_loopback_only():
     pytest.importorskip("distributed")
     psutil = pytest.importorskip("psutil")

@@ -22,8 +22,10 @@ import pytest
 from optislip.cosim.master import Master
 from optislip.cosim.scenarios import paper_scenario
 from optislip.cosim.system import Component, Connection, braking_system
-from tests.harness.cloop import build_cloop, parse_output, write_plan
-from tests.harness.fixtures import all_fmus
+from harness.cloop import build_cloop, parse_output, write_plan
+from harness.fixtures import all_fmus
+
+pytestmark = pytest.mark.valgrind
 
 
 def five_fmu_system(fmus):

@@ -22,7 +22,7 @@ def _tiny_estimator_dir() -> Path:
 def tiny_slip_estimator(fmi_version: int) -> Path:
     """A slip_estimator FMU exported (cosim.export) from a small random MLP (tests/harness/tiny_mlp.py)."""
     from optislip.cosim.export import export_estimator_fmu
-    from tests.harness.tiny_mlp import tiny_mlp_onnx
+    from harness.tiny_mlp import tiny_mlp_onnx
 
     d = _tiny_estimator_dir()
     onnx_path = d / "tiny.onnx"

@@ -15,7 +15,7 @@ import random
 import sys
 from pathlib import Path
 
-from tests.harness.fuzz import Runner, load_info
+from optislip.cosim.fuzz import Runner, load_info
 
 N1, N2 = 200, 200
 

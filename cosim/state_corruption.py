@@ -7,7 +7,7 @@ aligned word of the state body one corrupted copy is made: 32-bit words holding 
 deserialized, set, and driven for 20 more steps in a forked child: the FMU must either reject the state
 (Error status) or keep running; a child killed by a signal is a crash (an out-of-bounds access).
 
-CLI: ``python3 -m tests.harness.state_corruption FMU [--stride N]`` → one JSON line
+CLI: ``python3 -m optislip.cosim.state_corruption FMU [--stride N]`` → one JSON line
 ``{"words": n, "cases": n, "crashes": [[offset, pattern, signal], ...], "state_bytes": n}``.
 """
 
@@ -21,7 +21,7 @@ import os
 import struct
 import sys
 
-from tests.harness.fuzz import HEADER_BYTES, Runner, load_info
+from optislip.cosim.fuzz import HEADER_BYTES, Runner, load_info
 
 INT_PATTERNS = (2**31 - 1, -(2**31), -1, 1 << 16)
 DOUBLE_PATTERNS = (math.nan, math.inf, -math.inf, 1e308, -1e308)

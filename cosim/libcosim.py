@@ -17,10 +17,14 @@ import numpy as np
 
 
 def _libcosim():
-    from libcosimpy.CosimEnums import CosimVariableType
-    from libcosimpy.CosimExecution import CosimExecution
-    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
-    from libcosimpy.CosimObserver import CosimObserver
+    # libcosimpy is an optional dependency (the test extra): imported only when a libcosim run is asked for
+    try:
+        from libcosimpy.CosimEnums import CosimVariableType
+        from libcosimpy.CosimExecution import CosimExecution
+        from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+        from libcosimpy.CosimObserver import CosimObserver
+    except ImportError as exc:
+        raise RuntimeError(f"running an SSP in libcosim needs libcosimpy (pip install libcosimpy): {exc}") from exc
 
     log_output_level(CosimLogLevel.ERROR)
     return CosimExecution, CosimObserver, CosimVariableType

@@ -20,7 +20,7 @@ seeds (announcing each on stderr) and prints a JSON summary; if it dies (signal,
 seed it had started last is rerun alone with tracing on, which prints the crashing sequence (every
 operation up to the crash), and the rest of the chunk is run again around it.
 
-CLI (the child): ``python3 -m tests.harness.fuzz --fmu PATH --seeds A:B --calls N`` → one JSON line.
+CLI (the child): ``python3 -m optislip.cosim.fuzz --fmu PATH --seeds A:B --calls N`` → one JSON line.
 """
 
 from __future__ import annotations
@@ -667,12 +667,11 @@ class CampaignResult:
 
 
 def _spawn(fmu: str, seeds: str, calls: int, timeout: float, trace: bool = False) -> tuple[int | None, str, str]:
-    root = Path(__file__).resolve().parents[2]
-    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    # the child is this module of the installed package: no PYTHONPATH or working directory needed
     try:
-        p = subprocess.run([sys.executable, "-m", "tests.harness.fuzz", "--fmu", fmu, "--seeds", seeds,
-                            "--calls", str(calls)] + (["--trace"] if trace else []), capture_output=True, text=True, timeout=timeout, env=env,
-                           cwd=str(root))
+        p = subprocess.run([sys.executable, "-m", "optislip.cosim.fuzz", "--fmu", fmu, "--seeds", seeds,
+                            "--calls", str(calls)] + (["--trace"] if trace else []), capture_output=True, text=True,
+                           timeout=timeout)
         return p.returncode, p.stdout, p.stderr
     except subprocess.TimeoutExpired as exc:
         return None, exc.stdout or "", exc.stderr or ""
