@@ -71,8 +71,8 @@ def random_scenarios(n: int, seed: int) -> list[dict[str, Any]]:
     """
     import numpy as np
 
-    from optislip.estimator.friction import Burckhardt, MagicFormula
-    from optislip.estimator.reference import Vehicle
+    from optislip.common.friction import Burckhardt, MagicFormula
+    from optislip.common.vehicle import Vehicle
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x6F70]))
     cube = ((0.15, 1.40), (20.0, 100.0), (0.05, 0.60))

@@ -12,7 +12,7 @@
   oracle set-point and the closed-loop default Tb on the same scenario: what a slip controller fed a
   perfect estimate would have achieved where the pilot's fixed torque was applied.
 - ``limit_distance_m``, ``limit_time_s``: the physics limit, braking at μ* of the surface in force from v0
-  to the stop speed (``estimator.reference.limit_distance`` over the scenario's surface schedule).
+  to the stop speed (``common.physics_limit.limit_distance`` over the scenario's surface schedule).
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ def limit(scenario: Any) -> tuple[float, float]:
     """The physics limit (distance m, time s) of ``scenario`` (braking at μ* of the surface in force).
 
     Cached per scenario (a multi-segment schedule integrates in Python, ~0.1 s)."""
-    from optislip.estimator.reference import limit_distance
+    from optislip.common.physics_limit import limit_distance
 
     schedule = scenario.surface_at if len(scenario.segments) > 1 else scenario.segments[0].friction
     d, t = limit_distance(schedule, v0=scenario.v0, stop_speed=scenario.stop_speed, g=scenario.vehicle.g,

@@ -38,10 +38,12 @@ import numpy as np
 import json
 from pathlib import Path
 
+from optislip.common.friction import Burckhardt, MagicFormula, burckhardt_peak, get_surface
+from optislip.common.vehicle import Vehicle
+
 from .dataset import WindowSet
-from .friction import Burckhardt, MagicFormula, burckhardt_peak, get_surface
-from .reference import Vehicle, simulate_batch
 from .onnx_model import pad_partial_window
+from .reference import simulate_batch
 
 
 @dataclass(frozen=True)

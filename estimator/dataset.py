@@ -22,8 +22,9 @@ from typing import Any
 
 import numpy as np
 
+from optislip.common.friction import REFERENCE_ROADS, SURFACES, burckhardt_mu, burckhardt_peak
+
 from .config import load_config
-from .friction import REFERENCE_ROADS, SURFACES, burckhardt_mu, burckhardt_peak
 
 SPLITS = ("train", "validation", "test")
 KIND_DIAGONAL, KIND_LHS = 0, 1

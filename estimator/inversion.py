@@ -48,7 +48,7 @@ from typing import Optional
 
 import numpy as np
 
-from .reference import Vehicle
+from optislip.common.vehicle import Vehicle
 
 log = logging.getLogger(__name__)
 

@@ -6,7 +6,7 @@ controller exactly its "Slip controller equations", with the Gauss-Seidel order 
 
 * :func:`simulate_reference` runs one vehicle in plain Python floats (fast for one run: no array overhead);
 * :func:`simulate_batch` runs B independent vehicles as NumPy arrays (for data generation);
-* :func:`limit_distance` is the physics limit: braking at mu* of the surface in force.
+* the physics limit (braking at mu* of the surface in force) is ``optislip.common.physics_limit``.
 
 The two simulators are separate implementations of the same equations; tests compare them.
 
@@ -18,15 +18,14 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence, Union
 
 import numpy as np
 
-from .friction import Burckhardt, MagicFormula
+from optislip.common.friction import Burckhardt, FrictionLike, MagicFormula, check_friction
+from optislip.common.vehicle import Vehicle
 
-FrictionLike = Union[Burckhardt, MagicFormula, Callable[[float, float], Union[Burckhardt, MagicFormula]]]
 SUBSTEP_MAX = 1e-4          # contract: n = max(1, ceil(h / 1e-4 - 1e-9)) substeps per communication step
 NEWTON_MAX_ITER = 50
 NEWTON_RTOL = 1e-10
@@ -34,22 +33,6 @@ CONTROLLERS = {"none": 0, "pi": 1, "smc": 2}
 CONTROLLER_KEYS = ("kp", "ki", "smc_beta", "smc_eps", "smc_k0", "gain_scheduling", "schedule_speed",
                    "schedule_min_ratio")
 _CONTROLLER_TOML = Path(__file__).resolve().parents[1] / "fmu_sources" / "slip_controller" / "model.toml"
-
-
-@dataclass(frozen=True)
-class Vehicle:
-    """Quarter-car parameters: mass carried by the braked wheel (kg), wheel inertia (kg m2), radius (m), g."""
-
-    mass: float = 1600.0
-    inertia: float = 0.45
-    radius: float = 0.3
-    g: float = 9.81
-
-    def __post_init__(self) -> None:
-        for name in ("mass", "inertia", "radius", "g"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"Vehicle.{name} must be a finite number > 0, got {value!r}")
 
 
 def substeps(step: float) -> int:
@@ -94,12 +77,6 @@ def _controller_params(overrides: dict[str, Any] | None) -> dict[str, float]:
         raise ValueError(f"schedule_speed and smc_eps must be > 0, got {params['schedule_speed']!r}, "
                          f"{params['smc_eps']!r}")
     return params
-
-
-def _check_friction(surface: Any, where: str) -> Union[Burckhardt, MagicFormula]:
-    if not isinstance(surface, (Burckhardt, MagicFormula)):
-        raise TypeError(f"{where}: expected a Burckhardt or MagicFormula curve, got {surface!r}")
-    return surface
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -212,7 +189,7 @@ def simulate_reference(friction: FrictionLike, *, controller: str = "smc", brake
     dt = step / n_sub
     peak = _oracle_cache()
     schedule = callable(friction) and not isinstance(friction, (Burckhardt, MagicFormula))
-    fixed = None if schedule else _check_friction(friction, "friction")
+    fixed = None if schedule else check_friction(friction, "friction")
     fixed_fn = None if fixed is None else _mu_dmu_fn(fixed)
     fn_cache: dict[tuple, Callable] = {}
 
@@ -226,7 +203,7 @@ def simulate_reference(friction: FrictionLike, *, controller: str = "smc", brake
     while True:
         t = k * step
         if schedule:
-            surf = _check_friction(friction(t, x), f"friction({t}, {x})")
+            surf = check_friction(friction(t, x), f"friction({t}, {x})")
             key = (surf.model, surf.params)
             mu_dmu = fn_cache.get(key)
             if mu_dmu is None:
@@ -290,7 +267,7 @@ def simulate_reference(friction: FrictionLike, *, controller: str = "smc", brake
 # ----------------------------------------------------------------------------------------------------------
 
 def _as_batch(curves: Sequence[Union[Burckhardt, MagicFormula]]) -> tuple[np.ndarray, np.ndarray]:
-    model = np.array([_check_friction(c, f"friction[{i}]").model for i, c in enumerate(curves)], dtype=np.int64)
+    model = np.array([check_friction(c, f"friction[{i}]").model for i, c in enumerate(curves)], dtype=np.int64)
     params = np.array([c.params for c in curves], dtype=float).reshape(-1, 4)
     return model, params
 
@@ -489,47 +466,3 @@ def simulate_batch(friction: Union[Sequence[Union[Burckhardt, MagicFormula]],
     out["t"] = np.array(ts)
     out["n_rows"] = n_rows
     return out
-
-
-# ----------------------------------------------------------------------------------------------------------
-# The physics limit
-# ----------------------------------------------------------------------------------------------------------
-
-def limit_distance(friction: FrictionLike, *, v0: float = 80.0, stop_speed: float = 1.0, g: float = 9.81,
-                   step: float = 1e-3) -> tuple[float, float]:
-    """(distance m, time s) of ideal braking at mu* of the surface in force, from v0 to stop_speed.
-
-    One surface: the closed form ``(v0^2 - vs^2) / (2 g mu*)``, ``(v0 - vs) / (g mu*)``. A schedule
-    ``(t, x) -> curve``: integrated with ``step`` (mu* held over each step, which is exact for constant
-    deceleration; the last step is cut at the stop speed).
-    """
-    if not (v0 > stop_speed >= 0) or not (g > 0) or not (step > 0):
-        raise ValueError(f"need v0 > stop_speed >= 0, g > 0, step > 0; got v0={v0!r}, stop_speed={stop_speed!r}, "
-                         f"g={g!r}, step={step!r}")
-    if isinstance(friction, (Burckhardt, MagicFormula)) or not callable(friction):
-        mu_star = _check_friction(friction, "friction").peak()[1]
-        if mu_star <= 0:
-            raise ValueError(f"the surface's peak friction is {mu_star!r}; it cannot stop the vehicle")
-        return (v0 * v0 - stop_speed * stop_speed) / (2.0 * g * mu_star), (v0 - stop_speed) / (g * mu_star)
-    peak_of = _oracle_cache()
-    v, x, k = float(v0), 0.0, 0
-    mu_cache: dict[tuple, float] = {}
-    while True:
-        t = k * step
-        surf = _check_friction(friction(t, x), f"friction({t}, {x})")
-        key = (surf.model, surf.params)
-        if key not in mu_cache:
-            mu_cache[key] = float(surf.peak()[1])
-            peak_of(surf)
-        dec = g * mu_cache[key]
-        if dec <= 0:
-            raise ValueError(f"peak friction {mu_cache[key]!r} at t = {t} s cannot stop the vehicle")
-        v_new = v - dec * step
-        if v_new <= stop_speed:
-            tau = (v - stop_speed) / dec
-            return x + v * tau - 0.5 * dec * tau * tau, t + tau
-        x += step * (v + v_new) / 2.0
-        v = v_new
-        k += 1
-        if t > 1e5:
-            raise RuntimeError("limit_distance did not stop within 1e5 s")

@@ -22,7 +22,7 @@ Output at every taken sample (pairs, skipped pairs and first samples alike):
 ``slip_opt_hat = clip(lam_hat + d(t_k), slip_opt_min, slip_opt_max)`` with the optional dither
 ``d(t) = dither_amplitude sin(2 pi dither_frequency t)`` (0 when ``dither`` is False).
 Initial state: ``theta = THETA0`` (the least-squares fit of wet asphalt, computed from
-:mod:`estimator.friction` on 2001 points of [0, 1]), ``P = p0 I`` (p0 = 10), ``lam_hat = 0.10``.
+:mod:`optislip.common.friction` on 2001 points of [0, 1]), ``P = p0 I`` (p0 = 10), ``lam_hat = 0.10``.
 """
 
 from __future__ import annotations
@@ -31,8 +31,9 @@ import math
 
 import numpy as np
 
-from .friction import Burckhardt, get_surface
-from .reference import Vehicle
+from optislip.common.friction import Burckhardt, get_surface
+from optislip.common.vehicle import Vehicle
+
 from .streaming import StreamingEstimator
 
 A1 = 27.54

@@ -33,9 +33,10 @@ from typing import Optional
 
 import numpy as np
 
+from optislip.common.vehicle import Vehicle
+
 from .inversion import InversionSample, ModelInversion
 from .onnx_model import OnnxSlipModel, pad_partial_window
-from .reference import Vehicle
 
 
 class StreamingEstimator:

@@ -14,7 +14,7 @@ import pytest
 from optislip.estimator.closed_loop_data import (ClosedLoopConfig, build_closed_loop_windows, invert_batch, random_runway,
                                         simulate_runs, windows_from_runs)
 from optislip.estimator.inversion import invert_signals
-from optislip.estimator.reference import Vehicle
+from optislip.common.vehicle import Vehicle
 
 SMALL = ClosedLoopConfig(runs=8, batch=8, t_max=0.6, window=10, dense_span=20, stride=5)
 
@@ -271,7 +271,7 @@ def test_numpy_closed_loop_check_runs_the_estimator_in_the_loop(tmp_path):
     mirrored controller torque equals the simulator's (checked inside), the oracle run scores 0 RMSE."""
     from types import SimpleNamespace
 
-    from optislip.estimator.friction import get_surface
+    from optislip.common.friction import get_surface
     from optislip.estimator.improved import closed_loop_eval
 
     path, *_ = _random_normalised_model(tmp_path, P=6)

@@ -6,7 +6,7 @@ from hypothesis import given, settings, strategies as st
 
 from optislip.estimator.config import ConfigError, config_from_dict, load_config
 from optislip.estimator.dataset import KIND_DIAGONAL, SPLITS, build_dataset, cube_bounds, latin_hypercube, windows_from_sequence
-from optislip.estimator.friction import REFERENCE_ROADS, SURFACES, burckhardt_mu, burckhardt_peak
+from optislip.common.friction import REFERENCE_ROADS, SURFACES, burckhardt_mu, burckhardt_peak
 
 SMALL = {"dataset": {"points": 300, "window": 12, "stride": 7, "reference_stride": 5, "n_diag": 12, "n_hyp": 40}}
 

@@ -199,7 +199,7 @@ def test_model_declared_start_values_become_the_fmu_defaults(paper_model, tmp_pa
     documentation, manifest, behaviour: no sample below 5 m/s) and the Python estimator defaults to it."""
     from fmpy import read_model_description
 
-    from optislip.estimator.reference import Vehicle
+    from optislip.common.vehicle import Vehicle
     from optislip.estimator.streaming import MLPEstimator
 
     model = _with_props(paper_model, tmp_path / "slow.onnx", {"fmu_start.min_speed": "5.0"})

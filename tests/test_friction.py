@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from optislip.estimator.friction import (REFERENCE_ROADS, SURFACES, Burckhardt, MagicFormula, burckhardt_mu,
+from optislip.common.friction import (REFERENCE_ROADS, SURFACES, Burckhardt, MagicFormula, burckhardt_mu,
                                 burckhardt_peak, get_surface, magic_formula_mu, magic_formula_peak)
 
 FINE = np.linspace(0.0, 1.0, 200_001)  # 5e-6 spacing

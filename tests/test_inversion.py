@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
-from optislip.estimator.friction import SURFACES
+from optislip.common.friction import SURFACES
 from optislip.estimator.inversion import ModelInversion, invert_signals
-from optislip.estimator.reference import Vehicle, simulate_reference
+from optislip.common.vehicle import Vehicle
+from optislip.estimator.reference import simulate_reference
 
 RMG = 0.3 * 1600.0 * 9.81
 

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from harness.slave import FMICallException, Slave, braking_loop
-from optislip.estimator.friction import SURFACES, MagicFormula
-from optislip.estimator.reference import Vehicle, simulate_reference
+from optislip.common.friction import SURFACES, MagicFormula
+from optislip.common.vehicle import Vehicle
+from optislip.estimator.reference import simulate_reference
 
 VERSIONS = (2, 3)
 # The FMU and estimator/reference.py implement the same scheme (docs/contracts.md); independent code,
@@ -60,7 +61,7 @@ def test_magic_formula_matches_reference(built_fmus, v):
 @pytest.mark.parametrize("v", VERSIONS)
 @pytest.mark.parametrize("name", sorted(SURFACES))
 def test_peak_outputs_match_friction_module(built_fmus, v, name):
-    """slip_opt_true / mu_opt_true (C, closed form clamped) equal estimator.friction's peak."""
+    """slip_opt_true / mu_opt_true (C, closed form clamped) equal common.friction's peak."""
     surf = SURFACES[name]
     p = plant(built_fmus, v, **burckhardt_inputs(surf))
     lam, mu = surf.peak()

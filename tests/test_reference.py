@@ -5,8 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from optislip.estimator.friction import SURFACES, Burckhardt, MagicFormula
-from optislip.estimator.reference import Vehicle, limit_distance, simulate_batch, simulate_reference, substeps
+from optislip.common.friction import SURFACES, Burckhardt, MagicFormula
+from optislip.common.physics_limit import limit_distance
+from optislip.common.vehicle import Vehicle
+from optislip.estimator.reference import simulate_batch, simulate_reference, substeps
 
 
 

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from optislip.estimator.friction import REFERENCE_ROADS, SURFACES
+from optislip.common.friction import REFERENCE_ROADS, SURFACES
 from optislip.estimator.inversion import invert_signals
 from optislip.estimator.reference import simulate_reference
 from optislip.estimator.rls import GRID, THETA0, RLSEstimator, regressor

@@ -34,7 +34,7 @@ def rls_fmus(tmp_path_factory) -> dict[int, tuple[Path, Path]]:
 
 @pytest.fixture(scope="module")
 def runs():
-    from optislip.estimator.friction import get_surface
+    from optislip.common.friction import get_surface
     from optislip.estimator.reference import simulate_reference
 
     return {"dry": simulate_reference(get_surface("dry_asphalt"), controller="smc", step=TS),

@@ -7,7 +7,7 @@ import pytest
 
 from optislip import fmu_sources
 from harness.slave import FMICallException, Slave, braking_loop
-from optislip.estimator.friction import SURFACES, Burckhardt, MagicFormula
+from optislip.common.friction import SURFACES, Burckhardt, MagicFormula
 from optislip.estimator.reference import simulate_reference
 
 VERSIONS = (2, 3)
@@ -85,7 +85,7 @@ def test_magic_formula_segments_and_other_family_start_values(built_fmus, v):
 
 
 def test_output_start_values_are_the_plants_defaults_and_dry_asphalt():
-    """One set of numbers: runway output starts = plant input starts = estimator.friction dry asphalt."""
+    """One set of numbers: runway output starts = plant input starts = common.friction dry asphalt."""
     runway, plant = fmu_sources.start_values("runway"), fmu_sources.start_values("quarter_car")
     for name in FRICTION:
         assert runway[name] == plant[name], name

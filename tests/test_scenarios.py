@@ -15,7 +15,7 @@ from optislip.cosim.scenarios import (
     paper_scenario,
     scenario_from_file,
 )
-from optislip.estimator.friction import SURFACES, MagicFormula
+from optislip.common.friction import SURFACES, MagicFormula
 from optislip.estimator.paper import SCENARIOS as PAPER_TABLE_ORDER
 
 GOOD = """

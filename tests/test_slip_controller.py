@@ -8,8 +8,9 @@ import pytest
 
 from optislip import fmu_sources
 from harness.slave import FMICallException, Slave, braking_loop, rel_err
-from optislip.estimator.friction import SURFACES
-from optislip.estimator.reference import limit_distance, simulate_reference
+from optislip.common.friction import SURFACES
+from optislip.common.physics_limit import limit_distance
+from optislip.estimator.reference import simulate_reference
 
 VERSIONS = (2, 3)
 MODES = {"none": 0, "pi": 1, "smc": 2}

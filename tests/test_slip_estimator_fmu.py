@@ -17,7 +17,7 @@ import onnxruntime as ort
 import pytest
 
 from optislip.estimator.inversion import ModelInversion, invert_signals
-from optislip.estimator.reference import Vehicle
+from optislip.common.vehicle import Vehicle
 
 pytestmark = pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
 
@@ -247,7 +247,7 @@ def test_parity_with_onnxruntime_on_10000_random_windows(fmus, unzipped, model_p
 
 @pytest.fixture(scope="module")
 def closed_loop():
-    from optislip.estimator.friction import get_surface
+    from optislip.common.friction import get_surface
     from optislip.estimator.reference import simulate_reference
 
     return simulate_reference(get_surface("wet_asphalt"), controller="smc", step=TS)

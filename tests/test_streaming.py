@@ -4,7 +4,7 @@ import numpy as np
 import onnx
 import pytest
 
-from optislip.estimator.friction import SURFACES
+from optislip.common.friction import SURFACES
 from optislip.estimator.onnx_model import mlp_to_onnx
 from optislip.estimator.reference import simulate_reference
 from optislip.estimator.streaming import MLPEstimator

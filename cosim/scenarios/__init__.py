@@ -45,8 +45,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Union
 
-from optislip.estimator.friction import SURFACES, Burckhardt, MagicFormula, get_surface
-from optislip.estimator.reference import Vehicle
+from optislip.common.friction import SURFACES, Burckhardt, MagicFormula, get_surface
+from optislip.common.vehicle import Vehicle
 
 FrictionCurve = Union[Burckhardt, MagicFormula]
 

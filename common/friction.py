@@ -7,14 +7,15 @@ Two families, both vectorised in NumPy:
 
 Surfaces come from Kiencke & Nielsen after Burckhardt (1993), see ``shared/research/algorithms.md`` §5.1:
 the paper's three reference roads (``dry_asphalt``, ``wet_asphalt``, ``snow``) and four held-out ones.
-Everything else in the project (the FMUs' scenarios, tests, the dataset) reads them from here.
+Everything else in the project (the FMUs' scenarios, tests, the dataset) reads them from here
+(``optislip.common.friction``: shared physics, below the estimator and the co-simulation).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Union
+from typing import Any, Callable, Union
 
 import numpy as np
 
@@ -217,3 +218,14 @@ def get_surface(name: str) -> Burckhardt:
         return SURFACES[name]
     except (KeyError, TypeError):
         raise ValueError(f"unknown surface {name!r}; known surfaces: {', '.join(SURFACES)}") from None
+
+
+#: One surface, or a schedule ``(t, x) -> surface`` (the runway's surface in force at time t and position x).
+FrictionLike = Union[Burckhardt, MagicFormula, Callable[[float, float], Union[Burckhardt, MagicFormula]]]
+
+
+def check_friction(surface: Any, where: str) -> Union[Burckhardt, MagicFormula]:
+    """``surface`` itself if it is a friction curve; TypeError naming ``where`` and the value otherwise."""
+    if not isinstance(surface, (Burckhardt, MagicFormula)):
+        raise TypeError(f"{where}: expected a Burckhardt or MagicFormula curve, got {surface!r}")
+    return surface
