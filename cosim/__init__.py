@@ -15,6 +15,8 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+from optislip.cosim import build as _build
+
 _EXPORTS = {
     "simulate": "optislip.cosim.simulation",
     "simulate_ssp": "optislip.cosim.simulation",
@@ -24,6 +26,18 @@ _EXPORTS = {
 }
 
 __all__ = sorted(_EXPORTS)
+
+
+def _estimator_exporter() -> Any:
+    # imported on first use only: importing optislip.cosim.build stays light
+    from optislip.cosim import export
+
+    return export
+
+
+# The composition root of the FMU build: cosim.build (lower layer) builds the generated estimator FMU
+# through cosim.export (higher layer, it uses cosim.build), so the exporter is registered here, not imported there.
+_build.register_generator(_estimator_exporter)
 
 
 def __getattr__(name: str) -> Any:

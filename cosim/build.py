@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import html
-import importlib
-import importlib.util
 import keyword
 import math
 import os
@@ -29,6 +27,7 @@ from collections.abc import Callable, Iterable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 from xml.sax.saxutils import quoteattr
 
 from optislip import fmu_sources
@@ -703,7 +702,8 @@ def build_all(out_dir: str | os.PathLike, fmi_versions: Iterable[int] = (2, 3), 
     """Build every FMU of the project into ``out_dir/fmi2/<name>.fmu`` and ``out_dir/fmi3/<name>.fmu``.
 
     The plain models of ``fmu_sources`` are compiled here; then, unless ``estimators`` is false,
-    ``cosim.export.build_project_estimators`` (if that module exists) adds the generated estimator FMUs.
+    the registered generator (:func:`register_generator`: ``cosim.export.build_project_estimators``) adds the
+    generated estimator FMUs.
     Returns ``{(name, fmi_version): path}``.
     """
     out_dir = Path(out_dir)
@@ -720,8 +720,8 @@ def build_all(out_dir: str | os.PathLike, fmi_versions: Iterable[int] = (2, 3), 
     with ThreadPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
         for job, path in zip(jobs, pool.map(one, jobs)):
             results[job] = path
-    if estimators and importlib.util.find_spec("optislip.cosim.export") is not None:
-        export = importlib.import_module("optislip.cosim.export")
+    if estimators and _GENERATOR:
+        export = _GENERATOR[0]()
         more = export.build_project_estimators(out_dir, versions, log)
         if more:
             results.update(more)
@@ -822,10 +822,25 @@ def ensure_fmus(names: Iterable[str], fmi_version: int, cache_dir: str | os.Path
     return out
 
 
-def _export_module(name: str):
-    if importlib.util.find_spec("optislip.cosim.export") is None:
-        raise ValueError(f"FMU {name!r} is generated (model.toml generated = true) but cosim.export is missing")
-    return importlib.import_module("optislip.cosim.export")
+#: The generator of the models with ``generated = true``: a function returning the exporter (an object with
+#: ``build_project_estimators`` and ``ensure_estimator_fmu``, i.e. ``optislip.cosim.export``). The exporter is a
+#: higher layer (it uses this module), so it is registered from above (the ``optislip.cosim`` package does it)
+#: and never imported from here.
+_GENERATOR: list[Callable[[], Any]] = []
+
+
+def register_generator(loader: Callable[[], Any]) -> None:
+    """Set the function that returns the exporter of the generated models (replaces any earlier one)."""
+    if not callable(loader):
+        raise TypeError(f"register_generator needs a callable returning the exporter, got {loader!r}")
+    _GENERATOR[:] = [loader]
+
+
+def _export_module(name: str) -> Any:
+    if not _GENERATOR:
+        raise ValueError(f"FMU {name!r} is generated (model.toml generated = true) but no generator is registered "
+                         f"(cosim.build.register_generator; the optislip.cosim package registers cosim.export)")
+    return _GENERATOR[0]()
 
 
 def _build_generated(name: str, fmi_version: int, target: Path, log: Log) -> None:
