@@ -11,6 +11,8 @@ from optislip import cosim
 from optislip.cosim.campaign import resolve_scenarios
 from optislip.cosim.metrics import json_safe
 
+pytestmark = pytest.mark.slow  # > 10 s (pytest --durations)
+
 SCENARIOS = {
     "DS": 'name = "D-S-short"\nv0 = 12.0\n[[segments]]\nsurface = "dry_asphalt"\nuntil_time = 0.4\n'
           '[[segments]]\nsurface = "snow"\n',

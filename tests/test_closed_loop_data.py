@@ -11,10 +11,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from optislip.common.vehicle import Vehicle
 from optislip.estimator.closed_loop_data import (ClosedLoopConfig, build_closed_loop_windows, invert_batch, random_runway,
                                         simulate_runs, windows_from_runs)
 from optislip.estimator.inversion import invert_signals
-from optislip.common.vehicle import Vehicle
+
+pytestmark = pytest.mark.slow  # > 10 s (pytest --durations)
 
 SMALL = ClosedLoopConfig(runs=8, batch=8, t_max=0.6, window=10, dense_span=20, stride=5)
 

@@ -13,6 +13,8 @@ import pytest
 from optislip import cosim
 from optislip.cosim.scenarios import scenario_from_dict
 
+pytestmark = pytest.mark.slow  # > 10 s (pytest --durations)
+
 ESTIMATORS = {"mlp": "slip_estimator", "rls": "rls_estimator"}
 MODELS = ("quarter_car", "runway", "slip_controller", "rls_estimator", "slip_estimator")
 

@@ -10,6 +10,7 @@ from optislip.common.physics_limit import limit_distance
 from optislip.common.vehicle import Vehicle
 from optislip.estimator.reference import simulate_batch, simulate_reference, substeps
 
+pytestmark = pytest.mark.slow  # > 10 s (pytest --durations)
 
 
 # The physics limit of issue 2 / algorithms.md §1 (v0 = 80 m/s, stop at 1 m/s, braking at mu*).

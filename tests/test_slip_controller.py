@@ -12,6 +12,8 @@ from optislip.common.friction import SURFACES
 from optislip.common.physics_limit import limit_distance
 from optislip.estimator.reference import simulate_reference
 
+pytestmark = pytest.mark.slow  # > 10 s (pytest --durations)
+
 VERSIONS = (2, 3)
 MODES = {"none": 0, "pi": 1, "smc": 2}
 DEFAULTS = fmu_sources.start_values("slip_controller")

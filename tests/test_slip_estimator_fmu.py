@@ -19,7 +19,8 @@ import pytest
 from optislip.estimator.inversion import ModelInversion, invert_signals
 from optislip.common.vehicle import Vehicle
 
-pytestmark = pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+pytestmark = [pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler"),
+              pytest.mark.slow]  # > 10 s (pytest --durations)
 
 P = 50
 TS = 1e-3
