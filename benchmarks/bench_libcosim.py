@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from optislip.common import components as registry
 from optislip.cosim.master import Master
 from optislip.cosim.scenarios import load_scenario
 from optislip.cosim.ssp import read_ssp, system_to_ssp
@@ -38,7 +39,7 @@ from optislip.cosim.libcosim import execution, run_libcosim, with_consistent_inp
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenario", default="D-W-S")
-    ap.add_argument("--controller", default="smc", choices=["none", "pi", "smc"])
+    ap.add_argument("--controller", default="smc", choices=list(registry.CONTROLLERS))
     ap.add_argument("--estimator", default="rls", help="mlp, rls, oracle or an estimator FMU path")
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args(argv)

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from optislip.common import components as registry
+
 
 def _fmi_versions(value: str) -> tuple[int, ...]:
     if value == "all":
@@ -125,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="run one scenario")
     p.add_argument("scenario", help="built-in scenario name, TOML file or SSP file")
-    p.add_argument("--controller", choices=["none", "pi", "smc"], default="smc")
+    p.add_argument("--controller", choices=list(registry.CONTROLLERS), default=registry.DEFAULT_CONTROLLER)
     p.add_argument("--estimator", default="mlp", help="mlp, rls, oracle or the path of an estimator FMU")
     p.add_argument("--fmi", type=_fmi_version, default=2)
     p.add_argument("--out", default=None, help="folder for the time series (CSV) and a plot")
@@ -145,7 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("ssp", help="write an SSP 1.0 package of the closed-loop system")
     p.add_argument("scenario")
-    p.add_argument("--controller", choices=["pi", "smc"], default="smc")
+    p.add_argument("--controller", choices=list(registry.closed_loop_controllers()),
+                   default=registry.DEFAULT_CONTROLLER)
     p.add_argument("--estimator", default="mlp", help="mlp, rls or the path of an estimator FMU")
     p.add_argument("--out", default=None, help="SSP path (default <scenario>.ssp)")
     p.set_defaults(func=_cmd_ssp)

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
+from optislip.common import components as registry
 from optislip.common.atomic import atomic_path
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -21,11 +22,9 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = ["simulate", "simulate_ssp", "run_and_score", "Simulation"]
 
 #: Real outputs recorded besides the connected ones (free: same get call as the connected outputs).
-DEFAULT_RECORD: tuple[str, ...] = (
-    "plant.v", "plant.omega", "plant.x", "plant.slip", "plant.mu", "plant.slip_opt_true", "plant.v_meas",
-    "plant.omega_meas", "controller.brake_torque", "controller.u",
-)
-ESTIMATOR_RECORD: tuple[str, ...] = ("estimator.slip_opt_hat", "estimator.slip_meas", "estimator.mu_meas")
+DEFAULT_RECORD: tuple[str, ...] = registry.default_record()  # the registries, common/components.py
+ESTIMATOR_RECORD: tuple[str, ...] = tuple(
+    f"estimator.{v}" for v in registry.ESTIMATORS[registry.DEFAULT_ESTIMATOR].record)
 
 
 @dataclass
@@ -229,8 +228,4 @@ def _safe(name: str) -> str:
 
 def _core_fmus(system: "System") -> dict[str, Path]:
     """The plant, runway and controller FMU files of a braking system, by model name."""
-    return {
-        "quarter_car": system.component("plant").fmu,
-        "runway": system.component("runway").fmu,
-        "slip_controller": system.component("controller").fmu,
-    }
+    return {model: system.component(instance).fmu for instance, model in registry.core_models().items()}

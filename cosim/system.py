@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from optislip.common import components as registry
+
 StartValue = float | int | bool
 
 COUPLINGS = ("gauss-seidel", "jacobi")
@@ -116,9 +118,10 @@ class System:
 # The braking system of a scenario
 
 
-CONTROLLER_MODES = {"none": 0, "pi": 1, "smc": 2}
-BUILTIN_ESTIMATORS = ("mlp", "rls", "oracle")
-_ESTIMATOR_FMUS = {"mlp": "slip_estimator", "rls": "rls_estimator"}
+# Read from the component registries (common/components.py), never listed here.
+CONTROLLER_MODES = {name: spec.mode for name, spec in registry.CONTROLLERS.items()}
+BUILTIN_ESTIMATORS = tuple(registry.ESTIMATORS)
+_ESTIMATOR_FMUS = registry.estimator_fmus()
 
 
 def runway_start_values(scenario: Any) -> dict[str, StartValue]:
@@ -176,7 +179,7 @@ def braking_system(
     for obs in observers:
         if obs not in _ESTIMATOR_FMUS or obs == est_name:
             raise ValueError(f"observers must be mlp or rls, other than the estimator {est_name!r}; got {obs!r}")
-    needed = ["quarter_car", "runway", "slip_controller"]
+    needed = list(registry.core_models(controller_name=controller).values())
     for e in (est_name, *observers):
         if e in _ESTIMATOR_FMUS:
             needed.append(_ESTIMATOR_FMUS[e])

@@ -38,6 +38,7 @@ import numpy as np
 import json
 from pathlib import Path
 
+from optislip.common.components import controller as controller_spec
 from optislip.common.friction import Burckhardt, MagicFormula, burckhardt_peak, get_surface
 from optislip.common.vehicle import Vehicle
 
@@ -376,7 +377,7 @@ class ControllerMirror:
     def __init__(self, controller: str, brake_request: np.ndarray, step: float):
         from .reference import _controller_params
 
-        self.mode = {"none": 0, "pi": 1, "smc": 2}[controller]
+        self.mode = controller_spec(controller).mode  # ValueError naming an unknown controller
         self.cp = _controller_params(None) if self.mode else None
         self.tb = np.asarray(brake_request, dtype=float)
         self.h = step

@@ -23,13 +23,16 @@ from typing import Any, Callable, Sequence, Union
 
 import numpy as np
 
+from optislip.common.components import CONTROLLERS as CONTROLLER_SPECS
+from optislip.common.components import controller as controller_spec
 from optislip.common.friction import Burckhardt, FrictionLike, MagicFormula, check_friction
 from optislip.common.vehicle import Vehicle
 
 SUBSTEP_MAX = 1e-4          # contract: n = max(1, ceil(h / 1e-4 - 1e-9)) substeps per communication step
 NEWTON_MAX_ITER = 50
 NEWTON_RTOL = 1e-10
-CONTROLLERS = {"none": 0, "pi": 1, "smc": 2}
+#: Controller name -> the slip_controller FMU mode its law is (the registry, common/components.py).
+CONTROLLERS = {name: spec.mode for name, spec in CONTROLLER_SPECS.items()}
 CONTROLLER_KEYS = ("kp", "ki", "smc_beta", "smc_eps", "smc_k0", "gain_scheduling", "schedule_speed",
                    "schedule_min_ratio")
 _CONTROLLER_TOML = Path(__file__).resolve().parents[1] / "fmu_sources" / "slip_controller" / "model.toml"
@@ -174,14 +177,12 @@ def simulate_reference(friction: FrictionLike, *, controller: str = "smc", brake
     ``slip_ref``: None = the oracle (true lambda* of the surface in force), a constant, or a callable
     ``(t, v, slip) -> float``. ``controller``: "none" (u = 1), "pi" or "smc".
     """
-    if controller not in CONTROLLERS:
-        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
     for name, value, ok in (("step", step, step > 0), ("v0", v0, v0 > 0), ("stop_speed", stop_speed, stop_speed >= 0),
                             ("slip0", slip0, 0 <= slip0 <= 1), ("brake_request", brake_request, brake_request >= 0),
                             ("t_max", t_max, t_max > 0)):
         if not isinstance(value, (int, float)) or not math.isfinite(value) or not ok:
             raise ValueError(f"{name} = {value!r} is out of range")
-    mode = CONTROLLERS[controller]
+    mode = controller_spec(controller).mode  # ValueError naming an unknown controller
     cp = _controller_params(controller_params) if mode else None
     veh = vehicle
     r = veh.radius
@@ -319,11 +320,9 @@ def simulate_batch(friction: Union[Sequence[Union[Burckhardt, MagicFormula]],
     row count :func:`simulate_reference` would return for it). The loop ends when every run has stopped or
     t >= t_max.
     """
-    if controller not in CONTROLLERS:
-        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
     if not (step > 0 and math.isfinite(step)):
         raise ValueError(f"step = {step!r} is out of range (expected > 0)")
-    mode = CONTROLLERS[controller]
+    mode = controller_spec(controller).mode  # ValueError naming an unknown controller
     cp = _controller_params(controller_params) if mode else None
     schedule = callable(friction)
     if schedule:

@@ -11,11 +11,12 @@ import numpy as np
 import pytest
 
 from optislip import cosim
+from optislip.common.components import estimator_fmus
 from optislip.cosim.scenarios import scenario_from_dict
 
 pytestmark = pytest.mark.slow  # > 10 s (pytest --durations)
 
-ESTIMATORS = {"mlp": "slip_estimator", "rls": "rls_estimator"}
+ESTIMATORS = estimator_fmus()
 MODELS = ("quarter_car", "runway", "slip_controller", "rls_estimator", "slip_estimator")
 
 

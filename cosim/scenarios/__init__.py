@@ -45,6 +45,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Union
 
+from optislip.common import components as registry
 from optislip.common.friction import SURFACES, Burckhardt, MagicFormula, get_surface
 from optislip.common.vehicle import Vehicle
 
@@ -62,7 +63,7 @@ PAPER_SCENARIOS: tuple[str, ...] = (
     "S-W-S", "S-W-D", "W-D-S", "D-S-W", "S-D-W", "W-S-D", "D-W-S",
 )
 
-CONTROLLERS: tuple[str, ...] = ("none", "pi", "smc")
+CONTROLLERS: tuple[str, ...] = tuple(registry.CONTROLLERS)  # the registry, common/components.py
 
 _TOP_KEYS = {"name", "v0", "brake_request", "step", "stop_speed", "t_max", "vehicle", "sensors", "segments"}
 _VEHICLE_KEYS = {"mass", "inertia", "radius", "g"}
