@@ -48,6 +48,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
+from optislip.cosim.plan import Block, InputGroup, Plan
 from optislip.cosim.system import System
 
 _STATUS = ["OK", "Warning", "Discard", "Error", "Fatal", "Pending"]
@@ -368,7 +369,7 @@ class Master:
         return result
 
     # ------------------------------------------------------------------------------------------------
-    def _plan(self, insts: dict[str, _Instance]) -> dict[str, Any]:
+    def _plan(self, insts: dict[str, _Instance]) -> Plan:
         """Bus layout: slots for every read output and every connected input; per-instance blocks."""
         sysm = self.system
         reads: dict[str, list[str]] = {n: [] for n in insts}  # outputs read per instance (ordered, unique)
@@ -401,10 +402,11 @@ class Master:
 
         slots: dict[str, int] = {}
         n = 0
-        blocks: dict[str, dict[str, Any]] = {}
+        blocks: dict[str, Block] = {}
         for name in sysm.order:
             inst = insts[name]
-            b: dict[str, Any] = {"real": [], "int": [], "bool": []}
+            b: Block = {"real": [], "int": [], "bool": [], "real_off": 0, "int_slots": [], "early": None,
+                        "late": None}
             for var in reads[name]:
                 b[inst.var(var).kind].append(var)
             # Real outputs are contiguous in the bus: GetReal writes straight into it.
@@ -430,7 +432,7 @@ class Master:
                     early.append(conn)
                 else:
                     late.append(conn)
-            groups = []
+            groups: list[InputGroup | None] = []
             for group in (early, late):
                 if not group:
                     groups.append(None)
@@ -441,16 +443,16 @@ class Master:
                     copies.append((n, slots[".".join(conn.source)]))
                     slots.setdefault(".".join(conn.target), n)
                     n += 1
-                groups.append({"off": off, "vars": [c.target[1] for c in group], "copies": copies})
+                groups.append(InputGroup(off=off, vars=[c.target[1] for c in group], copies=copies))
             blocks[name]["early"], blocks[name]["late"] = groups
-        return {"slots": slots, "n": max(n, 1), "blocks": blocks}
+        return Plan(slots=slots, n=max(n, 1), blocks=blocks)
 
     # ------------------------------------------------------------------------------------------------
-    def _execute(self, insts: dict[str, _Instance], plan: dict[str, Any], messages: list, bare: bool,
+    def _execute(self, insts: dict[str, _Instance], plan: Plan, messages: list, bare: bool,
                  max_steps: int | None) -> RunResult:
         sysm = self.system
         h = float(sysm.step)
-        n_bus = plan["n"]
+        n_bus = plan.n
         bus = (ctypes.c_double * n_bus)()
         row_bytes = 8 * n_bus
         # The step loop calls the FMI functions through prototype-less function pointers with ctypes objects
@@ -486,7 +488,7 @@ class Master:
         ns["TRUE3"] = ctypes.c_bool(True)
         for idx, name in enumerate(sysm.order):
             inst = insts[name]
-            b = plan["blocks"][name]
+            b = plan.blocks[name]
             p = f"i{idx}_"
             ns[p + "H"] = ctypes.c_void_p(inst.handle)
             v3 = inst.version == 3
@@ -646,7 +648,7 @@ class Master:
         stopped = code == 1
         rows = rec[: k + 1].copy()
         t = np.arange(k + 1) * h
-        signals = {name: rows[:, slot] for name, slot in plan["slots"].items()}
+        signals = {name: rows[:, slot] for name, slot in plan.slots.items()}
         return RunResult(system=sysm.name, t=t, signals=signals, stopped=stopped, steps=k, wall_s=0.0, messages=messages,
                          loop_s=t_loop, backend=backend)
 

@@ -26,6 +26,8 @@ import threading
 from pathlib import Path
 from typing import Any, Callable
 
+from optislip.cosim.plan import Plan
+
 SOURCE = Path(__file__).resolve().parent / "stepper.c"
 CFLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror")
 
@@ -177,17 +179,17 @@ class NativeProgram:
     """The op lists (Jacobi initial transfer, step loop) of one run of ``Master``'s plan on live instances.
 
     ``insts`` are the master's initialised ``_Instance`` objects, ``plan`` is ``Master._plan(insts)``,
-    ``bus`` the ctypes double array of ``plan['n']`` slots, ``fail(status, instance, call, k)`` the master's
+    ``bus`` the ctypes double array of ``plan.n`` slots, ``fail(status, instance, call, k)`` the master's
     error function (it raises). ``loop`` and ``init`` are drop-in replacements for the generated Python
     ``loop(k, kend, rec_mv) -> (k, code)`` and ``init()``.
     """
 
-    def __init__(self, system: Any, insts: dict[str, Any], plan: dict[str, Any], bus: Any, h: float,
+    def __init__(self, system: Any, insts: dict[str, Any], plan: Plan, bus: Any, h: float,
                  jacobi_init_passes: int, fail: Callable[[int, str, str, int], None]) -> None:
         self.dll = load_kernel()
         self.system = system
         self.bus = bus
-        self.n_bus = int(plan["n"])
+        self.n_bus = int(plan.n)
         self.h = float(h)
         self._fail = fail
         self._keep: list[Any] = []  # ctypes arrays the ops point into (alive as long as the program)
@@ -205,7 +207,7 @@ class NativeProgram:
         stop_buf: dict[str, tuple[int, int]] = {}  # instance -> (address, width) of the stop Boolean
         for name in system.order:
             inst = insts[name]
-            b = plan["blocks"][name]
+            b = plan.blocks[name]
             v3 = inst.version == 3
             handle = inst.handle
             G: list[dict] = []
@@ -324,7 +326,7 @@ class NativeProgram:
 
     def loop(self, k: int, kend: int, rec_mv: memoryview) -> tuple[int, int]:
         """Steps from ``k`` until the stop signal (code 1) or ``k == kend`` (code 0), recording into
-        ``rec_mv`` (the bytes of a C-contiguous float64 array of rows of ``plan['n']`` values)."""
+        ``rec_mv`` (the bytes of a C-contiguous float64 array of rows of ``plan.n`` values)."""
         if rec_mv.readonly or not rec_mv.c_contiguous:
             raise ValueError("native backend: the record must be a writable C-contiguous buffer")
         rows = rec_mv.nbytes // (8 * self.n_bus)
