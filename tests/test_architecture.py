@@ -267,3 +267,11 @@ def test_a_generated_model_without_a_registered_generator_is_refused_by_name(mon
     with pytest.raises(TypeError, match="register_generator needs a callable"):
         build.register_generator("optislip.cosim.export")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_architecture_doc_lists_every_module():
+    """docs/architecture.md's module tree has one line per module: a new module gets its line."""
+    doc = (ROOT / "docs" / "architecture.md").read_text(encoding="utf-8")
+    missing = [m for m, p in package_modules().items()
+               if p.name != "__init__.py" and f" {p.name} " not in doc.replace("\n", " \n")]
+    assert missing == [], f"modules missing from docs/architecture.md: {missing}"
