@@ -15,8 +15,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import html
-import importlib
-import importlib.util
 import keyword
 import math
 import os
@@ -30,6 +28,7 @@ from collections.abc import Callable, Iterable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 from xml.sax.saxutils import quoteattr
 
 from optislip import fmu_sources
@@ -397,7 +396,7 @@ def generate_model_description(model: Model, fmi_version: int, *, identifier: st
 
     ``annotations`` maps a tool name to an XML fragment placed in the tool's annotation element.
     """
-    _check_version(fmi_version)
+    check_version(fmi_version)
     identifier = identifier or model.identifier
     description = model.description if description is None else description
     de = model.default_experiment
@@ -538,7 +537,7 @@ def generate_documentation(model: Model, fmi_version: int, identifier: str | Non
 # building
 # ---------------------------------------------------------------------------------------------
 
-def _check_version(fmi_version: int) -> None:
+def check_version(fmi_version: int) -> None:
     if fmi_version not in (2, 3):
         raise ValueError(f"fmi_version = {fmi_version!r}: expected 2 or 3")
 
@@ -650,7 +649,7 @@ def build_fmu(model_dir: str | os.PathLike, out_path: str | os.PathLike, fmi_ver
         token: the guid / instantiationToken (default: model.toml's), e.g. one derived from the packaged data.
         log: called with one line per built FMU (None: silent).
     """
-    _check_version(fmi_version)
+    check_version(fmi_version)
     model = load_model(model_dir)
     if start_values:
         model = with_start_values(model, start_values)
@@ -704,35 +703,6 @@ def plain_model_names() -> list[str]:
     """Models of ``fmu_sources`` that :func:`build_all` builds directly (no ``generated = true``)."""
     return [name for name in fmu_sources.model_names() if not load_model(SOURCES_ROOT / name).generated]
 
-
-def build_all(out_dir: str | os.PathLike, fmi_versions: Iterable[int] = (2, 3), log: Log = print, *,
-              estimators: bool = True) -> dict[tuple[str, int], Path]:
-    """Build every FMU of the project into ``out_dir/fmi2/<name>.fmu`` and ``out_dir/fmi3/<name>.fmu``.
-
-    The plain models of ``fmu_sources`` are compiled here; then, unless ``estimators`` is false,
-    ``cosim.export.build_project_estimators`` (if that module exists) adds the generated estimator FMUs.
-    Returns ``{(name, fmi_version): path}``.
-    """
-    out_dir = Path(out_dir)
-    versions = tuple(fmi_versions)
-    for v in versions:
-        _check_version(v)
-    jobs = [(name, v) for v in versions for name in plain_model_names()]
-    results: dict[tuple[str, int], Path] = {}
-
-    def one(job: tuple[str, int]) -> Path:
-        name, v = job
-        return build_fmu(SOURCES_ROOT / name, out_dir / f"fmi{v}" / f"{name}.fmu", v, log=log)
-
-    with ThreadPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
-        for job, path in zip(jobs, pool.map(one, jobs)):
-            results[job] = path
-    if estimators and importlib.util.find_spec("optislip.cosim.export") is not None:
-        export = importlib.import_module("optislip.cosim.export")
-        more = export.build_project_estimators(out_dir, versions, log)
-        if more:
-            results.update(more)
-    return results
 
 
 # ---------------------------------------------------------------------------------------------
@@ -793,54 +763,10 @@ def source_hash(name: str, fmi_version: int) -> str:
     return h.hexdigest()[:20]
 
 
-def ensure_fmus(names: Iterable[str], fmi_version: int, cache_dir: str | os.PathLike | None = None,
-                log: Log = None) -> dict[str, Path]:
-    """Paths of the named FMUs for one FMI version, built on first use and cached by content hash.
-
-    The cache (``cache_dir``, else ``$OPTISLIP_CACHE``, else ``~/.cache/optislip``) holds
-    ``fmi<v>/<name>-<hash>.fmu``; any change of the sources, model.toml, generated sources or
-    resources gives a new hash and a rebuild. Safe when several processes build at once (each
-    builds into its own temporary file, then renames atomically).
-    """
-    _check_version(fmi_version)
-    names = [names] if isinstance(names, str) else list(names)
-    known = fmu_sources.model_names()
-    unknown = [n for n in names if n not in known]
-    if unknown:
-        raise ValueError(f"unknown FMU name(s) {unknown}: expected some of {known}")
-    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    out: dict[str, Path] = {}
-    for name in names:
-        if load_model(SOURCES_ROOT / name).generated:
-            export = _export_module(name)
-            if hasattr(export, "ensure_estimator_fmu"):
-                # the exporter keys its own cache on the ONNX model and the generator
-                out[name] = Path(export.ensure_estimator_fmu(None, fmi_version, cache_dir=cache, identifier=name,
-                                                             log=log))
-                continue
-        target = cache / f"fmi{fmi_version}" / f"{name}-{source_hash(name, fmi_version)}.fmu"
-        if not target.is_file():
-            target.parent.mkdir(parents=True, exist_ok=True)
-            if load_model(SOURCES_ROOT / name).generated:
-                _build_generated(name, fmi_version, target, log)
-            else:
-                build_fmu(SOURCES_ROOT / name, target, fmi_version, log=log)
-        out[name] = target
-    return out
-
-
-def _export_module(name: str):
-    if importlib.util.find_spec("optislip.cosim.export") is None:
-        raise ValueError(f"FMU {name!r} is generated (model.toml generated = true) but cosim.export is missing")
-    return importlib.import_module("optislip.cosim.export")
-
-
-def _build_generated(name: str, fmi_version: int, target: Path, log: Log) -> None:
-    """Generated models (``generated = true``) are built by ``cosim.export.build_project_estimators``."""
-    export = _export_module(name)
-    with tempfile.TemporaryDirectory(prefix="optislip-gen-", dir=target.parent) as tmp:
-        built = export.build_project_estimators(Path(tmp), (fmi_version,), log) or {}
-        path = built.get((name, fmi_version), Path(tmp) / f"fmi{fmi_version}" / f"{name}.fmu")
-        if not Path(path).is_file():
-            raise RuntimeError(f"cosim.export.build_project_estimators did not build {name!r} (FMI {fmi_version})")
-        os.replace(path, target)
+def ensure_plain_fmu(name: str, fmi_version: int, cache: Path, log: Log = None) -> Path:
+    """The cached FMU of one plain model (``cache/fmi<v>/<name>-<hash>.fmu``), compiled on first use."""
+    target = cache / f"fmi{fmi_version}" / f"{name}-{source_hash(name, fmi_version)}.fmu"
+    if not target.is_file():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        build_fmu(SOURCES_ROOT / name, target, fmi_version, log=log)
+    return target

@@ -130,7 +130,7 @@ def run_task(task: Task) -> dict[str, Any]:
     fmus = {k: Path(v) for k, v in task.fmus.items()}
     missing = [k for k, v in fmus.items() if not v.is_file()]
     if missing:  # a remote Dask worker without our files: build them there (cached)
-        from optislip.cosim.build import ensure_fmus
+        from optislip.cosim.fmus import ensure_fmus
 
         fmus.update({k: Path(v) for k, v in ensure_fmus(missing, task.fmi_version).items()})
     sc = task.scenario
@@ -424,7 +424,7 @@ def run_campaign(
     paths = dict(fmus or {})
     missing = [n for n in _fmus_needed(estimators) if n not in paths]
     if missing:
-        from optislip.cosim.build import ensure_fmus
+        from optislip.cosim.fmus import ensure_fmus
 
         paths.update({k: Path(v) for k, v in ensure_fmus(missing, fmi_version, cache_dir=cache_dir, log=log).items()})
     tasks = plan_tasks(scs, controllers=controllers, estimators=estimators, open_loop=open_loop,

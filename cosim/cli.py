@@ -136,6 +136,8 @@ def _toml_file(value: str | None, option: str) -> None:
 
     read_toml(value, f"{option} file")
 
+from optislip.common import components as registry
+
 
 def _fmi_versions(value: str) -> tuple[int, ...]:
     if value == "all":
@@ -152,7 +154,7 @@ def _fmi_version(value: str) -> int:
 
 
 def _cmd_build(args: argparse.Namespace) -> int:
-    from optislip.cosim.build import build_all
+    from optislip.cosim.fmus import build_all
 
     _out_dir(args.out)
     build_all(Path(args.out), args.fmi, log=print)
@@ -283,7 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("simulate", help="run one scenario")
     p.add_argument("scenario", help="built-in scenario name, TOML file or SSP file")
-    p.add_argument("--controller", choices=["none", "pi", "smc"], default="smc")
+    p.add_argument("--controller", choices=list(registry.CONTROLLERS), default=registry.DEFAULT_CONTROLLER)
     p.add_argument("--estimator", default="mlp", help="mlp, rls, oracle or the path of an estimator FMU")
     p.add_argument("--fmi", type=_fmi_version, default=2)
     p.add_argument("--out", default=None, help="folder for the time series (CSV) and a plot")
@@ -311,7 +313,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("ssp", help="write an SSP 1.0 package of the closed-loop system")
     p.add_argument("scenario")
-    p.add_argument("--controller", choices=["pi", "smc"], default="smc")
+    p.add_argument("--controller", choices=list(registry.closed_loop_controllers()),
+                   default=registry.DEFAULT_CONTROLLER)
     p.add_argument("--estimator", default="mlp", help="mlp, rls or the path of an estimator FMU")
     p.add_argument("--out", default=None, help="SSP path (default <scenario>.ssp)")
     p.set_defaults(func=_cmd_ssp)

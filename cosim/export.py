@@ -12,9 +12,9 @@ lowered once; the C, the SHA-256 and the FMU's copy of the model all come from t
 model reach C, XML and HTML only through ``optislip.common.escape``. The guid / instantiationToken is
 :func:`instantiation_token` of the ONNX SHA-256 and the interface, so different networks never share one.
 
-:func:`build_project_estimators` is what ``optislip build`` (``cosim.build.build_all``) calls: it exports the
+:func:`build_project_estimators` is what ``optislip build`` (``cosim.fmus.build_all``) calls: it exports the
 shipped model (``models.DEFAULT_MODEL``) as ``slip_estimator.fmu``. :func:`ensure_estimator_fmu` gives a
-cached build for any ONNX file (``cosim.build.ensure_fmus`` uses the same route for the shipped model).
+cached build for any ONNX file (``cosim.fmus.ensure_fmus`` uses the same route for the shipped model).
 """
 
 from __future__ import annotations

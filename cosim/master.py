@@ -57,6 +57,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from optislip.cosim.archives import UnsafeArchiveError, model_identifier_path, safe_extract
+from optislip.cosim.plan import Block, InputGroup, Plan
 from optislip.cosim.system import System
 
 _STATUS = ["OK", "Warning", "Discard", "Error", "Fatal", "Pending"]
@@ -450,7 +451,7 @@ class Master:
                 insts[comp.name] = inst
             plan = self._plan(insts)
             if not bare:
-                self._check_record(kmax, plan["n"])
+                self._check_record(kmax, plan.n)
             for comp in sysm.components:
                 inst = insts[comp.name]
                 inst.instantiate()
@@ -495,7 +496,7 @@ class Master:
                 f" ({ENV_MAX_RECORD_BYTES}); use a larger step or a shorter stop_time")
 
     # ------------------------------------------------------------------------------------------------
-    def _plan(self, insts: dict[str, _Instance]) -> dict[str, Any]:
+    def _plan(self, insts: dict[str, _Instance]) -> Plan:
         """Bus layout: slots for every read output and every connected input; per-instance blocks."""
         sysm = self.system
         reads: dict[str, list[str]] = {n: [] for n in insts}  # outputs read per instance (ordered, unique)
@@ -528,10 +529,11 @@ class Master:
 
         slots: dict[str, int] = {}
         n = 0
-        blocks: dict[str, dict[str, Any]] = {}
+        blocks: dict[str, Block] = {}
         for name in sysm.order:
             inst = insts[name]
-            b: dict[str, Any] = {"real": [], "int": [], "bool": []}
+            b: Block = {"real": [], "int": [], "bool": [], "real_off": 0, "int_slots": [], "early": None,
+                        "late": None}
             for var in reads[name]:
                 b[inst.var(var).kind].append(var)
             # Real outputs are contiguous in the bus: GetReal writes straight into it.
@@ -557,7 +559,7 @@ class Master:
                     early.append(conn)
                 else:
                     late.append(conn)
-            groups = []
+            groups: list[InputGroup | None] = []
             for group in (early, late):
                 if not group:
                     groups.append(None)
@@ -568,16 +570,16 @@ class Master:
                     copies.append((n, slots[".".join(conn.source)]))
                     slots.setdefault(".".join(conn.target), n)
                     n += 1
-                groups.append({"off": off, "vars": [c.target[1] for c in group], "copies": copies})
+                groups.append(InputGroup(off=off, vars=[c.target[1] for c in group], copies=copies))
             blocks[name]["early"], blocks[name]["late"] = groups
-        return {"slots": slots, "n": max(n, 1), "blocks": blocks}
+        return Plan(slots=slots, n=max(n, 1), blocks=blocks)
 
     # ------------------------------------------------------------------------------------------------
-    def _execute(self, insts: dict[str, _Instance], plan: dict[str, Any], messages: list, bare: bool,
+    def _execute(self, insts: dict[str, _Instance], plan: Plan, messages: list, bare: bool,
                  kmax: int) -> RunResult:
         sysm = self.system
         h = float(sysm.step)
-        n_bus = plan["n"]
+        n_bus = plan.n
         bus = (ctypes.c_double * n_bus)()
         row_bytes = 8 * n_bus
         # The step loop calls the FMI functions through prototype-less function pointers with ctypes objects
@@ -610,7 +612,7 @@ class Master:
         ns["TRUE3"] = ctypes.c_bool(True)
         for idx, name in enumerate(sysm.order):
             inst = insts[name]
-            b = plan["blocks"][name]
+            b = plan.blocks[name]
             p = f"i{idx}_"
             ns[p + "H"] = ctypes.c_void_p(inst.handle)
             v3 = inst.version == 3
@@ -675,7 +677,7 @@ class Master:
                 lines_step += check("fmi2DoStep", name)
         ns["HH"] = ctypes.c_double(h)
         # slot -> 'instance.variable' (outputs come first, so an input copy is named by its source)
-        slot_names = {slot: name for name, slot in reversed(list(plan["slots"].items()))}
+        slot_names = {slot: name for name, slot in reversed(list(plan.slots.items()))}
 
         def failer(st: int, inst: str, call: str, k: int) -> None:
             label = _STATUS[st] if 0 <= st < len(_STATUS) else str(st)
@@ -779,7 +781,7 @@ class Master:
         stopped = code == 1
         rows = rec[: k + 1].copy()
         t = np.arange(k + 1) * h
-        signals = {name: rows[:, slot] for name, slot in plan["slots"].items()}
+        signals = {name: rows[:, slot] for name, slot in plan.slots.items()}
         return RunResult(system=sysm.name, t=t, signals=signals, stopped=stopped, steps=k, wall_s=0.0, messages=messages,
                          loop_s=t_loop, backend=backend)
 

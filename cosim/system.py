@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from optislip.common import components as registry
+
 StartValue = float | int | bool
 
 COUPLINGS = ("gauss-seidel", "jacobi")
@@ -128,9 +130,10 @@ def _positive_finite(value: Any) -> bool:
 # The braking system of a scenario
 
 
-CONTROLLER_MODES = {"none": 0, "pi": 1, "smc": 2}
-BUILTIN_ESTIMATORS = ("mlp", "rls", "oracle")
-_ESTIMATOR_FMUS = {"mlp": "slip_estimator", "rls": "rls_estimator"}
+# Read from the component registries (common/components.py), never listed here.
+CONTROLLER_MODES = {name: spec.mode for name, spec in registry.CONTROLLERS.items()}
+BUILTIN_ESTIMATORS = tuple(registry.ESTIMATORS)
+_ESTIMATOR_FMUS = registry.estimator_fmus()
 
 
 def runway_start_values(scenario: Any) -> dict[str, StartValue]:
@@ -166,7 +169,7 @@ def braking_system(
     ``estimator``: ``mlp`` (slip_estimator FMU), ``rls`` (rls_estimator FMU), ``oracle`` (no estimator;
     the set-point is the plant's ``slip_opt_true``) or the path of any FMU with the estimator interface.
     ``fmus`` maps model names (``quarter_car``, ``runway``, ``slip_controller``, ``slip_estimator``,
-    ``rls_estimator``) to FMU files; missing ones are built on first use (``cosim.build.ensure_fmus``).
+    ``rls_estimator``) to FMU files; missing ones are built on first use (``cosim.fmus.ensure_fmus``).
     ``observers`` (open loop only): more estimators (``mlp``/``rls``) run alongside as instances
     ``estimator_<name>`` on the same measurements, outputs unused: the open-loop plant does not depend on
     any estimate, so one run scores several estimators exactly as separate runs would.
@@ -188,7 +191,7 @@ def braking_system(
     for obs in observers:
         if obs not in _ESTIMATOR_FMUS or obs == est_name:
             raise ValueError(f"observers must be mlp or rls, other than the estimator {est_name!r}; got {obs!r}")
-    needed = ["quarter_car", "runway", "slip_controller"]
+    needed = list(registry.core_models(controller_name=controller).values())
     for e in (est_name, *observers):
         if e in _ESTIMATOR_FMUS:
             needed.append(_ESTIMATOR_FMUS[e])
@@ -277,6 +280,6 @@ def braking_system(
 
 def _ensure(names: list[str], fmi_version: int, cache_dir: Path | None, log: Any) -> dict[str, Path]:
     """Build (or take from the cache) the project's FMUs."""
-    from optislip.cosim.build import ensure_fmus
+    from optislip.cosim.fmus import ensure_fmus
 
     return {k: Path(v) for k, v in ensure_fmus(names, fmi_version, cache_dir=cache_dir, log=log).items()}

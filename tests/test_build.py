@@ -18,8 +18,8 @@ from fmpy import extract, read_model_description
 from fmpy.validation import validate_fmu
 
 from optislip import fmu_sources
-from conftest import Slave
-from optislip.cosim import build
+from harness.slave import Slave
+from optislip.cosim import build, fmus
 
 ROOT = Path(__file__).resolve().parents[1]
 PLAIN = ("quarter_car", "slip_controller", "runway")
@@ -151,30 +151,28 @@ def _copy_sources(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
 def test_ensure_fmus_caches_and_rebuilds_on_change(tmp_path, monkeypatch):
     src = _copy_sources(tmp_path, monkeypatch)
     cache = tmp_path / "cache"
-    first = build.ensure_fmus(["slip_controller"], 2, cache_dir=cache)["slip_controller"]
+    first = fmus.ensure_fmus(["slip_controller"], 2, cache_dir=cache)["slip_controller"]
     mtime = first.stat().st_mtime_ns
-    again = build.ensure_fmus(["slip_controller"], 2, cache_dir=cache)["slip_controller"]
+    again = fmus.ensure_fmus(["slip_controller"], 2, cache_dir=cache)["slip_controller"]
     assert again == first and again.stat().st_mtime_ns == mtime  # no rebuild
     assert validate_fmu(str(first)) == []
     toml = src / "slip_controller" / "model.toml"
     toml.write_text(toml.read_text().replace("start = 10.0", "start = 12.0", 1))
-    changed = build.ensure_fmus(["slip_controller"], 2, cache_dir=cache)["slip_controller"]
+    changed = fmus.ensure_fmus(["slip_controller"], 2, cache_dir=cache)["slip_controller"]
     assert changed != first and changed.is_file()
     assert Slave(changed).get1("kp") == 12.0
     (src / "framework" / "framework.c").write_text((src / "framework" / "framework.c").read_text() + "\n/* x */\n")
-    assert build.ensure_fmus(["slip_controller"], 2, cache_dir=cache)["slip_controller"] not in (first, changed)
+    assert fmus.ensure_fmus(["slip_controller"], 2, cache_dir=cache)["slip_controller"] not in (first, changed)
     with pytest.raises(ValueError, match="no_such_model"):
-        build.ensure_fmus(["no_such_model"], 2, cache_dir=cache)
+        fmus.ensure_fmus(["no_such_model"], 2, cache_dir=cache)
     with pytest.raises(ValueError, match="fmi_version"):
-        build.ensure_fmus(["runway"], 4, cache_dir=cache)
+        fmus.ensure_fmus(["runway"], 4, cache_dir=cache)
 
 
 def test_ensure_fmus_is_safe_with_two_processes(tmp_path):
     cache = tmp_path / "cache"
     code = textwrap.dedent(f"""
-        import sys
-        sys.path.insert(0, {str(ROOT)!r})
-        from optislip.cosim.build import ensure_fmus
+        from optislip.cosim.fmus import ensure_fmus
         print(ensure_fmus(["runway"], 3, cache_dir={str(cache)!r})["runway"])
     """)
     procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -317,7 +315,7 @@ def test_invalid_model_toml_lists_every_problem(tmp_path):
 
 def test_build_all_logs_and_lays_out(tmp_path):
     lines: list[str] = []
-    out = build.build_all(tmp_path, (2,), log=lines.append, estimators=False)
+    out = fmus.build_all(tmp_path, (2,), log=lines.append, estimators=False)
     assert set(out) == {(n, 2) for n in build.plain_model_names()}
     for (name, _), path in out.items():
         assert path == tmp_path / "fmi2" / f"{name}.fmu"

@@ -11,10 +11,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from optislip.common.vehicle import Vehicle
 from optislip.estimator.closed_loop_data import (ClosedLoopConfig, build_closed_loop_windows, invert_batch, random_runway,
                                         simulate_runs, windows_from_runs)
 from optislip.estimator.inversion import invert_signals
-from optislip.estimator.reference import Vehicle
+
+pytestmark = pytest.mark.slow  # > 10 s (pytest --durations)
 
 SMALL = ClosedLoopConfig(runs=8, batch=8, t_max=0.6, window=10, dense_span=20, stride=5)
 
@@ -271,7 +273,7 @@ def test_numpy_closed_loop_check_runs_the_estimator_in_the_loop(tmp_path):
     mirrored controller torque equals the simulator's (checked inside), the oracle run scores 0 RMSE."""
     from types import SimpleNamespace
 
-    from optislip.estimator.friction import get_surface
+    from optislip.common.friction import get_surface
     from optislip.estimator.improved import closed_loop_eval
 
     path, *_ = _random_normalised_model(tmp_path, P=6)

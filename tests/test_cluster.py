@@ -8,6 +8,8 @@ import pytest
 
 pytest.importorskip("distributed")
 
+pytestmark = pytest.mark.cluster
+
 from optislip import cosim  # noqa: E402
 from optislip.cosim.campaign import local_cluster  # noqa: E402
 from optislip.cosim.metrics import json_safe  # noqa: E402
@@ -45,7 +47,7 @@ def test_dask_campaign_equals_serial_and_binds_loopback(tmp_path):
     (scen / "sd.toml").write_text(SCENARIO)
     opts = dict(estimators=("rls", "oracle"), controllers=("smc",), open_loop=True, progress=False)
     try:
-        from optislip.cosim.build import ensure_fmus
+        from optislip.cosim.fmus import ensure_fmus
 
         ensure_fmus(["rls_estimator"], 2)
     except Exception as exc:  # noqa: BLE001

@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
-import sys
 import zipfile
 from pathlib import Path
 
@@ -16,12 +15,12 @@ import pytest
 from optislip.cosim import export
 from optislip.estimator import codegen
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_codegen import _conv_model, _lstm_model, ort_run, torch_mlp  # noqa: E402
 from test_slip_estimator_fmu import (ENVELOPE, FmuDriver, random_paper_mlp, signals_for_pairs,  # noqa: E402
                                      unzip)
 
-pytestmark = pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+pytestmark = [pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler"),
+              pytest.mark.slow]  # > 10 s (pytest --durations)
 
 WIDE = {"slip_opt_min": 0.0, "slip_opt_max": 1.0}
 
@@ -201,7 +200,7 @@ def test_model_declared_start_values_become_the_fmu_defaults(paper_model, tmp_pa
     documentation, manifest, behaviour: no sample below 5 m/s) and the Python estimator defaults to it."""
     from fmpy import read_model_description
 
-    from optislip.estimator.reference import Vehicle
+    from optislip.common.vehicle import Vehicle
     from optislip.estimator.streaming import MLPEstimator
 
     model = _with_props(paper_model, tmp_path / "slow.onnx", {"fmu_start.min_speed": "5.0"})

@@ -27,7 +27,7 @@ BOMB_BYTES = 300 * 1024 * 1024  # > MAX_ARCHIVE_BYTES (256 MiB); about 300 kB co
 
 @pytest.fixture(scope="module")
 def fmus2() -> dict[str, Path]:
-    from optislip.cosim.build import ensure_fmus
+    from optislip.cosim.fmus import ensure_fmus
 
     return {k: Path(v) for k, v in ensure_fmus(CORE, 2).items()}
 
@@ -285,7 +285,7 @@ def _with_identifier(fmu: Path, out: Path, identifier: str) -> Path:
 @pytest.mark.parametrize("identifier", ["ABSOLUTE", "../../../../tmp/evil", "binaries/linux64/runway", "run-way",
                                         "", "1runway", "run way", "runway\u00e9", "r" * 129, "runway.so"])
 def test_model_identifiers_that_are_not_plain_names_are_refused(tmp_path, planted_library, v, identifier):
-    from optislip.cosim.build import ensure_fmus
+    from optislip.cosim.fmus import ensure_fmus
 
     stem, marker = planted_library
     fmu = Path(ensure_fmus(["runway"], v)["runway"])

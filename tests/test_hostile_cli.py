@@ -144,7 +144,7 @@ def test_many_problems_are_counted_and_the_message_stays_short(tmp_path):
 
 
 def test_friction_check_accepts_every_shipped_surface_and_the_paper_scenarios():
-    from optislip.estimator.friction import SURFACES
+    from optislip.common.friction import SURFACES
 
     for name, curve in SURFACES.items():
         assert negative_friction_problems(curve.model, curve.params) == [], name

@@ -20,12 +20,13 @@ import pytest
 from fmpy import read_model_description
 from fmpy.validation import validate_fmu
 
-from conftest import FMICallException, Slave
+from fmpy.fmi1 import FMICallException
+from harness.slave import Slave
 from optislip import fmu_sources
 from optislip.common.friction_check import negative_friction_problems
 from optislip.cosim import build
-from optislip.estimator.friction import burckhardt_mu, magic_formula_mu
-from tests.harness.fixtures import MODELS, all_fmus
+from optislip.common.friction import burckhardt_mu, magic_formula_mu
+from harness.fixtures import MODELS, all_fmus
 
 VERSIONS = (2, 3)
 H = 1e-3

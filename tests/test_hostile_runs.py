@@ -30,7 +30,7 @@ CORE = ["quarter_car", "runway", "slip_controller"]
 
 @pytest.fixture(scope="module")
 def fmus2() -> dict[str, Path]:
-    from optislip.cosim.build import ensure_fmus
+    from optislip.cosim.fmus import ensure_fmus
 
     return {k: Path(v) for k, v in ensure_fmus(CORE, 2).items()}
 

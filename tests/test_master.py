@@ -19,14 +19,14 @@ CORE = ["quarter_car", "runway", "slip_controller"]
 
 @pytest.fixture(scope="module")
 def fmus2():
-    from optislip.cosim.build import ensure_fmus
+    from optislip.cosim.fmus import ensure_fmus
 
     return {k: Path(v) for k, v in ensure_fmus(CORE, 2).items()}
 
 
 @pytest.fixture(scope="module")
 def fmus3():
-    from optislip.cosim.build import ensure_fmus
+    from optislip.cosim.fmus import ensure_fmus
 
     return {k: Path(v) for k, v in ensure_fmus(CORE, 3).items()}
 
@@ -69,7 +69,7 @@ def test_master_matches_the_numpy_reference(fmus2, controller):
 
 
 def test_fmi2_and_fmi3_systems_give_the_same_metrics(fmus2, fmus3):
-    from optislip.cosim.build import ensure_fmus
+    from optislip.cosim.fmus import ensure_fmus
 
     sc = short()
     cases = [("pi", "oracle"), ("smc", "oracle"), ("none", "oracle")]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +12,6 @@ import pytest
 from optislip.estimator import rls
 from optislip.estimator.rls import RLSEstimator
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_slip_estimator_fmu import FmuDriver, smooth_signals, unzip  # noqa: E402
 
 pytestmark = pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
@@ -36,7 +34,7 @@ def rls_fmus(tmp_path_factory) -> dict[int, tuple[Path, Path]]:
 
 @pytest.fixture(scope="module")
 def runs():
-    from optislip.estimator.friction import get_surface
+    from optislip.common.friction import get_surface
     from optislip.estimator.reference import simulate_reference
 
     return {"dry": simulate_reference(get_surface("dry_asphalt"), controller="smc", step=TS),

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +12,6 @@ import pytest
 
 from optislip import cosim
 
-ROOT = Path(__file__).resolve().parents[1]
 
 SHORT = """
 name = "short-DS"
@@ -30,8 +28,7 @@ KEYS = {"scenario", "controller", "estimator", "rmse_slip_opt", "stopping_distan
 
 
 def optislip(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.run([sys.executable, "-m", "optislip.cosim.cli", *args], cwd=cwd, env=env, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "optislip.cosim.cli", *args], cwd=cwd, capture_output=True,
                           text=True, timeout=300)
 
 
@@ -90,7 +87,7 @@ def test_broken_scenario_runs_nothing_and_leaves_no_folder(tmp_path):
 
 
 def _estimator_fmu(name: str) -> Path:
-    from optislip.cosim.build import ensure_fmus
+    from optislip.cosim.fmus import ensure_fmus
 
     try:
         return Path(ensure_fmus([name], 2)[name])
@@ -117,7 +114,7 @@ def test_drop_in_must_be_an_fmu(tmp_path, short_file):
     with pytest.raises(ValueError, match="estimator must be mlp, rls, oracle or the path"):
         cosim.simulate(short_file, estimator=str(tmp_path / "missing.fmu"))
     # an FMU without the estimator interface is refused by name
-    from optislip.cosim.build import ensure_fmus
+    from optislip.cosim.fmus import ensure_fmus
 
     runway = Path(ensure_fmus(["runway"], 2)["runway"])
     with pytest.raises(ValueError, match="no variable 'v_meas'"):

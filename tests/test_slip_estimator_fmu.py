@@ -17,9 +17,10 @@ import onnxruntime as ort
 import pytest
 
 from optislip.estimator.inversion import ModelInversion, invert_signals
-from optislip.estimator.reference import Vehicle
+from optislip.common.vehicle import Vehicle
 
-pytestmark = pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+pytestmark = [pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler"),
+              pytest.mark.slow]  # > 10 s (pytest --durations)
 
 P = 50
 TS = 1e-3
@@ -247,7 +248,7 @@ def test_parity_with_onnxruntime_on_10000_random_windows(fmus, unzipped, model_p
 
 @pytest.fixture(scope="module")
 def closed_loop():
-    from optislip.estimator.friction import get_surface
+    from optislip.common.friction import get_surface
     from optislip.estimator.reference import simulate_reference
 
     return simulate_reference(get_surface("wet_asphalt"), controller="smc", step=TS)
@@ -376,9 +377,10 @@ def test_nan_input_in_a_separate_process_keeps_the_process_alive(fmus, tmp_path)
     import subprocess
     import sys
 
+    from harness.child import child_env
+
     script = f"""
-import math, sys
-sys.path.insert(0, {str(Path(__file__).parent)!r})
+import math
 from pathlib import Path
 from test_slip_estimator_fmu import FmuDriver, unzip
 fmu = FmuDriver(Path({str(fmus[2])!r}), unzip(Path({str(fmus[2])!r}), Path({str(tmp_path / 'u')!r})))
@@ -391,7 +393,7 @@ fmu.close()
 print("alive", o)
 """
     res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
-                         cwd=str(Path(__file__).resolve().parent.parent))
+                         env=child_env())
     assert res.returncode == 0, res.stderr[-3000:]
     assert "alive" in res.stdout
 

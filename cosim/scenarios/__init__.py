@@ -49,10 +49,11 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Union
 
+from optislip.common import components as registry
+from optislip.common.friction import SURFACES, Burckhardt, MagicFormula, get_surface
 from optislip.common.friction_check import negative_friction_problems
 from optislip.common.toml_input import TomlInputError, read_toml
-from optislip.estimator.friction import SURFACES, Burckhardt, MagicFormula, get_surface
-from optislip.estimator.reference import Vehicle
+from optislip.common.vehicle import Vehicle
 
 FrictionCurve = Union[Burckhardt, MagicFormula]
 
@@ -68,7 +69,7 @@ PAPER_SCENARIOS: tuple[str, ...] = (
     "S-W-S", "S-W-D", "W-D-S", "D-S-W", "S-D-W", "W-S-D", "D-W-S",
 )
 
-CONTROLLERS: tuple[str, ...] = ("none", "pi", "smc")
+CONTROLLERS: tuple[str, ...] = tuple(registry.CONTROLLERS)  # the registry, common/components.py
 
 #: Largest initial speed accepted (m/s): ~3x the speed of sound; a value above it is a typo or an attack.
 MAX_V0 = 1000.0

@@ -15,7 +15,7 @@ import random
 import sys
 from pathlib import Path
 
-from tests.harness.fuzz import Runner, load_info, plausible_inputs
+from optislip.cosim.fuzz import Runner, load_info, plausible_inputs
 
 N1, N2 = 200, 200
 
