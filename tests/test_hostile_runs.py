@@ -21,7 +21,7 @@ import pytest
 
 from optislip import cosim
 from optislip.cosim.master import MAX_STEPS, FMUCallError, Master, RunLimitError, RunNotStoppedError
-from optislip.cosim.scenarios import scenario_from_dict
+from optislip.cosim.scenarios import ScenarioError, scenario_from_dict
 from optislip.cosim.system import System, braking_system
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,7 +48,7 @@ def optislip(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 # Runs too long or too big: refused before anything is instantiated
 
 
-@pytest.mark.parametrize("top,steps", [({"step": 1e-9}, "3e+11"), ({"v0": 1e5, "step": 1e-6}, "3e+08")])
+@pytest.mark.parametrize("top,steps", [({"step": 1e-9}, "3e+11"), ({"t_max": 3000.0, "step": 1e-5}, "3e+08")])
 def test_runs_with_too_many_steps_are_refused_before_they_start(fmus2, top, steps):
     tracemalloc.start()
     t0 = time.perf_counter()
@@ -61,7 +61,8 @@ def test_runs_with_too_many_steps_are_refused_before_they_start(fmus2, top, step
     assert time.perf_counter() - t0 < 10
     assert peak < 16 * 1024 * 1024
     assert str(exc.value) == (
-        f"system 'hostile': stop_time = 300 s / step = {top['step']:g} s = {steps} communication steps, more than"
+        f"system 'hostile': stop_time = {top.get('t_max', 300.0):g} s / step = {top['step']:g} s = {steps} communication"
+        f" steps, more than"
         f" the limit of {MAX_STEPS} steps (OPTISLIP_MAX_STEPS)")
 
 
@@ -226,10 +227,10 @@ def test_open_loop_and_oracle_runs_are_checked_too(fmus2):
     assert sim.metrics["stopped"] is True and sim.oracle_run.stopped
 
 
-def test_a_run_that_never_stops_with_a_huge_speed(fmus2):
-    """v0 = 1e5 m/s at the default step: 300 000 steps within the limits, and no stop: an error."""
-    with pytest.raises(RunNotStoppedError, match="was not true by stop_time = 300 s"):
-        cosim.simulate(scenario(v0=1e5), controller="smc", estimator="oracle", fmus=fmus2, oracle=False)
+def test_a_huge_speed_is_refused_before_it_runs(fmus2):
+    """v0 = 1e5 m/s (with step 1e-6 it ran for hours, memory growing): refused by the scenario's v0 limit."""
+    with pytest.raises(ScenarioError, match=r"v0: must be at most 1000 m/s, got 100000.0"):
+        cosim.simulate(scenario(v0=1e5, step=1e-6), controller="smc", estimator="oracle", fmus=fmus2, oracle=False)
 
 
 def test_the_cli_exits_non_zero_for_a_run_that_does_not_stop(tmp_path):
@@ -258,16 +259,30 @@ def test_a_campaign_never_reports_an_unstopped_run(fmus2, tmp_path):
 # Non-finite outputs, Error and Fatal
 
 
-def _patched_runway(tmp_path: Path, name: str, after: str, code: str) -> Path:
-    """A copy of the runway FMU with ``code`` inserted after the line ``after`` of model.c."""
-    from optislip.cosim.build import build_fmu
+def _patched_runway(tmp_path: Path, name: str, after: str, code: str, *, unchecked: bool = False) -> Path:
+    """A copy of the runway FMU with ``code`` inserted after the line ``after`` of model.c.
+
+    ``unchecked``: built with a framework copy that skips its own finite-output check, i.e. a foreign FMU
+    that hands out NaN/inf with status OK (ours refuse them themselves), so the master's check is what is tested.
+    """
+    from optislip.cosim import build
 
     model = tmp_path / name
     shutil.copytree(ROOT / "fmu_sources" / "runway", model)
     c = (model / "model.c").read_text()
     assert after in c
     (model / "model.c").write_text(c.replace(after, after + "\n" + code, 1))
-    return build_fmu(model, tmp_path / f"{name}.fmu", 2)
+    if not unchecked:
+        return build.build_fmu(model, tmp_path / f"{name}.fmu", 2)
+    framework = tmp_path / f"{name}-framework"
+    shutil.copytree(build.FRAMEWORK_DIR, framework)
+    head = "static int check_outputs_finite(ModelInstance *inst, const char *function) {"
+    f = (framework / "framework.c").read_text()
+    assert head in f
+    (framework / "framework.c").write_text(f.replace(head, head + "\n    (void)inst; (void)function; return 0;", 1))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(build, "FRAMEWORK_DIR", framework)
+        return build.build_fmu(model, tmp_path / f"{name}.fmu", 2)
 
 
 @pytest.fixture(scope="module")
@@ -275,8 +290,8 @@ def nan_runways(tmp_path_factory) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("nan")
     out = "    v->segment = st->segment;"
     return {
-        "unconnected": _patched_runway(d, "nan_mf", out, "    if (t >= 0.0995) v->mf_B = NAN;"),
-        "connected": _patched_runway(d, "nan_c1", out, "    if (t >= 0.0995) v->c1 = INFINITY;"),
+        "unconnected": _patched_runway(d, "nan_mf", out, "    if (t >= 0.0995) v->mf_B = NAN;", unchecked=True),
+        "connected": _patched_runway(d, "nan_c1", out, "    if (t >= 0.0995) v->c1 = INFINITY;", unchecked=True),
         "error": _patched_runway(d, "err_step", "    (void)h;", "    if (t >= 0.0495) return MODEL_ERROR;"),
         "fatal": _patched_runway(d, "fatal_step", "    (void)h;", "    if (t >= 0.0495) return (ModelStatus)4;"),
     }
