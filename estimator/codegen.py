@@ -78,10 +78,17 @@ MAX_STACK_BYTES = 256 * 1024
 SUPPORTED_OPS: tuple[str, ...] = (
     "Gemm", "MatMul", "Add", "Sub", "Mul", "Div", "Relu", "LeakyRelu", "Tanh", "Sigmoid",
     "Identity", "Flatten", "Reshape", "Constant",
+    "Conv", "BatchNormalization", "LayerNormalization", "Softplus", "Elu", "Gelu", "Erf", "Clip",
+    "Concat", "Slice", "Transpose", "Squeeze", "Unsqueeze",
 )
 
 _ELEMENTWISE_BINARY = ("Add", "Sub", "Mul", "Div")
-_UNARY = ("Relu", "LeakyRelu", "Tanh", "Sigmoid")
+_UNARY = ("Relu", "LeakyRelu", "Tanh", "Sigmoid", "Softplus", "Elu", "Gelu", "Erf", "Clip")
+#: Operators that only move elements (no arithmetic): a view of their input or a gather step.
+_LAYOUT = ("Flatten", "Reshape", "Transpose", "Slice", "Squeeze", "Unsqueeze")
+#: Step kinds that read element i before writing element i, so they may overwrite their operand.
+_IN_PLACE_KINDS = ("binary", "binary2", "relu", "leaky_relu", "tanh", "sigmoid", "softplus", "elu", "gelu",
+                   "erf", "clip", "layernorm")
 _FLOAT_TYPES = {onnx.TensorProto.FLOAT: np.float32, onnx.TensorProto.DOUBLE: np.float64}
 
 #: Batch sizes used to tell the batch axis from feature axes: a dim that is 1 at batch 1 and 7 at
@@ -117,7 +124,12 @@ class Step:
     constant vector ``const``; ``op`` in add/sub/rsub/mul/div/rdiv, where rsub = c - x and rdiv = c / x),
     "binary2" (element-wise between two tensors, y = src op src2 with ``op`` in add/sub/mul/div;
     ``bcast`` is "" when both have ``n_out`` elements, "a" / "b" when ``src`` / ``src2`` has a single
-    element used for all of them), "relu", "leaky_relu" (slope ``alpha``), "tanh", "sigmoid".
+    element used for all of them), "relu", "leaky_relu" (slope ``alpha``), "tanh", "sigmoid",
+    "softplus", "elu" (``alpha``), "gelu" (``op`` "none": erf form, "tanh": tanh approximation), "erf",
+    "clip" (bounds ``alpha`` .. ``beta``, an infinite bound is no bound), "layernorm" (each consecutive
+    group of ``group`` elements normalised with epsilon ``alpha``, then times ``weight`` plus ``bias``, both
+    ``group`` long), "gather" (y[i] = x[index[i]]: Transpose, Slice), "concat" (the tensors ``srcs``, of
+    ``parts`` elements each, scattered to y[index[offset of the part + i]]).
     """
 
     kind: str
@@ -133,10 +145,17 @@ class Step:
     dst: int = 0
     src2: int = -1
     bcast: str = ""
+    beta: float = 0.0
+    group: int = 0
+    index: np.ndarray | None = None  # int positions of a gather / concat step
+    srcs: tuple[int, ...] = ()  # the operands of a concat step
+    parts: tuple[int, ...] = ()  # their sizes
 
     @property
     def inputs(self) -> tuple[int, ...]:
         """The tensors this step reads."""
+        if self.kind == "concat":
+            return self.srcs
         return (self.src, self.src2) if self.kind == "binary2" else (self.src,)
 
 
@@ -166,10 +185,10 @@ class NetworkProgram:
 
     @property
     def n_parameters(self) -> int:
-        """Number of stored weights (dense weights + biases + element-wise constants)."""
+        """Number of stored numbers (dense weights + biases + element-wise constants + gather indices)."""
         n = 0
         for s in self.steps:
-            for a in (s.weight, s.bias, s.const):
+            for a in (s.weight, s.bias, s.const, s.index):
                 if a is not None:
                     n += int(a.size)
         return n
@@ -420,10 +439,10 @@ def _lower(model: onnx.ModelProto) -> tuple[NetworkProgram | None, list[str]]:
     if len(inputs) != 1:
         problems.append(f"the graph must have exactly one input, it has {len(inputs)}: "
                         f"{[_show(i.name) for i in inputs[:10]]}")
-    if len(graph.output) != 1:
-        problems.append(f"the graph must have exactly one output, it has {len(graph.output)}: "
-                        f"{[_show(o.name) for o in graph.output[:10]]}")
-    for vi, role in [(v, "input") for v in inputs] + [(v, "output") for v in graph.output]:
+    if not graph.output:
+        problems.append("the graph has no output; expected at least one (the first output is the estimate)")
+    # multi-output graphs: the first output is the estimate; the others (and what only they need) are dropped
+    for vi, role in [(v, "input") for v in inputs] + [(v, "output") for v in graph.output[:1]]:
         et = vi.type.tensor_type.elem_type
         if et not in _FLOAT_TYPES:
             tname = onnx.TensorProto.DataType.Name(et) if et in onnx.TensorProto.DataType.values() else \
@@ -517,8 +536,9 @@ def _lower(model: onnx.ModelProto) -> tuple[NetworkProgram | None, list[str]]:
         for arr, what in ((s.weight, "weight"), (s.bias, "bias"), (s.const, "constant")):
             if arr is not None and not np.all(np.isfinite(arr)):
                 problems.append(f"node {_show(s.node)}: {what} holds NaN or Inf values")
-        if s.kind == "leaky_relu" and not np.isfinite(s.alpha):
-            problems.append(f"node {_show(s.node)}: LeakyRelu alpha {s.alpha} is not finite")
+        if s.kind in ("leaky_relu", "elu") and not np.isfinite(s.alpha):
+            op_name = "LeakyRelu" if s.kind == "leaky_relu" else "Elu"
+            problems.append(f"node {_show(s.node)}: {op_name} alpha {s.alpha} is not finite")
     problems += _limit_problems(program)
     return (None, problems) if problems else (program, [])
 
@@ -592,7 +612,8 @@ def _prune(steps: list[Step], sizes: list[int], out: int) -> tuple[list[Step], l
     for s in kept:
         new_id[s.dst] = len(new_id)
     renumbered = [replace(s, src=new_id[s.src], dst=new_id[s.dst],
-                          src2=new_id[s.src2] if s.kind == "binary2" else -1) for s in kept]
+                          src2=new_id[s.src2] if s.kind == "binary2" else -1,
+                          srcs=tuple(new_id[v] for v in s.srcs)) for s in kept]
     new_sizes = [0] * len(new_id)
     for old, new in new_id.items():
         new_sizes[new] = sizes[old]
@@ -663,6 +684,14 @@ def _lower_node(node, where, consts, st: _Lowering, dtype, opset) -> None:
         st.sizes.append(step.n_out)
         st.steps.append(replace(step, src=st.tid[ins[0]], src2=st.tid[ins[1]], dst=st.tid[outs[0]]))
         return
+    if op == "Concat":
+        if len(outs) > 1:
+            raise _NodeError(f"{len(outs)} outputs; only single-output nodes are supported")
+        _lower_concat(ins, outs[0], attrs, consts, st, label)
+        return
+    if op in _ONE_RUNTIME_OPERAND and ins[0] not in dyn:
+        raise _NodeError(f"the first input {_show(ins[0])} must be the run-time tensor; {op} with a constant "
+                         "data operand and a computed parameter is not supported")
     if len(dynamic) > 1 and op not in ("Reshape",):
         if op in ("Gemm", "MatMul"):
             raise _NodeError(f"dynamic weight: inputs {dynamic} are all computed at run time; the weight "
@@ -708,6 +737,12 @@ def _lower_node(node, where, consts, st: _Lowering, dtype, opset) -> None:
         n = _size(shape)
         steps = [Step("binary", n, n, label, op=code, const=np.ascontiguousarray(vec))]
         new_shape = shape
+    elif op in _UNARY and op not in ("Relu", "LeakyRelu", "Tanh", "Sigmoid"):
+        steps, new_shape = [_lower_activation(op, ins, attrs, consts, _size(shape), label, opset)], shape
+    elif op in ("Conv", "BatchNormalization", "LayerNormalization"):
+        steps, new_shape = _LAYERS[op](ins, shape, attrs, const_of, label, dtype)
+    elif op in ("Transpose", "Slice", "Squeeze", "Unsqueeze"):
+        steps, new_shape = _lower_layout(op, ins, shape, attrs, consts, label, opset)
     elif op in _UNARY or op == "Identity":
         n = _size(shape)
         if op == "Relu":
@@ -755,13 +790,12 @@ def _lower_node(node, where, consts, st: _Lowering, dtype, opset) -> None:
 
     for o in outs[:1]:
         dyn[o] = new_shape
-        if steps:
-            (step,) = steps
-            st.tid[o] = len(st.sizes)
+        src = st.tid[x]
+        for step in steps:  # a chain (BatchNormalization: scale, then shift)
             st.sizes.append(step.n_out)
-            st.steps.append(replace(step, src=st.tid[x], dst=st.tid[o]))
-        else:  # a view of its input (Identity, Flatten, Reshape)
-            st.tid[o] = st.tid[x]
+            st.steps.append(replace(step, src=src, dst=len(st.sizes) - 1))
+            src = len(st.sizes) - 1
+        st.tid[o] = src  # no steps: a view of its input (Identity, Flatten, Reshape, Squeeze, ...)
     if len(outs) > 1:
         raise _NodeError(f"{len(outs)} outputs; only single-output nodes are supported")
 
@@ -843,6 +877,318 @@ def _lower_linear(op, ins, x, shape, attrs, const_of, label):
     return [step], tuple(out_shape)
 
 
+# --------------------------------------------------------------------------------------------------
+# Lowering of the window-estimator layers (Conv, normalisations, activations, layout operators)
+
+#: Operators whose first input is the run-time tensor and whose other inputs are parameters.
+_ONE_RUNTIME_OPERAND = ("Conv", "BatchNormalization", "LayerNormalization", "Clip", "Slice", "Squeeze",
+                        "Unsqueeze", "Transpose", "Softplus", "Elu", "Gelu", "Erf")
+_GELU_APPROXIMATIONS = ("none", "tanh")
+
+
+def _int_list(name: str, consts: dict, what: str) -> list[int]:
+    """A constant integer vector given as a node input (Slice starts, Squeeze axes, ...)."""
+    if name not in consts:
+        raise _NodeError(f"{what} {_show(name)} must be an initializer or a Constant")
+    arr = consts[name]
+    if arr.dtype.kind not in "iu":
+        raise _NodeError(f"{what} {_show(name)} has type {arr.dtype}; expected int64 or int32")
+    if arr.size > 64:
+        raise _NodeError(f"{what} {_show(name)} has {arr.size} entries; expected at most 64")
+    return [int(v) for v in arr.reshape(-1)]
+
+
+def _scalar_input(ins: list[str], k: int, consts: dict, default: float, what: str) -> float:
+    """An optional constant scalar node input (Clip min / max)."""
+    if len(ins) <= k or not ins[k]:
+        return default
+    if ins[k] not in consts:
+        raise _NodeError(f"{what} {_show(ins[k])} must be an initializer or a Constant")
+    arr = consts[ins[k]]
+    if arr.size != 1 or arr.dtype.kind != "f":
+        raise _NodeError(f"{what} {_show(ins[k])} has shape {list(arr.shape)} and type {arr.dtype}; expected "
+                         "a single floating-point number")
+    return float(arr.reshape(-1)[0])
+
+
+def _axis(a: int, rank: int, what: str) -> int:
+    """An ONNX axis (negative counts from the end) checked against the rank."""
+    if not -rank <= a < rank:
+        raise _NodeError(f"{what} {a} is out of range for a rank-{rank} tensor (expected {-rank} .. {rank - 1})")
+    return a + rank if a < 0 else a
+
+
+def _lower_activation(op: str, ins: list[str], attrs: dict, consts: dict, n: int, label: str, opset: int) -> Step:
+    """Softplus / Elu / Gelu / Erf / Clip → one element-wise step."""
+    if op == "Softplus":
+        return Step("softplus", n, n, label)
+    if op == "Erf":
+        return Step("erf", n, n, label)
+    if op == "Elu":
+        return Step("elu", n, n, label, alpha=float(attrs.get("alpha", 1.0)))
+    if op == "Gelu":
+        approx = attrs.get("approximate", b"none")
+        approx = approx.decode("utf-8", "replace") if isinstance(approx, bytes) else str(approx)
+        if approx not in _GELU_APPROXIMATIONS:
+            raise _NodeError(f"Gelu approximate={_show(approx)} is not supported; expected 'none' or 'tanh'")
+        return Step("gelu", n, n, label, op={"none": "none", "tanh": "tanh"}[approx])  # our literal, not the model's
+    # Clip: bounds as attributes before opset 11, as optional constant inputs from opset 11 on
+    if opset < 11 and ("min" in attrs or "max" in attrs):
+        lo, hi = float(attrs.get("min", -math.inf)), float(attrs.get("max", math.inf))
+    else:
+        lo = _scalar_input(ins, 1, consts, -math.inf, "Clip min")
+        hi = _scalar_input(ins, 2, consts, math.inf, "Clip max")
+    if math.isnan(lo) or math.isnan(hi):
+        raise _NodeError(f"Clip bounds min={lo} max={hi}: NaN is not a bound")
+    if lo > hi:
+        raise _NodeError(f"Clip min {lo} is greater than max {hi}; expected min <= max")
+    return Step("clip", n, n, label, alpha=lo, beta=hi)
+
+
+def _lower_conv(ins, shape, attrs, const_of, label, dtype) -> tuple[list[Step], tuple]:
+    """1-D Conv over the window ([N, C, L] → [N, O, L_out]) as one dense step with the convolution's
+    (Toeplitz) matrix: the window is short, so the matrix stays small and the tiled dense code is reused."""
+    if len(ins) < 2 or not ins[1]:
+        raise _NodeError("Conv needs a weight input")
+    w = const_of(ins[1], "weight")
+    if len(shape) != 3 or w.ndim != 3:
+        raise _NodeError(f"only 1-D Conv is supported (activation [N, C, L], weight [O, C, K]); got activation "
+                         f"{list(shape)} and weight {list(w.shape)}")
+    if shape[0] not in ("N", 1) or "N" in shape[1:]:
+        raise _NodeError(f"Conv activation {list(shape)} must have the batch axis first")
+    group = int(attrs.get("group", 1))
+    if group != 1:
+        raise _NodeError(f"Conv group={group} is not supported; only group=1")
+    _, c_in, length = shape
+    o_ch, c_w, k = w.shape
+    if c_w != c_in:
+        raise _NodeError(f"Conv weight {list(w.shape)} expects {c_w} input channels, the activation has {c_in}")
+    if "kernel_shape" in attrs and list(attrs["kernel_shape"]) != [k]:
+        raise _NodeError(f"Conv kernel_shape {list(attrs['kernel_shape'])} does not match the weight {list(w.shape)}")
+    strides = list(attrs.get("strides", [1]))
+    dilations = list(attrs.get("dilations", [1]))
+    if len(strides) != 1 or len(dilations) != 1 or strides[0] < 1 or dilations[0] < 1:
+        raise _NodeError(f"Conv strides {strides} / dilations {dilations}: expected one positive value each")
+    stride, dil = int(strides[0]), int(dilations[0])
+    span = (k - 1) * dil + 1
+    auto_pad = attrs.get("auto_pad", b"NOTSET")
+    auto_pad = auto_pad.decode("utf-8", "replace") if isinstance(auto_pad, bytes) else str(auto_pad)
+    if auto_pad == "NOTSET":
+        pads = list(attrs.get("pads", [0, 0]))
+        if len(pads) != 2 or min(pads) < 0:
+            raise _NodeError(f"Conv pads {pads}: expected [begin, end], both >= 0")
+        pad_begin = int(pads[0])
+        l_out = (length + pads[0] + pads[1] - span) // stride + 1
+    elif auto_pad == "VALID":
+        pad_begin, l_out = 0, (length - span) // stride + 1
+    elif auto_pad in ("SAME_UPPER", "SAME_LOWER"):
+        l_out = -(-length // stride)
+        total = max(0, (l_out - 1) * stride + span - length)
+        pad_begin = total // 2 if auto_pad == "SAME_UPPER" else total - total // 2
+    else:
+        raise _NodeError(f"Conv auto_pad={_show(auto_pad)} is not supported; expected NOTSET, VALID, SAME_UPPER "
+                         "or SAME_LOWER")
+    if l_out < 1:
+        raise _NodeError(f"Conv output length {l_out}: the kernel span {span} does not fit the padded window")
+    n_in, n_out = c_in * length, o_ch * l_out
+    if n_out > MAX_TENSOR_WIDTH:
+        raise _NodeError(f"Conv output [{o_ch}, {l_out}] has {n_out} elements, more than the limit of "
+                         f"{MAX_TENSOR_WIDTH} (estimator.codegen.MAX_TENSOR_WIDTH)")
+    if n_in * n_out > MAX_PARAMETERS:  # before the matrix is built
+        raise _NodeError(f"Conv {c_in}x{length} -> {o_ch}x{l_out} lowers to a {n_in}x{n_out} matrix "
+                         f"({n_in * n_out} numbers), more than the limit of {MAX_PARAMETERS} "
+                         "(estimator.codegen.MAX_PARAMETERS)")
+    matrix = np.zeros((c_in, length, o_ch, l_out), dtype=w.dtype)
+    for t in range(l_out):
+        for j in range(k):
+            pos = t * stride - pad_begin + j * dil
+            if 0 <= pos < length:
+                matrix[:, pos, :, t] = w[:, :, j].T
+    bias = None
+    if len(ins) > 2 and ins[2]:
+        b = const_of(ins[2], "bias")
+        if b.size != o_ch:
+            raise _NodeError(f"Conv bias {_show(ins[2])} has {b.size} values; expected {o_ch} (one per output channel)")
+        bias = np.ascontiguousarray(np.repeat(b.reshape(-1), l_out), dtype=w.dtype)
+    step = Step("dense", n_in, n_out, label, weight=np.ascontiguousarray(matrix.reshape(n_in, n_out)), bias=bias)
+    return [step], (shape[0], o_ch, l_out)
+
+
+def _lower_batchnorm(ins, shape, attrs, const_of, label, dtype) -> tuple[list[Step], tuple]:
+    """BatchNormalization in inference mode: y = x * a + b per channel (axis 1), a = scale / sqrt(var + eps),
+    b = B - mean * a, folded in double precision and stored in the model's: a multiply and an add step."""
+    if len(ins) != 5 or not all(ins):
+        raise _NodeError(f"BatchNormalization needs 5 inputs (X, scale, B, mean, var), got {len(ins)}")
+    if int(attrs.get("training_mode", 0)) != 0:
+        raise _NodeError("BatchNormalization training_mode=1 is not supported; only inference (training_mode=0)")
+    if len(shape) < 2 or shape[0] not in ("N", 1) or "N" in shape[1:]:
+        raise _NodeError(f"BatchNormalization activation {list(shape)} must be [N, C, ...] with the batch first")
+    eps = float(attrs.get("epsilon", 1e-5))
+    if not np.isfinite(eps) or eps < 0:
+        raise _NodeError(f"BatchNormalization epsilon {eps}: expected a finite number >= 0")
+    c = shape[1]
+    params = []
+    for name, what in zip(ins[1:], ("scale", "B", "mean", "var")):
+        v = const_of(name, what)
+        if v.size != c:
+            raise _NodeError(f"BatchNormalization {what} {_show(name)} has {v.size} values; expected {c} "
+                             "(one per channel)")
+        params.append(v.reshape(-1).astype(np.float64))
+    scale, shift, mean, var = params
+    if np.any(var + eps <= 0):
+        raise _NodeError("BatchNormalization var + epsilon is not positive for every channel")
+    a = scale / np.sqrt(var + eps)
+    b = shift - mean * a
+    inner = _size(shape[2:])
+    n = _size(shape)
+    mul = np.ascontiguousarray(np.repeat(a, inner).astype(dtype))
+    add = np.ascontiguousarray(np.repeat(b, inner).astype(dtype))
+    return [Step("binary", n, n, label, op="mul", const=mul), Step("binary", n, n, label, op="add", const=add)], shape
+
+
+def _lower_layernorm(ins, shape, attrs, const_of, label, dtype) -> tuple[list[Step], tuple]:
+    """LayerNormalization over the axes from ``axis`` on (they must not include the batch axis)."""
+    if len(ins) < 2 or not ins[1]:
+        raise _NodeError("LayerNormalization needs a Scale input")
+    axis = _axis(int(attrs.get("axis", -1)), len(shape), "LayerNormalization axis")
+    if "N" in shape[axis:]:
+        raise _NodeError(f"LayerNormalization axis {axis} of {list(shape)} normalises over the batch axis")
+    eps = float(attrs.get("epsilon", 1e-5))
+    if not np.isfinite(eps) or eps < 0:
+        raise _NodeError(f"LayerNormalization epsilon {eps}: expected a finite number >= 0")
+    inner = tuple(shape[axis:])
+    group = _size(inner)
+
+    def param(name: str, what: str) -> np.ndarray:
+        v = const_of(name, what)
+        try:
+            ok = np.broadcast_shapes(v.shape, inner) == inner
+        except ValueError:
+            ok = False
+        if not ok:
+            raise _NodeError(f"LayerNormalization {what} {_show(name)} of shape {list(v.shape)} does not broadcast "
+                             f"to the normalised shape {list(inner)}")
+        return np.ascontiguousarray(np.broadcast_to(v, inner).reshape(-1), dtype=dtype)
+
+    gamma = param(ins[1], "Scale")
+    beta = param(ins[2], "B") if len(ins) > 2 and ins[2] else None
+    n = _size(shape)
+    return [Step("layernorm", n, n, label, weight=gamma, bias=beta, alpha=eps, group=group)], shape
+
+
+_LAYERS = {"Conv": _lower_conv, "BatchNormalization": _lower_batchnorm, "LayerNormalization": _lower_layernorm}
+
+
+def _batch_axis(shape: tuple) -> int:
+    return shape.index("N") if "N" in shape else -1
+
+
+def _lower_layout(op, ins, shape, attrs, consts, label, opset) -> tuple[list[Step], tuple]:
+    """Transpose / Slice (a gather step, or a view when nothing moves) and Squeeze / Unsqueeze (views).
+
+    The element order is worked out on an array of positions at batch 1; the batch axis must stay whole
+    (it is never sliced, squeezed or merged), so the same gather is right for every batch row."""
+    rank = len(shape)
+    nb = _batch_axis(shape)
+    pos = np.arange(_size(shape), dtype=np.int64).reshape(_at(shape, 1))
+    if op == "Transpose":
+        perm = [int(v) for v in attrs.get("perm", list(range(rank))[::-1])]
+        if sorted(perm) != list(range(rank)):
+            raise _NodeError(f"Transpose perm {perm} is not a permutation of the {rank} axes")
+        moved = pos.transpose(perm)
+        new_shape = tuple(shape[p] for p in perm)
+    elif op == "Slice":
+        if opset < 10:
+            starts, ends = list(attrs.get("starts", [])), list(attrs.get("ends", []))
+            axes = list(attrs.get("axes", range(len(starts))))
+            steps = [1] * len(starts)
+        else:
+            if len(ins) < 3:
+                raise _NodeError(f"Slice needs data, starts and ends inputs, got {len(ins)}")
+            starts = _int_list(ins[1], consts, "Slice starts")
+            ends = _int_list(ins[2], consts, "Slice ends")
+            axes = _int_list(ins[3], consts, "Slice axes") if len(ins) > 3 and ins[3] else list(range(len(starts)))
+            steps = _int_list(ins[4], consts, "Slice steps") if len(ins) > 4 and ins[4] else [1] * len(starts)
+        if not len(starts) == len(ends) == len(axes) == len(steps):
+            raise _NodeError(f"Slice starts {starts}, ends {ends}, axes {axes} and steps {steps} differ in length")
+        index: list = [slice(None)] * rank
+        for a, b, e, stp in zip(axes, starts, ends, steps):
+            ax = _axis(a, rank, "Slice axis")
+            if ax == nb:
+                raise _NodeError(f"Slice along the batch axis {ax} of {list(shape)} is not supported")
+            if stp == 0:
+                raise _NodeError("Slice step 0 is not allowed")
+            if index[ax] != slice(None):
+                raise _NodeError(f"Slice axis {a} is given twice")
+            index[ax] = slice(b, e, stp)  # Python slicing clamps starts / ends as ONNX specifies
+        moved = pos[tuple(index)]
+        new_shape = tuple("N" if d == nb else int(moved.shape[d]) for d in range(rank))
+    elif op == "Squeeze":
+        if opset < 13:
+            axes = [int(v) for v in attrs.get("axes", [])]
+        else:
+            axes = _int_list(ins[1], consts, "Squeeze axes") if len(ins) > 1 and ins[1] else []
+        if not axes:  # every axis of size 1 (the batch axis is not: it is 1 only at batch 1)
+            axes = [d for d in range(rank) if shape[d] == 1]
+        axes = sorted({_axis(a, rank, "Squeeze axis") for a in axes})
+        for a in axes:
+            if shape[a] != 1:
+                raise _NodeError(f"Squeeze axis {a} of {list(shape)} does not have size 1")
+        return [], tuple(d for j, d in enumerate(shape) if j not in axes)
+    else:  # Unsqueeze
+        if opset < 13:
+            axes = [int(v) for v in attrs.get("axes", [])]
+        else:
+            axes = _int_list(ins[1], consts, "Unsqueeze axes") if len(ins) > 1 and ins[1] else []
+        out_rank = rank + len(axes)
+        norm = sorted({_axis(a, out_rank, "Unsqueeze axis") for a in axes})
+        if not axes or len(norm) != len(axes):
+            raise _NodeError(f"Unsqueeze axes {axes}: expected distinct axes, at least one")
+        rest = iter(shape)
+        return [], tuple(1 if j in norm else next(rest) for j in range(out_rank))
+    flat = np.ascontiguousarray(moved.reshape(-1))
+    if flat.size == _size(shape) and np.array_equal(flat, np.arange(flat.size)):  # nothing moves
+        return [], new_shape
+    return [Step("gather", _size(shape), int(flat.size), label, index=flat.astype(np.int32))], new_shape
+
+
+def _lower_concat(ins: list[str], out: str, attrs: dict, consts: dict, st: _Lowering, label: str) -> None:
+    """Concat of run-time tensors along a feature axis: one step scattering each operand into place."""
+    if not ins or any(not n for n in ins):
+        raise _NodeError("Concat needs at least one named input")
+    const_in = [n for n in ins if n not in st.dyn]
+    if const_in:
+        raise _NodeError(f"Concat of the constant {_show(const_in[0])} with run-time tensors is not supported; "
+                         "every operand must be computed from the input")
+    shapes = [st.dyn[n] for n in ins]
+    rank = len(shapes[0])
+    if "axis" not in attrs:
+        raise _NodeError("Concat needs an axis attribute")
+    axis = _axis(int(attrs["axis"]), rank, "Concat axis")
+    for n, sh in zip(ins, shapes):
+        if len(sh) != rank or any(a != b for j, (a, b) in enumerate(zip(sh, shapes[0])) if j != axis):
+            raise _NodeError(f"Concat operand {_show(n)} has shape {list(sh)}, {_show(ins[0])} has "
+                             f"{list(shapes[0])}; expected equal shapes except on axis {axis}")
+    if shapes[0][axis] == "N":
+        raise _NodeError(f"Concat along the batch axis {axis} is not supported")
+    new_shape = tuple(sum(sh[axis] for sh in shapes) if j == axis else d for j, d in enumerate(shapes[0]))
+    n_out = _size(new_shape)
+    if n_out > MAX_TENSOR_WIDTH:
+        raise _NodeError(f"output {_show(out)} has shape {list(new_shape)} ({n_out} elements), more than the "
+                         f"limit of {MAX_TENSOR_WIDTH} (estimator.codegen.MAX_TENSOR_WIDTH)")
+    pos = np.arange(n_out, dtype=np.int64).reshape(_at(new_shape, 1))
+    cuts = np.cumsum([sh[axis] for sh in shapes])[:-1]
+    pieces = np.split(pos, cuts, axis=axis)
+    index = np.concatenate([p.reshape(-1) for p in pieces]).astype(np.int32)
+    srcs = tuple(st.tid[n] for n in ins)
+    parts = tuple(_size(sh) for sh in shapes)
+    st.dyn[out] = new_shape
+    st.sizes.append(n_out)
+    st.tid[out] = len(st.sizes) - 1
+    st.steps.append(Step("concat", sum(parts), n_out, label, index=index, srcs=srcs, parts=parts, src=srcs[0],
+                         dst=st.tid[out]))
+
+
 def _fold(op, node, ins, consts, attrs, where) -> np.ndarray:
     """Evaluate a node whose inputs are all constants (NumPy semantics of the supported operators)."""
     vals = [consts[n] for n in ins if n]
@@ -877,6 +1223,32 @@ def _fold(op, node, ins, consts, attrs, where) -> np.ndarray:
     if op == "LeakyRelu":
         al = float(attrs.get("alpha", 0.01))
         return np.where(vals[0] >= 0, vals[0], al * vals[0]).astype(vals[0].dtype)
+    if op == "Transpose":
+        perm = attrs.get("perm")
+        return np.transpose(vals[0], None if perm is None else [int(v) for v in perm])
+    if op in ("Squeeze", "Unsqueeze"):
+        axes = [int(v) for v in attrs["axes"]] if "axes" in attrs else (
+            [int(v) for v in vals[1].reshape(-1)] if len(vals) > 1 else [])
+        if op == "Squeeze":
+            return np.squeeze(vals[0], axis=tuple(axes) if axes else None)
+        return np.expand_dims(vals[0], tuple(axes))
+    if op == "Concat":
+        n = sum(v.size for v in vals)
+        if n > MAX_PARAMETERS:
+            raise _NodeError(f"folding Concat gives {n} numbers, more than the limit of {MAX_PARAMETERS} "
+                             "(estimator.codegen.MAX_PARAMETERS)")
+        return np.concatenate(vals, axis=int(attrs["axis"]))
+    if op == "Slice" and len(vals) >= 3:
+        a = vals[0]
+        starts, ends = vals[1].reshape(-1), vals[2].reshape(-1)
+        axes = vals[3].reshape(-1) if len(vals) > 3 else range(len(starts))
+        steps = vals[4].reshape(-1) if len(vals) > 4 else [1] * len(starts)
+        index: list = [slice(None)] * a.ndim
+        for ax, b, e, stp in zip(axes, starts, ends, steps):
+            if int(stp) == 0:
+                raise _NodeError("Slice step 0 is not allowed")
+            index[int(ax)] = slice(int(b), int(e), int(stp))
+        return a[tuple(index)]
     raise _NodeError("cannot fold this operator on constants")
 
 
@@ -906,6 +1278,30 @@ def run_program(program: NetworkProgram, x: np.ndarray) -> np.ndarray:
             h = np.tanh(h)
         elif s.kind == "sigmoid":
             h = 1 / (1 + np.exp(-h))
+        elif s.kind == "softplus":
+            h = np.logaddexp(0, h)
+        elif s.kind == "elu":
+            h = np.where(h >= 0, h, s.alpha * np.expm1(np.minimum(h, 0)))
+        elif s.kind in ("erf", "gelu"):
+            erf = np.vectorize(math.erf, otypes=[np.float64])
+            if s.kind == "erf":
+                h = erf(h)
+            elif s.op == "tanh":
+                h = 0.5 * h * (1 + np.tanh(math.sqrt(2 / math.pi) * (h + 0.044715 * h ** 3)))
+            else:
+                h = 0.5 * h * (1 + erf(h / math.sqrt(2)))
+        elif s.kind == "clip":
+            h = np.minimum(np.maximum(h, s.alpha), s.beta)
+        elif s.kind == "layernorm":
+            g = h.reshape(h.shape[0], -1, s.group)
+            d = g - g.mean(axis=-1, keepdims=True)
+            g = d / np.sqrt((d * d).mean(axis=-1, keepdims=True) + s.alpha) * s.weight
+            h = (g + (s.bias if s.bias is not None else 0)).reshape(h.shape[0], -1)
+        elif s.kind == "gather":
+            h = h[:, s.index]
+        elif s.kind == "concat":
+            h = np.zeros((h.shape[0], s.n_out), dtype=program.dtype)
+            h[:, s.index] = np.concatenate([t[v] for v in s.srcs], axis=1)
         t[s.dst] = h.astype(program.dtype)
     return t[program.output_tensor]
 
@@ -961,6 +1357,28 @@ def emit_c(program: NetworkProgram, *, prefix: str = "network", source_name: str
     name = source_name if source_name is not None else (program.source_name or "<in-memory model>")
     digest = program.sha256 if all(c in "0123456789abcdef" for c in program.sha256) else ""
     return _emit(program, prefix, name, digest or "unknown")
+
+
+def _c_int_array(name: str, arr: np.ndarray, per_line: int = 16) -> str:
+    items = [str(int(v)) for v in np.asarray(arr).reshape(-1)]
+    lines = [", ".join(items[i:i + per_line]) for i in range(0, len(items), per_line)]
+    return f"static const int {name}[{len(items)}] = {{\n    " + ",\n    ".join(lines) + "\n};\n"
+
+
+def _part_offsets(s: Step) -> list[int]:
+    """Where each operand's positions start in a gather / concat step's index (a gather has one part)."""
+    parts = s.parts if s.kind == "concat" else (s.n_out,)
+    return [int(v) for v in np.cumsum((0,) + tuple(parts))[:-1]]
+
+
+def _index_is_runs(s: Step) -> bool:
+    """True when every part of the index is one contiguous run (a copy with an offset, no table needed)."""
+    parts = s.parts if s.kind == "concat" else (s.n_out,)
+    for off, m in zip(_part_offsets(s), parts):
+        seg = s.index[off:off + m]
+        if not np.array_equal(seg, seg[0] + np.arange(m)):
+            return False
+    return True
 
 
 def _dot_form(s: Step) -> bool:
@@ -1027,6 +1445,14 @@ def _emit(p: NetworkProgram, prefix: str, source_name: str, digest: str) -> str:
             if not np.all(s.const == s.const[0]):
                 out.append(f"/* step {j}: {s.op} with a constant vector ({escape.c_comment_text(s.node)}) */\n")
                 out.append(_c_array(f"{prefix}_c{j}", s.const, T, is_double))
+        elif s.kind == "layernorm":
+            out.append(f"/* step {j}: layer normalisation scale / shift ({escape.c_comment_text(s.node)}) */\n")
+            out.append(_c_array(f"{prefix}_w{j}", s.weight, T, is_double))
+            if s.bias is not None:
+                out.append(_c_array(f"{prefix}_b{j}", s.bias, T, is_double))
+        elif s.kind in ("gather", "concat") and not _index_is_runs(s):
+            out.append(f"/* step {j}: {s.kind} positions ({escape.c_comment_text(s.node)}) */\n")
+            out.append(_c_int_array(f"{prefix}_g{j}", s.index))
     out.append("\n")
     # Two versions of the same function: a portable one (plain C, auto-vectorised) and, on x86-64 with
     # GCC/clang, an AVX2 one with explicit 32-byte vectors, chosen at run time from the CPU's features, so
@@ -1075,7 +1501,7 @@ def _buffers(p: NetworkProgram, tile: int) -> tuple[dict[int, int], list[int]]:
     for j, s in enumerate(p.steps):
         dying = [v for v in dict.fromkeys(s.inputs) if last.get(v) == j]
         target = None
-        if s.kind != "dense":  # same-index read then write: safe in place
+        if s.kind in _IN_PLACE_KINDS:  # same-index read then write: safe in place
             full = [v for v, scalar in zip(s.inputs, ("a", "b")) if s.bcast != scalar]
             target = next((v for v in full if v in dying), None)
         if target is not None:
@@ -1098,7 +1524,8 @@ def _forward_body(p: NetworkProgram, prefix: str, buffers: tuple[dict[int, int],
     """The statements of one forward function (``vector``: GNU vector extension for the dense tiles)."""
     T = f"{prefix}_real_t"
     is_double = p.c_type == "double"
-    fn = {"tanh": "tanh" if is_double else "tanhf", "exp": "exp" if is_double else "expf"}
+    fn = {f: f if is_double else f + "f" for f in ("tanh", "exp", "erf", "log1p", "expm1", "sqrt")}
+    lit = lambda v: _c_literal(v, is_double)  # noqa: E731 - a literal in the model's precision
     one = "1.0" if is_double else "1.0f"
     zero = "0.0" if is_double else "0.0f"
     buf, sizes = buffers
@@ -1168,5 +1595,48 @@ def _forward_body(p: NetworkProgram, prefix: str, buffers: tuple[dict[int, int],
             out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {fn['tanh']}({x}[i]);\n")
         elif s.kind == "sigmoid":
             out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {one} / ({one} + {fn['exp']}(-{x}[i]));\n")
+        elif s.kind == "softplus":  # log(1 + e^x) without overflow for large x
+            out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {x}[i] > {zero} ? {x}[i] + {fn['log1p']}({fn['exp']}(-{x}[i])) "
+                       f": {fn['log1p']}({fn['exp']}({x}[i]));\n")
+        elif s.kind == "elu":
+            out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {x}[i] >= {zero} ? {x}[i] : "
+                       f"{lit(s.alpha)} * {fn['expm1']}({x}[i]);\n")
+        elif s.kind == "erf":
+            out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {fn['erf']}({x}[i]);\n")
+        elif s.kind == "gelu":
+            if s.op == "tanh":
+                inner = (f"{fn['tanh']}({lit(math.sqrt(2 / math.pi))} * (v + {lit(0.044715)} * v * v * v))")
+            else:
+                inner = f"{fn['erf']}(v * {lit(math.sqrt(0.5))})"
+            out.append(f"    for (i = 0; i < {n}; ++i) {{\n        const {T} v = {x}[i];\n"
+                       f"        {y}[i] = {lit(0.5)} * v * ({one} + {inner});\n    }}\n")
+        elif s.kind == "clip":  # an infinite bound is no bound (and no literal)
+            lo = f" if (v < {lit(s.alpha)}) v = {lit(s.alpha)};" if math.isfinite(s.alpha) else ""
+            hi = f" if (v > {lit(s.beta)}) v = {lit(s.beta)};" if math.isfinite(s.beta) else ""
+            out.append(f"    for (i = 0; i < {n}; ++i) {{\n        {T} v = {x}[i];{lo}{hi}\n        {y}[i] = v;\n    }}\n")
+        elif s.kind == "layernorm":  # two passes (mean, then the mean square deviation), input order
+            d = s.group
+            shift = f" + {prefix}_b{j}[k]" if s.bias is not None else ""
+            out.append(f"    for (j = 0; j < {n // d}; ++j) {{\n"
+                       f"        const {T} *xg = {x} + (long)j * {d};\n        {T} *yg = {y} + (long)j * {d};\n"
+                       f"        {T} mean = {zero}, var = {zero}, inv;\n"
+                       f"        for (k = 0; k < {d}; ++k) mean += xg[k];\n"
+                       f"        mean /= {lit(d)};\n"
+                       f"        for (k = 0; k < {d}; ++k) var += (xg[k] - mean) * (xg[k] - mean);\n"
+                       f"        var /= {lit(d)};\n"
+                       f"        inv = {one} / {fn['sqrt']}(var + {lit(s.alpha)});\n"
+                       f"        for (k = 0; k < {d}; ++k) yg[k] = (xg[k] - mean) * inv * {prefix}_w{j}[k]{shift};\n"
+                       f"    }}\n")
+        elif s.kind == "gather":
+            if _index_is_runs(s):
+                out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {x}[i + {int(s.index[0])}];\n")
+            else:
+                out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {x}[{prefix}_g{j}[i]];\n")
+        elif s.kind == "concat":
+            runs = _index_is_runs(s)
+            for v, off, m in zip(s.srcs, _part_offsets(s), s.parts):
+                xs = f"buf{buf[v]}"
+                dst = f"{int(s.index[off])} + i" if runs else f"{prefix}_g{j}[{off} + i]"
+                out.append(f"    for (i = 0; i < {m}; ++i) {y}[{dst}] = {xs}[i];\n")
     out.append(f"    for (i = 0; i < {p.n_outputs}; ++i) out[i] = buf{buf[p.output_tensor]}[i];\n")
     return "".join(out)
