@@ -884,6 +884,8 @@ def _lower_linear(op, ins, x, shape, attrs, const_of, label):
 _ONE_RUNTIME_OPERAND = ("Conv", "BatchNormalization", "LayerNormalization", "Clip", "Slice", "Squeeze",
                         "Unsqueeze", "Transpose", "Softplus", "Elu", "Gelu", "Erf")
 _GELU_APPROXIMATIONS = ("none", "tanh")
+#: ONNX float attributes are float32: the default epsilon (1e-5) is the float32 nearest to it, as in runtimes.
+_DEFAULT_EPSILON = float(np.float32(1e-5))
 
 
 def _int_list(name: str, consts: dict, what: str) -> list[int]:
@@ -1023,7 +1025,7 @@ def _lower_batchnorm(ins, shape, attrs, const_of, label, dtype) -> tuple[list[St
         raise _NodeError("BatchNormalization training_mode=1 is not supported; only inference (training_mode=0)")
     if len(shape) < 2 or shape[0] not in ("N", 1) or "N" in shape[1:]:
         raise _NodeError(f"BatchNormalization activation {list(shape)} must be [N, C, ...] with the batch first")
-    eps = float(attrs.get("epsilon", 1e-5))
+    eps = float(attrs.get("epsilon", _DEFAULT_EPSILON))
     if not np.isfinite(eps) or eps < 0:
         raise _NodeError(f"BatchNormalization epsilon {eps}: expected a finite number >= 0")
     c = shape[1]
@@ -1053,7 +1055,7 @@ def _lower_layernorm(ins, shape, attrs, const_of, label, dtype) -> tuple[list[St
     axis = _axis(int(attrs.get("axis", -1)), len(shape), "LayerNormalization axis")
     if "N" in shape[axis:]:
         raise _NodeError(f"LayerNormalization axis {axis} of {list(shape)} normalises over the batch axis")
-    eps = float(attrs.get("epsilon", 1e-5))
+    eps = float(attrs.get("epsilon", _DEFAULT_EPSILON))
     if not np.isfinite(eps) or eps < 0:
         raise _NodeError(f"LayerNormalization epsilon {eps}: expected a finite number >= 0")
     inner = tuple(shape[axis:])

@@ -291,11 +291,12 @@ def test_generated_code_has_no_heap_and_no_io(tmp_path):
 
 
 def _conv_model() -> onnx.ModelProto:
+    """A 2-D Conv (only 1-D Conv over the window is supported, issue 16)."""
     rng = np.random.default_rng(0)
     return make_graph(
         [helper.make_node("Conv", ["x", "K"], ["c"], name="my_conv"),
          helper.make_node("Flatten", ["c"], ["y"], name="flat")],
-        {"K": rng.normal(size=(1, 1, 3)).astype(np.float32)}, in_shape=("N", 1, 8), out_shape=None)
+        {"K": rng.normal(size=(1, 1, 3, 3)).astype(np.float32)}, in_shape=("N", 1, 4, 4), out_shape=None)
 
 
 def _lstm_model() -> onnx.ModelProto:
@@ -356,12 +357,17 @@ def test_weight_given_as_graph_input_is_a_second_input():
     assert any("exactly one input" in p and "'W'" in p for p in problems)
 
 
-def test_two_outputs_and_integer_types_are_refused():
+def test_two_outputs_use_the_first_and_integer_types_are_refused():
     y1 = helper.make_tensor_value_info("y1", TensorProto.FLOAT, ["N", 4])
     y2 = helper.make_tensor_value_info("y2", TensorProto.FLOAT, ["N", 4])
     m = make_graph([helper.make_node("Relu", ["x"], ["y1"], name="r1"),
                     helper.make_node("Tanh", ["x"], ["y2"], name="r2")], {}, outputs=[y1, y2])
-    assert any("exactly one output" in p for p in codegen.validate_model(m))
+    prog = codegen.lower_model(m)  # multi-output graphs (issue 16): the first output is the estimate
+    assert prog.output_name == "y1" and [s.kind for s in prog.steps] == ["relu"]
+    none = make_graph([helper.make_node("Relu", ["x"], ["y1"], name="r1")], {}, outputs=[y1])
+    del none.graph.output[:]
+    assert codegen.validate_model(none) == [
+        "the graph has no output; expected at least one (the first output is the estimate)"]
     mi = make_graph([helper.make_node("Identity", ["x"], ["y"], name="i")], {}, elem=TensorProto.INT32,
                     out_shape=["N", 4])
     problems = codegen.validate_model(mi)

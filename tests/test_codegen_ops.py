@@ -275,3 +275,139 @@ def test_operator_matches_onnxruntime(case, tmp_path):
     if op in codegen.SUPPORTED_OPS:
         assert op in {n.op_type for n in model.graph.node}
     assert _parity(model, tmp_path, "net") <= TOL
+
+
+def test_double_precision_layers_match_onnxruntime(tmp_path):
+    """BatchNormalization + LayerNormalization + Transpose + Concat in a float64 model: computed in double.
+    onnxruntime has no float64 Conv, Erf, Softplus or Elu kernels, and its float64 Gelu(tanh) runs the spec's
+    function body with float32 constants (6e-9 off): Conv is checked against a direct convolution below."""
+    rng = np.random.default_rng(5)
+    inits = {"shape_cl": np.array([-1, 2, P], np.int64), "g": rng.normal(size=P), "b": rng.normal(size=P),
+             "s": rng.normal(size=2), "o": rng.normal(size=2), "m": rng.normal(size=2), "v": rng.uniform(1, 2, 2)}
+    nodes = [MM("Reshape", ["x", "shape_cl"], ["h"], name="to_channels"),
+             MM("BatchNormalization", ["h", "s", "o", "m", "v"], ["c"], name="bn"),
+             MM("LayerNormalization", ["c", "g", "b"], ["n"], name="ln", axis=-1),
+             MM("Tanh", ["n"], ["a"], name="tanh"),
+             MM("Transpose", ["c"], ["t"], name="tr", perm=[0, 2, 1]), MM("Flatten", ["t"], ["ft"], name="f1"),
+             MM("Flatten", ["a"], ["fa"], name="f2"), MM("Concat", ["fa", "ft"], ["y"], name="cat", axis=1)]
+    m = make_graph(nodes, {k: (v.astype(np.float64) if v.dtype.kind == "f" else v) for k, v in inits.items()},
+                   in_shape=("N", 2 * P), out_shape=["N", 4 * P], elem=TensorProto.DOUBLE, opset=20)
+    assert codegen.lower_model(m).dtype == np.float64
+    assert _parity(m, tmp_path, "dnet") <= 1e-12
+
+
+def test_double_precision_conv_matches_a_direct_convolution(tmp_path):
+    rng = np.random.default_rng(6)
+    w, bias = rng.normal(size=(3, 2, 4)), rng.normal(size=3)
+    stride, dil, pads = 2, 2, (3, 1)
+    nodes = [MM("Reshape", ["x", "shape_cl"], ["h"], name="to_channels"),
+             MM("Conv", ["h", "W", "B"], ["c"], name="conv", strides=[stride], dilations=[dil], pads=list(pads)),
+             MM("Flatten", ["c"], ["y"], name="flat")]
+    m = make_graph(nodes, {"shape_cl": np.array([-1, 2, P], np.int64), "W": w, "B": bias}, in_shape=("N", 2 * P),
+                   elem=TensorProto.DOUBLE)
+    fn = compile_networks(tmp_path, {"dconv": m})["dconv"]
+    x = _windows(500, 2 * P, 1, np.float64)
+    xp = np.pad(x.reshape(-1, 2, P), ((0, 0), (0, 0), pads))
+    l_out = (P + sum(pads) - dil * 3 - 1) // stride + 1
+    ref = np.stack([np.einsum("nck,ock->no", xp[:, :, t * stride:t * stride + dil * 3 + 1:dil], w) + bias
+                    for t in range(l_out)], axis=2).reshape(500, -1)
+    assert fn.n_out == 3 * l_out
+    np.testing.assert_allclose(fn(x), ref, rtol=0, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------------------- refusals
+
+
+def _refused(nodes, inits, in_shape=("N", 2, P), opset=17) -> list[str]:
+    return codegen.validate_model(make_graph(nodes, inits, in_shape=in_shape, opset=opset))
+
+
+REFUSALS = {
+    "conv_group": (lambda r: _refused([MM("Conv", ["x", "W"], ["y"], name="gconv", group=2)],
+                                      {"W": _w(r, 4, 1, 3)}),
+                   "node 'gconv' (operator Conv): Conv group=2 is not supported; only group=1"),
+    "conv_2d": (lambda r: _refused([MM("Conv", ["x", "W"], ["y"], name="c2d")], {"W": _w(r, 4, 2, 3, 3)},
+                                   in_shape=("N", 2, 4, 4)),
+                "node 'c2d' (operator Conv): only 1-D Conv is supported (activation [N, C, L], weight [O, C, K]); "
+                "got activation ['N', 2, 4, 4] and weight [4, 2, 3, 3]"),
+    "conv_channels": (lambda r: _refused([MM("Conv", ["x", "W"], ["y"], name="cc")], {"W": _w(r, 4, 3, 3)}),
+                      "node 'cc' (operator Conv): Conv weight [4, 3, 3] expects 3 input channels, the activation "
+                      "has 2"),
+    "conv_auto_pad": (lambda r: _refused([MM("Conv", ["x", "W"], ["y"], name="ap", auto_pad="MIRROR")],
+                                         {"W": _w(r, 4, 2, 3)}),
+                      "node 'ap' (operator Conv): Conv auto_pad='MIRROR' is not supported; expected NOTSET, VALID, "
+                      "SAME_UPPER or SAME_LOWER"),
+    "conv_too_long_kernel": (lambda r: _refused([MM("Conv", ["x", "W"], ["y"], name="long")],
+                                                {"W": _w(r, 4, 2, P + 1)}),
+                             f"node 'long' (operator Conv): Conv output length 0: the kernel span {P + 1} does not "
+                             "fit the padded window"),
+    "conv_huge_matrix": (lambda r: _refused([MM("Conv", ["x", "W"], ["y"], name="big", pads=[1, 1])],
+                                            {"W": _w(r, 64, 64, 3)}, in_shape=("N", 64, 256)),
+                         "node 'big' (operator Conv): Conv 64x256 -> 64x256 lowers to a 16384x16384 matrix "
+                         "(268435456 numbers), more than the limit of 1048576 (estimator.codegen.MAX_PARAMETERS)"),
+    "gelu_approximate": (lambda r: _refused([MM("Gelu", ["x"], ["y"], name="g", approximate="fast")], {},
+                                            opset=20),
+                         "node 'g' (operator Gelu): Gelu approximate='fast' is not supported; expected 'none' or "
+                         "'tanh'"),
+    "clip_min_above_max": (lambda r: _refused([MM("Clip", ["x", "lo", "hi"], ["y"], name="cl")],
+                                              {"lo": np.array(1.0, np.float32), "hi": np.array(-1.0, np.float32)}),
+                           "node 'cl' (operator Clip): Clip min 1.0 is greater than max -1.0; expected min <= max"),
+    "clip_computed_bound": (lambda r: _refused([MM("Relu", ["x"], ["r"], name="r"),
+                                                MM("Clip", ["x", "r"], ["y"], name="cl")], {}),
+                            "node 'cl' (operator Clip): inputs ['x', 'r'] are all computed at run time; "
+                            "element-wise operators are supported only with a constant operand"),
+    "batchnorm_training": (lambda r: _refused([MM("BatchNormalization", ["x", "s", "b", "m", "v"], ["y"], name="bn",
+                                                  training_mode=1)], {k: np.ones(2, np.float32) for k in "sbmv"}),
+                           "node 'bn' (operator BatchNormalization): BatchNormalization training_mode=1 is not "
+                           "supported; only inference (training_mode=0)"),
+    "batchnorm_channels": (lambda r: _refused([MM("BatchNormalization", ["x", "s", "b", "m", "v"], ["y"],
+                                                  name="bn")], {k: np.ones(3, np.float32) for k in "sbmv"}),
+                           "node 'bn' (operator BatchNormalization): BatchNormalization scale 's' has 3 values; "
+                           "expected 2 (one per channel)"),
+    "layernorm_batch_axis": (lambda r: _refused([MM("LayerNormalization", ["x", "g"], ["y"], name="ln", axis=0)],
+                                                {"g": np.ones((2, P), np.float32)}),
+                             "node 'ln' (operator LayerNormalization): LayerNormalization axis 0 of ['N', 2, 8] "
+                             "normalises over the batch axis"),
+    "concat_batch_axis": (lambda r: _refused([MM("Relu", ["x"], ["a"], name="r"),
+                                              MM("Concat", ["x", "a"], ["y"], name="cat", axis=0)], {}),
+                          "node 'cat' (operator Concat): Concat along the batch axis 0 is not supported"),
+    "concat_constant": (lambda r: _refused([MM("Concat", ["x", "c"], ["y"], name="cat", axis=1)],
+                                           {"c": np.ones((1, 2, P), np.float32)}),
+                        "node 'cat' (operator Concat): Concat of the constant 'c' with run-time tensors is not "
+                        "supported; every operand must be computed from the input"),
+    "concat_shapes": (lambda r: _refused([MM("Slice", ["x", "s0", "e1", "a2"], ["a"], name="sl"),
+                                          MM("Concat", ["x", "a"], ["y"], name="cat", axis=1)],
+                                         {"s0": np.array([0]), "e1": np.array([1]), "a2": np.array([2])}),
+                      "node 'cat' (operator Concat): Concat operand 'a' has shape ['N', 2, 1], 'x' has ['N', 2, 8]; "
+                      "expected equal shapes except on axis 1"),
+    "slice_batch_axis": (lambda r: _refused([MM("Slice", ["x", "s0", "e1", "a0"], ["y"], name="sl")],
+                                            {"s0": np.array([0]), "e1": np.array([1]), "a0": np.array([0])}),
+                         "node 'sl' (operator Slice): Slice along the batch axis 0 of ['N', 2, 8] is not supported"),
+    "slice_step_zero": (lambda r: _refused([MM("Slice", ["x", "s0", "e1", "a2", "z"], ["y"], name="sl")],
+                                           {"s0": np.array([0]), "e1": np.array([4]), "a2": np.array([2]),
+                                            "z": np.array([0])}),
+                        "node 'sl' (operator Slice): Slice step 0 is not allowed"),
+    "slice_empty": (lambda r: _refused([MM("Slice", ["x", "s0", "e1", "a2"], ["y"], name="sl")],
+                                       {"s0": np.array([5]), "e1": np.array([2]), "a2": np.array([2])}),
+                    "node 'sl' (operator Slice): output 'y' has shape ['N', 2, 0]: zero width"),
+    "slice_float_starts": (lambda r: _refused([MM("Slice", ["x", "s0", "e1"], ["y"], name="sl")],
+                                              {"s0": np.array([0.0]), "e1": np.array([1.0])}),
+                           "node 'sl' (operator Slice): Slice starts 's0' has type float64; expected int64 or int32"),
+    "transpose_bad_perm": (lambda r: _refused([MM("Transpose", ["x"], ["y"], name="tr", perm=[0, 1, 1])], {}),
+                           "node 'tr' (operator Transpose): Transpose perm [0, 1, 1] is not a permutation of the 3 "
+                           "axes"),
+    "squeeze_not_one": (lambda r: _refused([MM("Squeeze", ["x", "a"], ["y"], name="sq")], {"a": np.array([1])}),
+                        "node 'sq' (operator Squeeze): Squeeze axis 1 of ['N', 2, 8] does not have size 1"),
+    "squeeze_axis_range": (lambda r: _refused([MM("Squeeze", ["x", "a"], ["y"], name="sq")], {"a": np.array([5])}),
+                           "node 'sq' (operator Squeeze): Squeeze axis 5 is out of range for a rank-3 tensor "
+                           "(expected -3 .. 2)"),
+    "still_unsupported": (lambda r: _refused([MM("Softmax", ["x"], ["y"], name="sm")], {}),
+                          "node 'sm' (operator Softmax) is not supported; supported operators: "
+                          + ", ".join(codegen.SUPPORTED_OPS)),
+}
+
+
+@pytest.mark.parametrize("case", list(REFUSALS))
+def test_unsupported_attribute_is_refused_by_name(case):
+    build, message = REFUSALS[case]
+    assert build(np.random.default_rng(0)) == [message]
