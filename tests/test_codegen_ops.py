@@ -411,3 +411,85 @@ REFUSALS = {
 def test_unsupported_attribute_is_refused_by_name(case):
     build, message = REFUSALS[case]
     assert build(np.random.default_rng(0)) == [message]
+
+
+# ------------------------------------------------------------------------------------------- torch exports
+
+
+def _torch_layers() -> dict:
+    """name -> a torch module on the [N, 2P] window (random weights; BatchNorm with random running stats)."""
+    torch = pytest.importorskip("torch")
+    nn = torch.nn
+
+    class Window(nn.Module):
+        def __init__(self, body: nn.Module, layout: str = "channels"):
+            super().__init__()
+            self.body, self.layout = body, layout
+
+        def forward(self, x):
+            if self.layout == "channels":  # [N, 2P] -> [N, 2, P]
+                x = x.reshape(-1, 2, P)
+            elif self.layout == "pairs":  # [N, P, 2] -> [N, 2, P]
+                x = x.reshape(-1, P, 2).transpose(1, 2)
+            return torch.flatten(self.body(x), 1)
+
+    class Split(nn.Module):  # lambda and mu halves by strided slices, a head on each, concatenated
+        def __init__(self):
+            super().__init__()
+            self.a, self.b = nn.Linear(P, 4), nn.Linear(P, 4)
+
+        def forward(self, x):
+            return torch.cat([torch.tanh(self.a(x[:, ::2])), self.b(x[:, 1::2]), x[:, -3:]], dim=1)
+
+    class Squeezes(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv = nn.Conv1d(1, 2, 3)
+
+        def forward(self, x):
+            return self.conv(x.unsqueeze(1))[:, :1].squeeze(1)
+
+    def bn(n):
+        m = nn.BatchNorm1d(n)
+        m.running_mean.uniform_(-0.5, 0.5)
+        m.running_var.uniform_(0.5, 2.0)
+        m.weight.data.uniform_(0.5, 1.5)
+        m.bias.data.uniform_(-0.5, 0.5)
+        return m
+
+    return {
+        "conv1d": Window(nn.Conv1d(2, 4, 3, padding=1)),
+        "conv1d_pairs_stride": Window(nn.Conv1d(2, 3, 5, stride=2, padding=2), "pairs"),
+        "conv1d_dilation": Window(nn.Conv1d(2, 3, 3, dilation=2, padding=2, bias=False)),
+        "conv1d_batchnorm": Window(nn.Sequential(nn.Conv1d(2, 4, 3), bn(4), nn.ReLU())),
+        "batchnorm1d": Window(bn(2), "channels"),
+        "batchnorm_features": Window(bn(2 * P), "flat"),
+        "layernorm": Window(nn.LayerNorm(2 * P), "flat"),
+        "layernorm_channels": Window(nn.LayerNorm(P)),
+        "softplus": Window(nn.Softplus(), "flat"),
+        "elu": Window(nn.ELU(0.7), "flat"),
+        "gelu": Window(nn.GELU(), "flat"),
+        "gelu_tanh": Window(nn.GELU(approximate="tanh"), "flat"),
+        "silu": Window(nn.SiLU(), "flat"),
+        "hardtanh": Window(nn.Hardtanh(-0.5, 0.8), "flat"),
+        "relu6": Window(nn.ReLU6(), "flat"),
+        "slice_concat": Split(),
+        "squeeze_unsqueeze": Squeezes(),
+    }
+
+
+@pytest.mark.parametrize("opset", [17, 20])
+def test_torch_exported_layers_match_onnxruntime(opset, tmp_path):
+    torch = pytest.importorskip("torch")
+    torch.manual_seed(opset)
+    worst = {}
+    for name, module in _torch_layers().items():
+        path = tmp_path / f"{name}.onnx"
+        torch.onnx.export(module.eval(), torch.zeros(1, 2 * P), str(path), input_names=["x"], output_names=["y"],
+                          dynamic_axes={"x": {0: "batch"}, "y": {0: "batch"}}, opset_version=opset, dynamo=False)
+        model = onnx.load(str(path))
+        problems = codegen.validate_model(model)
+        assert problems == [], (name, [n.op_type for n in model.graph.node], problems)
+        (tmp_path / name).mkdir()
+        worst[name] = _parity(model, tmp_path / name, name)
+    assert max(worst.values()) <= TOL, worst
