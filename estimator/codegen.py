@@ -5,14 +5,21 @@ an ONNX file with the ``onnx`` package, lowers its graph (a DAG: a tensor may fe
 short list of dense / element-wise steps and prints them as one header, ``network.h``, holding the
 weights as ``static const`` arrays in the model's precision and the function ``network_forward(in, out)``.
 
-Supported operators (what an MLP export or a small feature front-end produces): Gemm (transA, transB,
-alpha, beta), MatMul, Add, Sub, Mul, Div (with a constant operand: input normalisation, biases; or with
-two run-time operands of the same shape, or one of them a single element per batch row), Relu,
-LeakyRelu, Tanh, Sigmoid, Identity, Flatten and Reshape (only when they keep the batch axis apart).
-Anything else, a weight that is not an initializer / Constant, more than one graph input or output, or a
-non-float type is refused with an error naming the node and its operator. Nodes the graph output does
-not depend on are dropped. ``validate_model`` returns the same findings as a list of readable problems
-instead of raising.
+Supported operators (what an MLP export, a small feature front-end or a window estimator produces):
+Gemm (transA, transB, alpha, beta), MatMul, Add, Sub, Mul, Div (with a constant operand: input
+normalisation, biases; or with two run-time operands of the same shape, or one of them a single element per
+batch row), Relu, LeakyRelu, Tanh, Sigmoid, Identity, Flatten and Reshape (only when they keep the batch axis
+apart); and (issue 16) 1-D Conv over the window ([N, C, L]; kernel_shape, strides, pads, dilations, auto_pad,
+group=1; lowered to one dense step with the convolution's matrix), BatchNormalization (inference; a per-channel
+scale and shift), LayerNormalization (axis, epsilon, optional bias), Softplus, Elu, Gelu (approximate none /
+tanh), Erf (so PyTorch's Div-Erf-Add-Mul GELU lowers too; SiLU is Sigmoid times x), Clip (attributes or
+constant min / max inputs: HardTanh, ReLU6), Concat of run-time tensors along a feature axis, Slice,
+Transpose (gather steps with a constant index table) and Squeeze / Unsqueeze (views); the batch axis is never
+sliced, concatenated, normalised over or squeezed. A graph with several outputs computes the first (the
+estimate); what only the others need is dropped. Anything else, a weight that is not an initializer /
+Constant, more than one graph input, or a non-float type is refused with an error naming the node and its
+operator (and the attribute value it cannot handle). Nodes the graph output does not depend on are dropped.
+``validate_model`` returns the same findings as a list of readable problems instead of raising.
 
 The ONNX file is untrusted input (``optislip export`` builds FMUs other people load). Before anything is
 lowered the graph's structure is checked in one linear pass (at most :data:`MAX_NODES` nodes; every tensor
@@ -884,6 +891,7 @@ def _lower_linear(op, ins, x, shape, attrs, const_of, label):
 _ONE_RUNTIME_OPERAND = ("Conv", "BatchNormalization", "LayerNormalization", "Clip", "Slice", "Squeeze",
                         "Unsqueeze", "Transpose", "Softplus", "Elu", "Gelu", "Erf")
 _GELU_APPROXIMATIONS = ("none", "tanh")
+_MAX_RANK = 8  # as for the graph input
 #: ONNX float attributes are float32: the default epsilon (1e-5) is the float32 nearest to it, as in runtimes.
 _DEFAULT_EPSILON = float(np.float32(1e-5))
 
@@ -1143,6 +1151,8 @@ def _lower_layout(op, ins, shape, attrs, consts, label, opset) -> tuple[list[Ste
         else:
             axes = _int_list(ins[1], consts, "Unsqueeze axes") if len(ins) > 1 and ins[1] else []
         out_rank = rank + len(axes)
+        if out_rank > _MAX_RANK:
+            raise _NodeError(f"Unsqueeze to rank {out_rank}: expected at most {_MAX_RANK}")
         norm = sorted({_axis(a, out_rank, "Unsqueeze axis") for a in axes})
         if not axes or len(norm) != len(axes):
             raise _NodeError(f"Unsqueeze axes {axes}: expected distinct axes, at least one")

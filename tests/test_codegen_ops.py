@@ -493,3 +493,93 @@ def test_torch_exported_layers_match_onnxruntime(opset, tmp_path):
         (tmp_path / name).mkdir()
         worst[name] = _parity(model, tmp_path / name, name)
     assert max(worst.values()) <= TOL, worst
+
+
+# ------------------------------------------------------------------------------------------- hostile names
+
+
+def _all_layers(names: dict[str, str] | None = None) -> onnx.ModelProto:
+    """Every new operator in one graph with two outputs; ``names`` renames nodes and tensors."""
+    n = names or {}
+
+    def t(name: str) -> str:
+        return n.get(name, name)
+
+    rng = np.random.default_rng(3)
+    inits = {"shape_cl": np.array([-1, P, 2], np.int64), "W": _w(rng, 3, 2, 3), "B": _w(rng, 3),
+             "s": np.ones(3, np.float32), "o": _w(rng, 3), "m": _w(rng, 3), "v": np.ones(3, np.float32),
+             "g": _w(rng, P), "b": _w(rng, P), "lo": np.array(-1.0, np.float32), "hi": np.array(1.0, np.float32),
+             "st": np.array([1]), "en": np.array([100]), "ax": np.array([2]), "sp": np.array([2]),
+             "u": np.array([1]), "Wo": _w(rng, 3 * P + 3 * (P // 2), 1)}
+    spec = [("Reshape", ["x", "shape_cl"], "pairs", {}), ("Transpose", ["pairs"], "h", {"perm": [0, 2, 1]}),
+            ("Conv", ["h", "W", "B"], "c", {"pads": [1, 1]}),
+            ("BatchNormalization", ["c", "s", "o", "m", "v"], "bn", {}),
+            ("LayerNormalization", ["bn", "g", "b"], "ln", {}), ("Gelu", ["ln"], "ge", {}),
+            ("Softplus", ["ge"], "sp1", {}), ("Elu", ["sp1"], "el", {}), ("Erf", ["el"], "er", {}),
+            ("Clip", ["er", "lo", "hi"], "cl", {}), ("Slice", ["cl", "st", "en", "ax", "sp"], "sl", {}),
+            ("Unsqueeze", ["sl", "u"], "us", {}), ("Squeeze", ["us", "u"], "sq", {}),
+            ("Flatten", ["cl"], "f1", {}), ("Flatten", ["sq"], "f2", {}),
+            ("Concat", ["f1", "f2"], "cat", {"axis": 1}), ("MatMul", ["cat", "Wo"], "y", {}),
+            ("Relu", ["cat"], "aux", {})]
+    nodes = [MM(op, [t(i) for i in ins], [t(o)], name=t("node_" + o), **kw) for op, ins, o, kw in spec]
+    graph = helper.make_graph(
+        nodes, t("g"), [helper.make_tensor_value_info(t("x"), TensorProto.FLOAT, ["N", 2 * P])],
+        [helper.make_tensor_value_info(t("y"), TensorProto.FLOAT, ["N", 1]),
+         helper.make_tensor_value_info(t("aux"), TensorProto.FLOAT, ["N", 3 * P + 3 * (P // 2)])],
+        [onnx.numpy_helper.from_array(v, t(k)) for k, v in inits.items()])
+    m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 20)])
+    m.ir_version = 9
+    return m
+
+
+HOSTILE = "*/ __attribute__((constructor)) static void optislip_pwn(void) { } /* ??/\n\\\n#include <x>"
+
+
+def test_hostile_names_on_every_new_layer_reach_the_c_only_as_comments(tmp_path):
+    clean = _all_layers()
+    names = {}
+    for node in clean.graph.node:
+        for v in [node.name, *node.input, *node.output]:
+            names.setdefault(v, f"{HOSTILE} {len(names)}")
+    hostile = _all_layers(names)
+    c_clean, c_hostile = codegen.generate_c(clean), codegen.generate_c(hostile)
+
+    def code(text: str) -> str:  # what the compiler reads: no comments, no model digest
+        import re
+        text = re.sub(r"/\*.*?\*/", "", text, flags=re.S)
+        return re.sub(r'#define NETWORK_SHA256 "[0-9a-f]{64}"', "", text)
+
+    assert code(c_hostile) == code(c_clean)  # no name reaches code
+    assert c_hostile.isascii() and "optislip_pwn" not in code(c_hostile)
+    assert c_hostile.count("/*") == c_hostile.count("*/") and "??" not in c_hostile and "\\\n" not in c_hostile
+    assert _parity(hostile, tmp_path, "net") <= TOL  # and it computes what onnxruntime does
+
+
+# ------------------------------------------------------------------------------------------- unchanged output
+
+#: SHA-256 of the shipped models' ONNX files and of the C generated for them before issue 16: the new
+#: operators must not change a byte of it (checked while the shipped file is the one measured).
+SHIPPED_C = {"slip_mlp.onnx": "3c495d8dbaa1a5901cdfa26a0c50a6a47ec001a9ec44637ee37eacb2d3825988",
+             "paper_mlp.onnx": "66e3b5af7bb08f5c32bf1b6522af665abb70bc65630153c1cdf34a6e3cf249b5"}
+
+
+KNOWN_ONNX = {"3627c16ee61279c66765e75d623a2889b688df87225a73cddfae6d0ac03b53b1",
+              "e89c1c1118fec1d8187c428926d319500b913f2fa9956e34a11a53ec8040ccbb"}
+
+
+@pytest.mark.parametrize("name", list(SHIPPED_C))
+def test_shipped_models_generate_the_same_c_as_before(name):
+    import hashlib
+    from pathlib import Path
+
+    import optislip.models
+
+    path = Path(optislip.models.__file__).parent / name
+    if not path.exists():
+        pytest.skip(f"{name} not shipped in this checkout")
+    text = codegen.generate_c(path)
+    onnx_sha = hashlib.sha256(path.read_bytes()).hexdigest()
+    if f'NETWORK_SHA256 "{onnx_sha}"' in text and onnx_sha in KNOWN_ONNX:
+        assert hashlib.sha256(text.encode()).hexdigest() == SHIPPED_C[name]
+    else:
+        pytest.skip(f"{name} was retrained (ONNX SHA-256 {onnx_sha}); the pinned C no longer applies")
