@@ -456,7 +456,13 @@ def _lower(model: onnx.ModelProto) -> tuple[NetworkProgram | None, list[str]]:
                 (f"code {et}" if et else "unknown")
             problems.append(f"graph {role} {_show(vi.name)} has element type {tname}; "
                             "expected FLOAT (float32) or DOUBLE (float64)")
+    # only what the first output (the estimate) depends on is lowered: an auxiliary head of a multi-output
+    # graph, or a dead branch, may use operators the generator does not have
+    writer = {o: i for i, node in enumerate(graph.node) for o in node.output if o}
+    needed = _ancestors(graph, writer, graph.output[0].name) if graph.output else set()
     for i, node in enumerate(graph.node):
+        if i not in needed:
+            continue
         if node.domain not in ("", "ai.onnx"):
             problems.append(f"{_describe(node, i)} is in domain {_show(node.domain)}; only the default ONNX "
                             "domain is supported")
@@ -501,6 +507,8 @@ def _lower(model: onnx.ModelProto) -> tuple[NetworkProgram | None, list[str]]:
         for o in node.output:
             if o:
                 made_by[o] = i
+        if i not in needed:
+            continue
         if any(n in poisoned for n in node.input):
             poisoned.update(o for o in node.output if o)
             continue

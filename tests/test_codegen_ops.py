@@ -207,10 +207,12 @@ def _squeeze_unsqueeze(opset):
 
 
 def _two_outputs(rng):
-    """The first output is the estimate; the second (and the branch only it needs) is dropped."""
+    """The first output is the estimate; the second (and the branch only it needs, here with an operator the
+    generator does not have) is dropped."""
     inits = {"W1": _w(rng, 2 * P, 1), "W2": _w(rng, 2 * P, 3)}
     nodes = [MM("MatMul", ["x", "W1"], ["e"], name="est"), MM("Sigmoid", ["e"], ["y"], name="squash"),
-             MM("MatMul", ["x", "W2"], ["aux"], name="aux_head")]
+             MM("MatMul", ["x", "W2"], ["logits"], name="aux_head"),
+             MM("Softmax", ["logits"], ["aux"], name="aux_softmax")]
     outs = [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["N", 1]),
             helper.make_tensor_value_info("aux", TensorProto.FLOAT, ["N", 3])]
     return _model(nodes, inits, 1, outputs=outs)
