@@ -110,5 +110,6 @@ def test_window_estimator_fmu_matches_onnxruntime(models, name, version, tmp_pat
     ref = ort_run(models[name], windows).reshape(-1)  # the first output: the estimate
     assert out["valid"][full].all()
     diff = np.max(np.abs(out["slip_opt_hat"][full] - ref))
+    print(f"{name} FMI {version}: max |FMU - onnxruntime| = {diff:.2e} over {full.sum()} windows")
     assert diff <= 1e-5, diff
     assert codegen.lower_model(models[name]).n_outputs == 1
