@@ -707,6 +707,10 @@ def _lower_node(node, where, consts, st: _Lowering, dtype, opset) -> None:
     if op in _ONE_RUNTIME_OPERAND and ins[0] not in dyn:
         raise _NodeError(f"the first input {_show(ins[0])} must be the run-time tensor; {op} with a constant "
                          "data operand and a computed parameter is not supported")
+    if len(dynamic) > 1 and op in _ONE_RUNTIME_OPERAND:
+        raise _NodeError(f"dynamic parameter: inputs {dynamic[1:]} are computed at run time; {op} takes only its "
+                         "first input at run time, its other inputs (weight, scale, bounds, axes) must be "
+                         "initializers or Constants")
     if len(dynamic) > 1 and op not in ("Reshape",):
         if op in ("Gemm", "MatMul"):
             raise _NodeError(f"dynamic weight: inputs {dynamic} are all computed at run time; the weight "
@@ -782,7 +786,7 @@ def _lower_node(node, where, consts, st: _Lowering, dtype, opset) -> None:
     elif op == "Reshape":
         if len(ins) < 2 or ins[1] in dyn or ins[1] not in consts:
             raise _NodeError("the target shape must be an initializer or a Constant")
-        target = consts[ins[1]].astype(np.int64).reshape(-1)
+        target = [int(v) for v in consts[ins[1]].astype(np.int64).reshape(-1)]
         allowzero = int(attrs.get("allowzero", 0))
 
         def reshaped(s: tuple) -> tuple:
@@ -1018,10 +1022,14 @@ def _lower_conv(ins, shape, attrs, const_of, label, dtype) -> tuple[list[Step], 
                          "(estimator.codegen.MAX_PARAMETERS)")
     matrix = np.zeros((c_in, length, o_ch, l_out), dtype=w.dtype)
     for t in range(l_out):
-        for j in range(k):
-            pos = t * stride - pad_begin + j * dil
-            if 0 <= pos < length:
-                matrix[:, pos, :, t] = w[:, :, j].T
+        # the kernel taps that land inside the window for output t (never a loop over a huge kernel)
+        first = t * stride - pad_begin
+        j0 = max(0, -(first // dil) if first < 0 else 0)
+        j1 = min(k - 1, (length - 1 - first) // dil) if length - 1 - first >= 0 else -1
+        if j1 >= j0:
+            taps = np.arange(j0, j1 + 1)
+            # (advanced indices apart: NumPy puts the taps axis first, so the value is [tap, c, o])
+            matrix[:, first + taps * dil, :, t] = w[:, :, taps].transpose(2, 1, 0)
     bias = None
     if len(ins) > 2 and ins[2]:
         b = const_of(ins[2], "bias")

@@ -356,8 +356,14 @@ REFUSALS = {
                            "node 'cl' (operator Clip): Clip min 1.0 is greater than max -1.0; expected min <= max"),
     "clip_computed_bound": (lambda r: _refused([MM("Relu", ["x"], ["r"], name="r"),
                                                 MM("Clip", ["x", "r"], ["y"], name="cl")], {}),
-                            "node 'cl' (operator Clip): inputs ['x', 'r'] are all computed at run time; "
-                            "element-wise operators are supported only with a constant operand"),
+                            "node 'cl' (operator Clip): dynamic parameter: inputs ['r'] are computed at run time; "
+                            "Clip takes only its first input at run time, its other inputs (weight, scale, bounds, "
+                            "axes) must be initializers or Constants"),
+    "conv_computed_weight": (lambda r: _refused([MM("Relu", ["x"], ["k"], name="r"),
+                                                 MM("Conv", ["x", "k"], ["y"], name="dyn_conv")], {}),
+                             "node 'dyn_conv' (operator Conv): dynamic parameter: inputs ['k'] are computed at run "
+                             "time; Conv takes only its first input at run time, its other inputs (weight, scale, "
+                             "bounds, axes) must be initializers or Constants"),
     "batchnorm_training": (lambda r: _refused([MM("BatchNormalization", ["x", "s", "b", "m", "v"], ["y"], name="bn",
                                                   training_mode=1)], {k: np.ones(2, np.float32) for k in "sbmv"}),
                            "node 'bn' (operator BatchNormalization): BatchNormalization training_mode=1 is not "
@@ -585,3 +591,24 @@ def test_shipped_models_generate_the_same_c_as_before(name):
         assert hashlib.sha256(text.encode()).hexdigest() == SHIPPED_C[name]
     else:
         pytest.skip(f"{name} was retrained (ONNX SHA-256 {onnx_sha}); the pinned C no longer applies")
+
+
+def test_a_million_tap_kernel_with_huge_padding_lowers_fast_and_right(tmp_path):
+    """A hostile Conv: a 1 000 000-tap kernel (4 MB, under MAX_PARAMETERS) on a 1000-long window padded by
+    999 500: only the taps inside the window are visited, so lowering takes well under a second."""
+    import time
+
+    k, length, pad = 1_000_000, 1000, 999_500
+    w = np.random.default_rng(0).normal(size=(1, 1, k)).astype(np.float32)
+    m = make_graph([MM("Conv", ["x", "W"], ["c"], name="wide", pads=[pad, 0]), MM("Flatten", ["c"], ["y"])],
+                   {"W": w}, in_shape=("N", 1, length))
+    t0 = time.perf_counter()
+    prog = codegen.lower_model(m)
+    assert time.perf_counter() - t0 < 5.0
+    l_out = length + pad - k + 1
+    assert prog.n_outputs == l_out == 501 and prog.steps[0].weight.shape == (length, l_out)
+    x = _windows(3, length, 2).astype(np.float64)
+    # y[t] = sum_l x[l] * w[pad + l - t] (the padded positions contribute nothing)
+    j = pad - np.arange(l_out)[:, None] + np.arange(length)[None, :]  # the tap that meets x[l] for y[t]
+    taps = np.where(j < k, w.reshape(-1).astype(np.float64)[np.minimum(j, k - 1)], 0.0)
+    np.testing.assert_allclose(codegen.run_program(prog, x.astype(np.float32)), x @ taps.T, rtol=1e-5, atol=1e-4)
