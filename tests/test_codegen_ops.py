@@ -612,3 +612,33 @@ def test_a_million_tap_kernel_with_huge_padding_lowers_fast_and_right(tmp_path):
     j = pad - np.arange(l_out)[:, None] + np.arange(length)[None, :]  # the tap that meets x[l] for y[t]
     taps = np.where(j < k, w.reshape(-1).astype(np.float64)[np.minimum(j, k - 1)], 0.0)
     np.testing.assert_allclose(codegen.run_program(prog, x.astype(np.float32)), x @ taps.T, rtol=1e-5, atol=1e-4)
+
+
+def test_every_new_layer_runs_clean_under_address_and_undefined_sanitizers(tmp_path):
+    """The generated code (both forward paths: AVX2 and portable) indexes only inside its buffers and tables:
+    a program built with -fsanitize=address,undefined runs every new layer and matches onnxruntime."""
+    import subprocess
+
+    model = _all_layers()
+    (tmp_path / "network.h").write_text(codegen.generate_c(model))
+    (tmp_path / "main.c").write_text(
+        '#include <stdio.h>\n#include "network.h"\n'
+        "int main(void) {\n    network_real_t x[NETWORK_INPUTS], y[NETWORK_OUTPUTS];\n    int i;\n"
+        "    while (1) {\n        for (i = 0; i < NETWORK_INPUTS; ++i) if (scanf(\"%f\", &x[i]) != 1) return 0;\n"
+        "        network_forward_portable(x, y);\n        for (i = 0; i < NETWORK_OUTPUTS; ++i) printf(\"%.9g \", y[i]);\n"
+        "        network_forward(x, y);\n        for (i = 0; i < NETWORK_OUTPUTS; ++i) printf(\"%.9g\\n\", y[i]);\n"
+        "    }\n}\n")
+    exe = tmp_path / "net"
+    build = subprocess.run([CC, "-std=c99", "-O1", "-g", "-Wall", "-Wextra", "-Werror", "-fsanitize=address,undefined",
+                            "-fno-sanitize-recover=all", str(tmp_path / "main.c"), "-o", str(exe), "-lm"],
+                           capture_output=True, text=True)
+    if build.returncode != 0 and "sanitize" in build.stderr:
+        pytest.skip(f"the compiler has no sanitizer runtime: {build.stderr[-300:]}")
+    assert build.returncode == 0, build.stderr[-3000:]
+    x = _windows(200, 2 * P, 4)
+    run = subprocess.run([str(exe)], input="\n".join(" ".join(f"{v:.9g}" for v in r) for r in x), capture_output=True,
+                         text=True, timeout=120)
+    assert run.returncode == 0 and run.stderr == "", run.stderr[-3000:]
+    got = np.array([float(v) for v in run.stdout.split()]).reshape(200, 2)
+    assert np.array_equal(got[:, 0], got[:, 1])  # both paths: the same sums in the same order
+    np.testing.assert_allclose(got[:, 0], ort_run(model, x).reshape(-1), rtol=0, atol=TOL)
