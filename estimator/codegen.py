@@ -871,10 +871,21 @@ def _lower_linear(op, ins, x, shape, attrs, const_of, label):
                     raise _NodeError(f"bias {ins[2]!r} of shape {list(c.shape)} does not broadcast to the "
                                      f"output shape {list(out_shape)}")
             bias = (beta * np.broadcast_to(c, _at(out_shape, _B1))).reshape(-1)
+    elif (len(shape) == 3 and x_first and w.ndim == 2 and shape[0] in ("N", 1) and "N" not in shape[1:]
+          and w.shape[0] == shape[2]):
+        # a Linear applied at every step of a [N, L, C] sequence (e.g. after a Conv and a Transpose): one
+        # block-diagonal dense step, L copies of the [C, O] weight, size checked before it is built
+        steps_l, c_in, c_out = shape[1], shape[2], w.shape[1]
+        if steps_l * c_in * steps_l * c_out > MAX_PARAMETERS:
+            raise _NodeError(f"MatMul of {list(shape)} by {list(w.shape)} lowers to a {steps_l * c_in}x"
+                             f"{steps_l * c_out} matrix, more than the limit of {MAX_PARAMETERS} "
+                             "(estimator.codegen.MAX_PARAMETERS)")
+        weight = np.kron(np.eye(steps_l, dtype=w.dtype), w)
+        out_shape = (shape[0], steps_l, c_out)
     else:  # MatMul with rank 1 or 2 operands (numpy semantics)
         if len(shape) > 2 or w.ndim > 2 or w.ndim == 0:
-            raise _NodeError(f"MatMul supported for rank-1/2 operands only, got activation {list(shape)} "
-                             f"and weight {list(w.shape)}")
+            raise _NodeError(f"MatMul supported for rank-1/2 operands (or a [N, L, C] activation times a [C, O] "
+                             f"weight) only, got activation {list(shape)} and weight {list(w.shape)}")
         if x_first:
             k = shape[-1]
             if w.shape[0] != k or (len(shape) == 2 and shape[0] not in ("N", 1)):

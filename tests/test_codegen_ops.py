@@ -347,6 +347,11 @@ REFUSALS = {
                                             {"W": _w(r, 64, 64, 3)}, in_shape=("N", 64, 256)),
                          "node 'big' (operator Conv): Conv 64x256 -> 64x256 lowers to a 16384x16384 matrix "
                          "(268435456 numbers), more than the limit of 1048576 (estimator.codegen.MAX_PARAMETERS)"),
+    "matmul_per_step_too_big": (lambda r: _refused([MM("MatMul", ["x", "W"], ["y"], name="fc")],
+                                                   {"W": _w(r, 64, 64)}, in_shape=("N", 256, 64)),
+                                "node 'fc' (operator MatMul): MatMul of ['N', 256, 64] by [64, 64] lowers to a "
+                                "16384x16384 matrix, more than the limit of 1048576 "
+                                "(estimator.codegen.MAX_PARAMETERS)"),
     "gelu_approximate": (lambda r: _refused([MM("Gelu", ["x"], ["y"], name="g", approximate="fast")], {},
                                             opset=20),
                          "node 'g' (operator Gelu): Gelu approximate='fast' is not supported; expected 'none' or "
@@ -457,6 +462,14 @@ def _torch_layers() -> dict:
         def forward(self, x):
             return self.conv(x.unsqueeze(1))[:, :1].squeeze(1)
 
+    class PerStep(nn.Module):  # Conv over the window, then a Linear at every time step (MatMul on [N, L, C])
+        def __init__(self):
+            super().__init__()
+            self.conv, self.fc = nn.Conv1d(2, 4, 3, padding=1), nn.Linear(4, 3)
+
+        def forward(self, x):
+            return self.fc(self.conv(x).transpose(1, 2))
+
     def bn(n):
         m = nn.BatchNorm1d(n)
         m.running_mean.uniform_(-0.5, 0.5)
@@ -482,6 +495,7 @@ def _torch_layers() -> dict:
         "hardtanh": Window(nn.Hardtanh(-0.5, 0.8), "flat"),
         "relu6": Window(nn.ReLU6(), "flat"),
         "slice_concat": Split(),
+        "conv_then_linear_per_step": Window(PerStep()),
         "squeeze_unsqueeze": Squeezes(),
     }
 
