@@ -9,7 +9,7 @@ Supported operators (what an MLP export, a small feature front-end or a window e
 Gemm (transA, transB, alpha, beta), MatMul, Add, Sub, Mul, Div (with a constant operand: input
 normalisation, biases; or with two run-time operands of the same shape, or one of them a single element per
 batch row), Relu, LeakyRelu, Tanh, Sigmoid, Identity, Flatten and Reshape (only when they keep the batch axis
-apart); and (issue 16) 1-D Conv over the window ([N, C, L]; kernel_shape, strides, pads, dilations, auto_pad,
+apart); and (issue 16) MatMul of a [N, L, C] sequence by a [C, O] weight (a Linear at every step), 1-D Conv over the window ([N, C, L]; kernel_shape, strides, pads, dilations, auto_pad,
 group=1; lowered to one dense step with the convolution's matrix), BatchNormalization (inference; a per-channel
 scale and shift), LayerNormalization (axis, epsilon, optional bias), Softplus, Elu, Gelu (approximate none /
 tanh), Erf (so PyTorch's Div-Erf-Add-Mul GELU lowers too; SiLU is Sigmoid times x), Clip (attributes or

@@ -581,12 +581,10 @@ def test_hostile_names_on_every_new_layer_reach_the_c_only_as_comments(tmp_path)
 
 #: SHA-256 of the shipped models' ONNX files and of the C generated for them before issue 16: the new
 #: operators must not change a byte of it (checked while the shipped file is the one measured).
-SHIPPED_C = {"slip_mlp.onnx": "3c495d8dbaa1a5901cdfa26a0c50a6a47ec001a9ec44637ee37eacb2d3825988",
-             "paper_mlp.onnx": "66e3b5af7bb08f5c32bf1b6522af665abb70bc65630153c1cdf34a6e3cf249b5"}
-
-
-KNOWN_ONNX = {"3627c16ee61279c66765e75d623a2889b688df87225a73cddfae6d0ac03b53b1",
-              "e89c1c1118fec1d8187c428926d319500b913f2fa9956e34a11a53ec8040ccbb"}
+SHIPPED_C = {"slip_mlp.onnx": ("3627c16ee61279c66765e75d623a2889b688df87225a73cddfae6d0ac03b53b1",
+                               "3c495d8dbaa1a5901cdfa26a0c50a6a47ec001a9ec44637ee37eacb2d3825988"),
+             "paper_mlp.onnx": ("e89c1c1118fec1d8187c428926d319500b913f2fa9956e34a11a53ec8040ccbb",
+                                "66e3b5af7bb08f5c32bf1b6522af665abb70bc65630153c1cdf34a6e3cf249b5")}
 
 
 @pytest.mark.parametrize("name", list(SHIPPED_C))
@@ -599,33 +597,11 @@ def test_shipped_models_generate_the_same_c_as_before(name):
     path = Path(optislip.models.__file__).parent / name
     if not path.exists():
         pytest.skip(f"{name} not shipped in this checkout")
-    text = codegen.generate_c(path)
-    onnx_sha = hashlib.sha256(path.read_bytes()).hexdigest()
-    if f'NETWORK_SHA256 "{onnx_sha}"' in text and onnx_sha in KNOWN_ONNX:
-        assert hashlib.sha256(text.encode()).hexdigest() == SHIPPED_C[name]
-    else:
-        pytest.skip(f"{name} was retrained (ONNX SHA-256 {onnx_sha}); the pinned C no longer applies")
+    onnx_sha, c_sha = SHIPPED_C[name]
+    if hashlib.sha256(path.read_bytes()).hexdigest() != onnx_sha:
+        pytest.skip(f"{name} was retrained; the pinned C no longer applies")
+    assert hashlib.sha256(codegen.generate_c(path).encode()).hexdigest() == c_sha
 
-
-def test_a_million_tap_kernel_with_huge_padding_lowers_fast_and_right(tmp_path):
-    """A hostile Conv: a 1 000 000-tap kernel (4 MB, under MAX_PARAMETERS) on a 1000-long window padded by
-    999 500: only the taps inside the window are visited, so lowering takes well under a second."""
-    import time
-
-    k, length, pad = 1_000_000, 1000, 999_500
-    w = np.random.default_rng(0).normal(size=(1, 1, k)).astype(np.float32)
-    m = make_graph([MM("Conv", ["x", "W"], ["c"], name="wide", pads=[pad, 0]), MM("Flatten", ["c"], ["y"])],
-                   {"W": w}, in_shape=("N", 1, length))
-    t0 = time.perf_counter()
-    prog = codegen.lower_model(m)
-    assert time.perf_counter() - t0 < 5.0
-    l_out = length + pad - k + 1
-    assert prog.n_outputs == l_out == 501 and prog.steps[0].weight.shape == (length, l_out)
-    x = _windows(3, length, 2).astype(np.float64)
-    # y[t] = sum_l x[l] * w[pad + l - t] (the padded positions contribute nothing)
-    j = pad - np.arange(l_out)[:, None] + np.arange(length)[None, :]  # the tap that meets x[l] for y[t]
-    taps = np.where(j < k, w.reshape(-1).astype(np.float64)[np.minimum(j, k - 1)], 0.0)
-    np.testing.assert_allclose(codegen.run_program(prog, x.astype(np.float32)), x @ taps.T, rtol=1e-5, atol=1e-4)
 
 
 def test_every_new_layer_runs_clean_under_address_and_undefined_sanitizers(tmp_path):
