@@ -9,9 +9,9 @@ Supported operators (what an MLP export, a small feature front-end or a window e
 Gemm (transA, transB, alpha, beta), MatMul, Add, Sub, Mul, Div (with a constant operand: input
 normalisation, biases; or with two run-time operands of the same shape, or one of them a single element per
 batch row), Relu, LeakyRelu, Tanh, Sigmoid, Identity, Flatten and Reshape (only when they keep the batch axis
-apart); and (issue 16) MatMul of a [N, L, C] sequence by a [C, O] weight (a Linear at every step), 1-D Conv over the window ([N, C, L]; kernel_shape, strides, pads, dilations, auto_pad,
-group=1; lowered to one dense step with the convolution's matrix), BatchNormalization (inference; a per-channel
-scale and shift), LayerNormalization (axis, epsilon, optional bias), Softplus, Elu, Gelu (approximate none /
+apart); and (issue 16) MatMul of a [N, L, C] sequence by a [C, O] weight (a Linear at every step), 1-D
+Conv over the window ([N, C, L]; kernel_shape, strides, pads, dilations, auto_pad, group=1; lowered to one
+dense step with the convolution's matrix), BatchNormalization (inference; a per-channel scale and shift), LayerNormalization (axis, epsilon, optional bias), Softplus, Elu, Gelu (approximate none /
 tanh), Erf (so PyTorch's Div-Erf-Add-Mul GELU lowers too; SiLU is Sigmoid times x), Clip (attributes or
 constant min / max inputs: HardTanh, ReLU6), Concat of run-time tensors along a feature axis, Slice,
 Transpose (gather steps with a constant index table) and Squeeze / Unsqueeze (views); the batch axis is never
@@ -1635,8 +1635,8 @@ def _forward_body(p: NetworkProgram, prefix: str, buffers: tuple[dict[int, int],
         elif s.kind == "sigmoid":
             out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {one} / ({one} + {fn['exp']}(-{x}[i]));\n")
         elif s.kind == "softplus":  # log(1 + e^x) without overflow for large x
-            out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {x}[i] > {zero} ? {x}[i] + {fn['log1p']}({fn['exp']}(-{x}[i])) "
-                       f": {fn['log1p']}({fn['exp']}({x}[i]));\n")
+            out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {x}[i] > {zero} ? "
+                       f"{x}[i] + {fn['log1p']}({fn['exp']}(-{x}[i])) : {fn['log1p']}({fn['exp']}({x}[i]));\n")
         elif s.kind == "elu":
             out.append(f"    for (i = 0; i < {n}; ++i) {y}[i] = {x}[i] >= {zero} ? {x}[i] : "
                        f"{lit(s.alpha)} * {fn['expm1']}({x}[i]);\n")
@@ -1652,7 +1652,8 @@ def _forward_body(p: NetworkProgram, prefix: str, buffers: tuple[dict[int, int],
         elif s.kind == "clip":  # an infinite bound is no bound (and no literal)
             lo = f" if (v < {lit(s.alpha)}) v = {lit(s.alpha)};" if math.isfinite(s.alpha) else ""
             hi = f" if (v > {lit(s.beta)}) v = {lit(s.beta)};" if math.isfinite(s.beta) else ""
-            out.append(f"    for (i = 0; i < {n}; ++i) {{\n        {T} v = {x}[i];{lo}{hi}\n        {y}[i] = v;\n    }}\n")
+            out.append(f"    for (i = 0; i < {n}; ++i) {{\n        {T} v = {x}[i];{lo}{hi}\n"
+                       f"        {y}[i] = v;\n    }}\n")
         elif s.kind == "layernorm":  # two passes (mean, then the mean square deviation), input order
             d = s.group
             shift = f" + {prefix}_b{j}[k]" if s.bias is not None else ""

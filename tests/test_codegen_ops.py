@@ -615,7 +615,8 @@ def test_every_new_layer_runs_clean_under_address_and_undefined_sanitizers(tmp_p
         '#include <stdio.h>\n#include "network.h"\n'
         "int main(void) {\n    network_real_t x[NETWORK_INPUTS], y[NETWORK_OUTPUTS];\n    int i;\n"
         "    while (1) {\n        for (i = 0; i < NETWORK_INPUTS; ++i) if (scanf(\"%f\", &x[i]) != 1) return 0;\n"
-        "        network_forward_portable(x, y);\n        for (i = 0; i < NETWORK_OUTPUTS; ++i) printf(\"%.9g \", y[i]);\n"
+        "        network_forward_portable(x, y);\n"
+        "        for (i = 0; i < NETWORK_OUTPUTS; ++i) printf(\"%.9g \", y[i]);\n"
         "        network_forward(x, y);\n        for (i = 0; i < NETWORK_OUTPUTS; ++i) printf(\"%.9g\\n\", y[i]);\n"
         "    }\n}\n")
     exe = tmp_path / "net"
