@@ -11,7 +11,8 @@ normalisation, biases; or with two run-time operands of the same shape, or one o
 batch row), Relu, LeakyRelu, Tanh, Sigmoid, Identity, Flatten and Reshape (only when they keep the batch axis
 apart); and (issue 16) MatMul of a [N, L, C] sequence by a [C, O] weight (a Linear at every step), 1-D
 Conv over the window ([N, C, L]; kernel_shape, strides, pads, dilations, auto_pad, group=1; lowered to one
-dense step with the convolution's matrix), BatchNormalization (inference; a per-channel scale and shift), LayerNormalization (axis, epsilon, optional bias), Softplus, Elu, Gelu (approximate none /
+dense step with the convolution's matrix), BatchNormalization (inference; a per-channel scale and shift),
+LayerNormalization (axis, epsilon, optional bias), Softplus, Elu, Gelu (approximate none /
 tanh), Erf (so PyTorch's Div-Erf-Add-Mul GELU lowers too; SiLU is Sigmoid times x), Clip (attributes or
 constant min / max inputs: HardTanh, ReLU6), Concat of run-time tensors along a feature axis, Slice,
 Transpose (gather steps with a constant index table) and Squeeze / Unsqueeze (views); the batch axis is never
