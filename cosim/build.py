@@ -32,6 +32,7 @@ from typing import Any
 from xml.sax.saxutils import quoteattr
 
 from optislip import fmu_sources
+from optislip.common import metadata
 from optislip.common.atomic import atomic_path
 
 Log = Callable[[str], None] | None
@@ -341,6 +342,20 @@ def generate_variables_h(model: Model, identifier: str | None = None) -> str:
     return "\n".join(lines)
 
 
+# What an importer shows: the physical quantity of a unit, and display units (value_display = factor *
+# value_unit + offset). Speeds in km/h (default) or kt, angular speeds in rpm or deg/s, angles in deg.
+QUANTITIES: dict[str, str] = {
+    "s": "Time", "1/s": "Frequency", "m": "Length", "kg": "Mass", "rad": "Angle", "m/s": "Velocity",
+    "m/s2": "Acceleration", "rad/s": "AngularVelocity", "rad/s2": "AngularAcceleration",
+    "kg.m2": "MomentOfInertia", "N": "Force", "N.m": "Torque", "s/m": "InverseVelocity",
+}
+DISPLAY_UNITS: dict[str, tuple[tuple[str, float], ...]] = {
+    "m/s": (("km/h", 3.6), ("kt", 3600.0 / 1852.0)),
+    "rad/s": (("rpm", 30.0 / math.pi), ("deg/s", 180.0 / math.pi)),
+    "rad": (("deg", 180.0 / math.pi),),
+}
+
+
 def _units_used(model: Model, fmi_version: int) -> list[str]:
     units = {v["unit"] for v in model.variables if v.get("unit")}  # "" (unit-less) is falsy
     if fmi_version == 3:
@@ -353,7 +368,10 @@ def _unit_definitions(model: Model, fmi_version: int) -> list[str]:
     for unit in _units_used(model, fmi_version):
         exps = UNITS[unit]
         attrs = " ".join(f'{k}="{e}"' for k, e in exps.items())
-        out.append(f"    <Unit name={quoteattr(unit)}>" + (f"<BaseUnit {attrs}/>" if attrs else "<BaseUnit/>") + "</Unit>")
+        display = "".join(f"<DisplayUnit name={quoteattr(name)} factor={quoteattr(repr(factor))}/>"
+                          for name, factor in DISPLAY_UNITS.get(unit, ()))
+        out.append(f"    <Unit name={quoteattr(unit)}>" + (f"<BaseUnit {attrs}/>" if attrs else "<BaseUnit/>")
+                   + display + "</Unit>")
     out.append("  </UnitDefinitions>")
     return out
 
@@ -382,11 +400,24 @@ def _value_attrs(v: dict) -> list[str]:
     if "start" in v and v["causality"] != "output":  # outputs are calculated: no start in the XML
         attrs.append(f'start="{_xml_value(v["start"], v["type"])}"')
     if v.get("unit"):
-        attrs.append(f"unit={quoteattr(v['unit'])}")
+        unit = v["unit"]
+        if unit in QUANTITIES:
+            attrs.insert(0, f"quantity={quoteattr(QUANTITIES[unit])}")
+        attrs.append(f"unit={quoteattr(unit)}")
+        if unit in DISPLAY_UNITS:  # the first display unit is the one an importer shows by default
+            attrs.append(f"displayUnit={quoteattr(DISPLAY_UNITS[unit][0][0])}")
     for bound in ("min", "max"):
         if bound in v:
             attrs.append(f'{bound}="{_xml_value(v[bound], v["type"])}"')
     return attrs
+
+
+def _provenance_attrs() -> str:
+    """version, author, license, copyright and generationDateAndTime of the root element (both FMI
+    versions), from optislip.common.metadata (SOURCE_DATE_EPOCH fixes the time for reproducible builds)."""
+    return (f"version={quoteattr(metadata.__version__)} author={quoteattr(metadata.AUTHOR)} "
+            f"license={quoteattr(metadata.LICENSE)} copyright={quoteattr(metadata.COPYRIGHT)} "
+            f"generationDateAndTime={quoteattr(metadata.generation_date_and_time())}")
 
 
 def generate_model_description(model: Model, fmi_version: int, *, identifier: str | None = None,
@@ -406,7 +437,8 @@ def generate_model_description(model: Model, fmi_version: int, *, identifier: st
     if fmi_version == 2:
         lines.append(f'<fmiModelDescription fmiVersion="2.0" modelName={quoteattr(identifier)} '
                      f'guid={quoteattr(model.token)} description={quoteattr(description)} '
-                     f'generationTool="{GENERATION_TOOL}" variableNamingConvention="flat" numberOfEventIndicators="0">')
+                     f'generationTool="{GENERATION_TOOL}" {_provenance_attrs()} variableNamingConvention="flat" '
+                     'numberOfEventIndicators="0">')
         lines.append(f'  <CoSimulation modelIdentifier={quoteattr(identifier)} '
                      'canHandleVariableCommunicationStepSize="true" canGetAndSetFMUstate="true" '
                      'canSerializeFMUstate="true" canInterpolateInputs="false" maxOutputDerivativeOrder="0">')
@@ -452,7 +484,7 @@ def generate_model_description(model: Model, fmi_version: int, *, identifier: st
     else:
         lines.append(f'<fmiModelDescription fmiVersion="3.0" modelName={quoteattr(identifier)} '
                      f'instantiationToken={quoteattr(model.token)} description={quoteattr(description)} '
-                     f'generationTool="{GENERATION_TOOL}" variableNamingConvention="flat">')
+                     f'generationTool="{GENERATION_TOOL}" {_provenance_attrs()} variableNamingConvention="flat">')
         lines.append(f'  <CoSimulation modelIdentifier={quoteattr(identifier)} '
                      'canHandleVariableCommunicationStepSize="true" canGetAndSetFMUState="true" '
                      'canSerializeFMUState="true" hasEventMode="false" providesIntermediateUpdate="false" '
@@ -466,7 +498,7 @@ def generate_model_description(model: Model, fmi_version: int, *, identifier: st
         lines.append("  <ModelVariables>")
         # FMI 3 wants exactly one independent variable; value reference 0 is reserved for it
         lines.append('    <Float64 name="time" valueReference="0" causality="independent" variability="continuous" '
-                     'unit="s" description="Simulation time"/>')
+                     'quantity="Time" unit="s" description="Simulation time"/>')
         for v in model.variables:
             attrs = _variable_attrs(v) + _value_attrs(v)  # FMI 3: one element per variable
             lines.append(f"    <{v['type']} {' '.join(attrs)}/>")

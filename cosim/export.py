@@ -57,19 +57,10 @@ def _log(log: Log, msg: str) -> None:
 
 
 def optislip_version() -> str:
-    """The installed optislip version, or the one in the source tree's pyproject.toml."""
-    try:
-        from importlib.metadata import PackageNotFoundError, version
+    """The optislip version (the one source: ``optislip.common.metadata.__version__``)."""
+    from optislip.common.metadata import __version__
 
-        return version("optislip")
-    except (ImportError, PackageNotFoundError):  # running from the source tree
-        import tomllib
-
-        pyproject = Path(__file__).resolve().parent.parent / "pyproject.toml"
-        try:
-            return str(tomllib.loads(pyproject.read_text())["project"]["version"])
-        except (OSError, KeyError, tomllib.TOMLDecodeError):
-            return "unknown"
+    return __version__
 
 
 def _sha256(path: Path) -> str:
