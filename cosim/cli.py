@@ -1,4 +1,7 @@
-"""The ``optislip`` command line: a thin shell over the library (see docs/contracts.md)."""
+"""optislip: FMI co-simulation of aircraft/vehicle braking with a data-driven optimal-slip estimator.
+
+The command line is a thin shell over the library (docs/contracts.md); the main job is
+"optislip campaign" (the paper's Tables II and III into results/)."""
 
 from __future__ import annotations
 
@@ -153,11 +156,24 @@ def _fmi_version(value: str) -> int:
     raise argparse.ArgumentTypeError(f"--fmi must be 2 or 3, got {value!r}")
 
 
+def _console_log(args: argparse.Namespace):
+    """The progress printer of a command: every line with ``-v``; without it, the estimator export's
+    code-generation detail (``export: ...``, one line of up to ~1,500 characters per network) is left out."""
+    if getattr(args, "verbose", False):
+        return print
+
+    def quiet(message: str) -> None:
+        if not message.startswith("export: "):
+            print(message)
+
+    return quiet
+
+
 def _cmd_build(args: argparse.Namespace) -> int:
     from optislip.cosim.fmus import build_all
 
     _out_dir(args.out)
-    build_all(Path(args.out), args.fmi, log=print)
+    build_all(Path(args.out), args.fmi, log=_console_log(args))
     return 0
 
 
@@ -185,21 +201,33 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
     _in_file(args.model, "model", "an ONNX file")
     _out_file(args.out if args.out is not None else f"{args.name}.fmu")
-    export_estimator_fmu(Path(args.model), args.out, fmi_version=args.fmi, identifier=args.name, log=print)
+    export_estimator_fmu(Path(args.model), args.out, fmi_version=args.fmi, identifier=args.name,
+                         log=_console_log(args))
     return 0
+
+
+#: simulate's defaults, applied after the SSP check (the options' argparse default is None: "not given").
+SIMULATE_DEFAULTS = {"controller": registry.DEFAULT_CONTROLLER, "estimator": "mlp", "fmi": 2}
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from optislip.cosim import simulate
+    from optislip.cosim.ssp import is_ssp
 
     _out_dir(args.out)
+    given = {k: getattr(args, k) for k in SIMULATE_DEFAULTS if getattr(args, k) is not None}
+    if is_ssp(args.scenario) and given:
+        shown = " ".join(f"--{k} {v}" for k, v in given.items())
+        raise UsageError(f"{shown}: the SSP package {args.scenario!r} fixes its own controller, estimator and FMI "
+                         "version; run it without these options (or write another package with optislip ssp)")
+    opts = {**SIMULATE_DEFAULTS, **given}
     result = simulate(
         args.scenario,
-        controller=args.controller,
-        estimator=args.estimator,
-        fmi_version=args.fmi,
+        controller=opts["controller"],
+        estimator=opts["estimator"],
+        fmi_version=opts["fmi"],
         out_dir=args.out,
-        log=None if args.json else print,
+        log=None if args.json else _console_log(args),
         coupling=args.coupling,
         fixed_duration=args.fixed_duration,
     )
@@ -228,7 +256,7 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
         scheduler=args.scheduler,
         out_dir=Path(args.out),
         fmi_version=args.fmi,
-        log=print,
+        log=_console_log(args),
         dashboard=args.dashboard,
         **timeout,
     )
@@ -239,16 +267,28 @@ def _cmd_ssp(args: argparse.Namespace) -> int:
     from optislip.cosim.ssp import write_ssp
 
     _out_file(args.out)
-    path = write_ssp(args.scenario, controller=args.controller, estimator=args.estimator, out_path=args.out, log=print)
-    print(f"wrote {path}")
+    # write_ssp reports "wrote PATH (...)" itself
+    write_ssp(args.scenario, controller=args.controller, estimator=args.estimator, out_path=args.out,
+              fmi_version=args.fmi, log=_console_log(args))
     return 0
+
+
+FMI_HELP = "2 (FMI 2.0 co-simulation, the most widely imported) or 3 (FMI 3.0)"
+
+
+def _builtin_names() -> str:
+    from optislip.cosim.scenarios import builtin_names
+
+    return ", ".join(builtin_names())
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``optislip`` command."""
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--debug", "-v", action="store_true", default=argparse.SUPPRESS,
-                        help="show the traceback of an internal error")
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show the traceback of an error")
+    common.add_argument("--verbose", "-v", action="store_true", default=argparse.SUPPRESS,
+                        help="print every progress detail (e.g. the estimator export's network summary)")
     parser = _Parser(prog="optislip", description=__doc__, epilog=EPILOG, parents=[common],
                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -259,7 +299,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("build", help="compile every FMU of the project")
     p.add_argument("--out", default="build/fmus", help="output folder (default build/fmus)")
-    p.add_argument("--fmi", type=_fmi_versions, default=(2, 3), help="2, 3 or all (default all)")
+    p.add_argument("--fmi", type=_fmi_versions, default=(2, 3), metavar="{2,3,all}", help=f"FMI version of the FMUs: {FMI_HELP}, or all "
+                   "(default all)")
     p.set_defaults(func=_cmd_build)
 
     p = add("train", help="generate the dataset and train the MLP estimator")
@@ -279,15 +320,20 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("export", help="wrap an MLP-shaped ONNX model as a co-simulation FMU")
     p.add_argument("model", help="ONNX file")
     p.add_argument("--out", default=None, help="FMU path (default <name>.fmu)")
-    p.add_argument("--fmi", type=_fmi_version, default=2, help="2 or 3 (default 2)")
+    p.add_argument("--fmi", type=_fmi_version, default=2, metavar="{2,3}", help=f"FMI version of the FMU: {FMI_HELP} (default 2)")
     p.add_argument("--name", default="slip_estimator", help="model identifier (default slip_estimator)")
     p.set_defaults(func=_cmd_export)
 
     p = add("simulate", help="run one scenario")
-    p.add_argument("scenario", help="built-in scenario name, TOML file or SSP file")
-    p.add_argument("--controller", choices=list(registry.CONTROLLERS), default=registry.DEFAULT_CONTROLLER)
-    p.add_argument("--estimator", default="mlp", help="mlp, rls, oracle or the path of an estimator FMU")
-    p.add_argument("--fmi", type=_fmi_version, default=2)
+    p.add_argument("scenario", help=f"a built-in scenario ({_builtin_names()}), a scenario TOML file, or an SSP "
+                   "package from optislip ssp (which fixes controller, estimator and FMI version)")
+    p.add_argument("--controller", choices=list(registry.CONTROLLERS), default=None,
+                   help=f"slip controller; none: open loop, the pilot's torque (default {registry.DEFAULT_CONTROLLER})")
+    p.add_argument("--estimator", default=None,
+                   help="mlp (the shipped network), rls, oracle (the true optimal slip) or the path of an "
+                        "estimator FMU (default mlp)")
+    p.add_argument("--fmi", type=_fmi_version, default=None, metavar="{2,3}",
+                   help=f"FMI version of the project's FMUs: {FMI_HELP} (default 2)")
     p.add_argument("--out", default=None, help="folder for the time series (CSV) and a plot")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     p.add_argument("--coupling", choices=["gauss-seidel", "jacobi"], default=None,
@@ -297,7 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_simulate)
 
     p = add("campaign", help="run the paper's experiments (Tables II and III)")
-    p.add_argument("--scenarios", default="paper", help="paper, NAME,NAME,... or a folder of TOML files")
+    p.add_argument("--scenarios", default="paper",
+                   help="paper (the 15 built-ins), NAME,NAME,... of built-ins, or a folder of scenario TOML files "
+                        "(default paper)")
     p.add_argument("--workers", type=_positive_int, default=1,
                    help="local worker processes (default 1; more than the CPU cores is capped, with a warning)")
     p.add_argument("--scheduler", type=_scheduler, default=None,
@@ -308,15 +356,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dashboard", action="store_true",
                    help="with --scheduler local: open the Dask dashboard on 127.0.0.1 (no authentication)")
     p.add_argument("--out", default="results", help="output folder (default results/)")
-    p.add_argument("--fmi", type=_fmi_version, default=2)
+    p.add_argument("--fmi", type=_fmi_version, default=2, metavar="{2,3}", help=f"FMI version of the FMUs: {FMI_HELP} (default 2)")
     p.set_defaults(func=_cmd_campaign)
 
     p = add("ssp", help="write an SSP 1.0 package of the closed-loop system")
-    p.add_argument("scenario")
+    p.add_argument("scenario", help=f"the scenario the package runs: a built-in name ({_builtin_names()}) or a "
+                   "scenario TOML file")
     p.add_argument("--controller", choices=list(registry.closed_loop_controllers()),
-                   default=registry.DEFAULT_CONTROLLER)
-    p.add_argument("--estimator", default="mlp", help="mlp, rls or the path of an estimator FMU")
-    p.add_argument("--out", default=None, help="SSP path (default <scenario>.ssp)")
+                   default=registry.DEFAULT_CONTROLLER, help=f"slip controller (default {registry.DEFAULT_CONTROLLER})")
+    p.add_argument("--estimator", default="mlp", help="mlp, rls or the path of an estimator FMU (default mlp)")
+    p.add_argument("--fmi", type=_fmi_version, default=2, metavar="{2,3}", help=f"FMI version of the FMUs: {FMI_HELP} (default 2)")
+    p.add_argument("--out", default=None, help="SSP path (default <scenario name>.ssp in the current folder)")
     p.set_defaults(func=_cmd_ssp)
     return parser
 

@@ -116,11 +116,22 @@ def simulate(
                             coupling=coupling, controller_params=controller_params,
                             estimator_params=estimator_params, cache_dir=cache_dir, log=log)
     if log:
-        log(f"simulating {sc.name}: controller {controller}, estimator {est_label}, FMI {fmi_version}, "
+        log(f"simulating {sc.name}: controller {controller}, estimator {est_label}, {_fmi_label(system)}, "
             f"Tb = {sc.brake_torque_request(controller):.1f} N m, step {sc.step:g} s")
     return run_and_score(system, sc, controller=controller, estimator_label=est_label, fmi_version=fmi_version,
                          record=record, oracle=oracle, controller_params=controller_params, cache_dir=cache_dir,
                          out_dir=out_dir, log=log, fixed_duration=fixed_duration)
+
+
+def _fmi_label(system: "System") -> str:
+    """The FMI version(s) of the run's FMUs as read from the FMUs themselves ("FMI 2", or "FMI 2 (estimator
+    FMI 3)" when a drop-in differs): the --fmi option only chooses the project's own FMUs."""
+    from optislip.cosim.master import load_fmu
+
+    versions = {c.name: str(load_fmu(c.fmu)[1].fmiVersion).split(".")[0] for c in system.components}
+    common = max(set(versions.values()), key=list(versions.values()).count)
+    others = ", ".join(f"{name} FMI {v}" for name, v in versions.items() if v != common)
+    return f"FMI {common}" + (f" ({others})" if others else "")
 
 
 def simulate_ssp(path: str | Path, *, out_dir: str | Path | None = None, log: Callable[[str], None] | None = None,
@@ -148,7 +159,7 @@ def simulate_ssp(path: str | Path, *, out_dir: str | Path | None = None, log: Ca
     fmi_version = int(info.get("fmi_version", 2))
     if log:
         log(f"simulating {path}: scenario {sc.name}, controller {controller}, estimator {est_label}, "
-            f"FMI {fmi_version}, step {system.step:g} s")
+            f"{_fmi_label(system)}, step {system.step:g} s")
     return run_and_score(system, sc, controller=controller, estimator_label=est_label,
                          fmi_version=fmi_version, record=record, oracle=oracle,
                          controller_params=info.get("controller_params") or None, out_dir=out_dir, log=log,

@@ -38,6 +38,7 @@ import zipfile
 from pathlib import Path, PurePosixPath
 from typing import Any, Callable, Mapping
 
+from optislip.common.atomic import atomic_path
 from optislip.cosim.system import Component, Connection, System
 
 SSD_NS = "http://ssp-standard.org/SSP1/SystemStructureDescription"
@@ -243,20 +244,13 @@ def system_to_ssp(system: System, out_path: str | Path, *, annotation: Mapping[s
     ET.SubElement(ann, _q("os", "System"), {"format": "json"}).text = json.dumps(info, sort_keys=True)
     files[SSD_NAME] = _xml_bytes(ssd)
 
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out_path.name}.", suffix=".tmp", dir=out_path.parent)
-    os.close(fd)
-    try:
-        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zf:
-            for name in [SSD_NAME] + sorted(n for n in files if n != SSD_NAME):
-                zi = zipfile.ZipInfo(name, date_time=(2020, 1, 1, 0, 0, 0))
-                zi.compress_type = zipfile.ZIP_DEFLATED
-                zi.external_attr = 0o644 << 16
-                zf.writestr(zi, files[name])
-        os.replace(tmp, out_path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    # atomic_path: readers see the old or the complete package, mode 0644 like every other output
+    with atomic_path(out_path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zf:
+        for name in [SSD_NAME] + sorted(n for n in files if n != SSD_NAME):
+            zi = zipfile.ZipInfo(name, date_time=(2020, 1, 1, 0, 0, 0))
+            zi.compress_type = zipfile.ZIP_DEFLATED
+            zi.external_attr = 0o644 << 16
+            zf.writestr(zi, files[name])
     if log:
         log(f"wrote {out_path} ({len(system.components)} components, {len(system.connections)} connections, "
             f"{out_path.stat().st_size // 1024} kB)")

@@ -41,6 +41,20 @@ def _config_for(model_path: Path, config_path: str | Path | None) -> tuple[dict[
     return load_config(None), "paper.toml (default)"
 
 
+def model_label(model_path: Path) -> str:
+    """How a results file names the model: ``models/NAME`` for a shipped model, the path relative to the
+    current folder for one inside it, else the file name (never an absolute path: results are shared)."""
+    from optislip.models import DEFAULT_MODEL
+
+    path = model_path.resolve()
+    if path.parent == Path(DEFAULT_MODEL).resolve().parent:
+        return f"models/{path.name}"
+    try:
+        return path.relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        return path.name
+
+
 def rmse_table(rmse: dict[str, float], per_road: dict[str, float], paper: dict[str, float],
                model_name: str) -> str:
     """Table I as Markdown: the paper's row and ours, then the per-road RMSE."""
@@ -64,12 +78,15 @@ def _plot_curves(data: Dataset, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(8, 5), dpi=120)
     mu = p[:, 0:1] * (1.0 - np.exp(-p[:, 1:2] * lam[None, :])) - p[:, 2:3] * lam[None, :]
     ax.plot(lam, mu.T, color="tab:blue", lw=0.4, alpha=0.25)
-    for name, c in zip(data.reference_names, data.reference_curves):
-        ax.plot(lam, c[0] * (1.0 - np.exp(-c[1] * lam)) - c[2] * lam, color="red", lw=2.2, label=name)
+    # one colour and dash per reference road: they must be told apart, also in greyscale
+    styles = [("tab:red", "-"), ("tab:orange", "--"), ("tab:purple", "-."), ("tab:green", ":")]
+    for i, (name, c) in enumerate(zip(data.reference_names, data.reference_curves)):
+        colour, dash = styles[i % len(styles)]
+        ax.plot(lam, c[0] * (1.0 - np.exp(-c[1] * lam)) - c[2] * lam, color=colour, ls=dash, lw=2.2, label=name)
     ax.plot([], [], color="tab:blue", lw=1, label=f"generated curves ({p.shape[0]})")
     ax.set_xlabel("slip λ [1]")
     ax.set_ylabel("friction μ [1]")
-    ax.set_title("Friction-curve set (paper Fig. 2): generated (blue), reference roads (red)")
+    ax.set_title("Friction-curve set (paper Fig. 2): generated (blue), reference roads (bold)")
     ax.set_xlim(0, 1)
     ax.grid(alpha=0.3)
     ax.legend(loc="upper right", fontsize=8)
@@ -136,7 +153,8 @@ def evaluate_model(model_path: str | Path | None = None, config_path: str | Path
     table = rmse_table(rmse, per_road, TABLE1, model_path.name)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "table1.md").write_text(f"# Table I: optimal-slip RMSE\n\nModel `{model_path}`, dataset from {cfg_name}.\n\n"
+    (out / "table1.md").write_text(f"# Table I: optimal-slip RMSE\n\nModel `{model_label(model_path)}`, dataset from "
+                                   f"{cfg_name}.\n\n"
                                    + table)
     _plot_curves(data, out / "friction_curves.png")
     _plot_reference(data, preds["reference"], out / "reference_predictions.png")
