@@ -9,6 +9,7 @@ import os
 import re
 import subprocess
 import sys
+import tarfile
 import tomllib
 import venv
 import zipfile
@@ -43,7 +44,8 @@ def test_one_version_number_for_the_package_and_the_fmus():
 def test_license_file_is_bsd_3_clause_of_the_developers():
     text = (ROOT / "LICENSE").read_text()
     assert text.startswith("BSD 3-Clause License") and "Copyright (c) 2026, the optislip developers" in text
-    assert tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["license"] == {"text": "BSD-3-Clause"}
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert project["license"] == "BSD-3-Clause" and project["license-files"] == ["LICENSE"]
 
 
 def test_every_model_description_carries_provenance_and_display_units(built_fmus):
@@ -107,9 +109,18 @@ def _tracked_tree(dest: Path) -> Path:
 def test_the_wheel_alone_runs_the_main_job(tmp_path):
     tree = _tracked_tree(tmp_path / "src")
     wheels = tmp_path / "wheels"
-    # build isolation fetches setuptools/wheel from the package index only (pyproject's build-system)
-    subprocess.run([sys.executable, "-m", "pip", "wheel", ".", "--no-deps", "-q", "-w", str(wheels)], cwd=tree,
-                   check=True, capture_output=True, timeout=600)
+    # python -m build: the sdist, then the wheel built FROM the sdist (so the sdist is complete); the isolated
+    # build environment comes from the package index only (pyproject's build-system)
+    proc = subprocess.run([sys.executable, "-m", "build", "--outdir", str(wheels)], cwd=tree, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "deprecated" not in proc.stdout + proc.stderr
+    (sdist,) = wheels.glob("optislip-*.tar.gz")
+    with tarfile.open(sdist) as tf:
+        in_sdist = {n.split("/", 1)[1] for n in tf.getnames() if "/" in n}
+    for f in ("LICENSE", "CHANGELOG.md", "README.md", "pyproject.toml", "examples/fmpy_closed_loop.py",
+              "docs/architecture.md", "fmu_sources/framework/framework.c", "models/slip_mlp.onnx"):
+        assert f in in_sdist, f
     (wheel,) = wheels.glob("optislip-*.whl")
     assert wheel.name == f"optislip-{metadata.__version__}-py3-none-any.whl"
     names = zipfile.ZipFile(wheel).namelist()
