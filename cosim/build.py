@@ -780,6 +780,7 @@ def source_hash(name: str, fmi_version: int) -> str:
         _hash_files(h, folder.rglob("*"), SOURCES_ROOT)
     here = Path(__file__).resolve().parent
     _hash_files(h, [Path(__file__).resolve()], here)
+    h.update(f"version {metadata.__version__}\0".encode())  # the model description carries it
     try:
         h.update(fmi_include_dir().joinpath(f"fmi{fmi_version}Functions.h").read_bytes())
     except FileNotFoundError:

@@ -453,7 +453,8 @@ def _generator_hash(fmi_version: int) -> str:
     files = sorted(list(build.FRAMEWORK_DIR.glob("*")) + list(model_dir.glob("*"))
                    + [f for d in build.load_model(model_dir).include for f in d.glob("*")])
     files += [root / "cosim" / "build.py", Path(__file__).resolve(), Path(codegen.__file__).resolve()]
-    h = hashlib.sha256(f"{fmi_version}\0{build.compiler_id()}\0".encode())
+    # the version: written into the model description and the manifest
+    h = hashlib.sha256(f"{fmi_version}\0{build.compiler_id()}\0{optislip_version()}\0".encode())
     for f in files:
         if f.is_file() and f.suffix not in (".pyc",):
             h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")

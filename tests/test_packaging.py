@@ -165,3 +165,12 @@ def test_the_wheel_alone_runs_the_main_job(tmp_path):
     assert result["scenario"] == "D" and 100 < result["stopping_distance_m"] < 1000
     assert list(run_dir.iterdir()) == []  # nothing written beside the user's files
     assert list((tmp_path / "cache").rglob("*.fmu"))
+
+
+def test_a_new_version_gives_new_cached_fmus(monkeypatch):
+    from optislip.cosim import export
+
+    before = (build.source_hash("runway", 2), export._generator_hash(2))
+    monkeypatch.setattr(metadata, "__version__", "99.0.0")
+    assert build.source_hash("runway", 2) != before[0]
+    assert export._generator_hash(2) != before[1]
