@@ -12,7 +12,7 @@ import sys
 import traceback
 import unicodedata
 from pathlib import Path
-from typing import NoReturn
+from typing import Callable, NoReturn
 
 #: Exit codes (also in ``--help``): every failure ends in ONE line on stderr, never a traceback
 #: (``--debug`` adds the traceback of an internal error).
@@ -156,7 +156,7 @@ def _fmi_version(value: str) -> int:
     raise argparse.ArgumentTypeError(f"--fmi must be 2 or 3, got {value!r}")
 
 
-def _console_log(args: argparse.Namespace):
+def _console_log(args: argparse.Namespace) -> Callable[[str], None]:
     """The progress printer of a command: every line with ``-v``; without it, the estimator export's
     code-generation detail (``export: ...``, one line of up to ~1,500 characters per network) is left out."""
     if getattr(args, "verbose", False):
