@@ -57,19 +57,10 @@ def _log(log: Log, msg: str) -> None:
 
 
 def optislip_version() -> str:
-    """The installed optislip version, or the one in the source tree's pyproject.toml."""
-    try:
-        from importlib.metadata import PackageNotFoundError, version
+    """The optislip version (the one source: ``optislip.common.metadata.__version__``)."""
+    from optislip.common.metadata import __version__
 
-        return version("optislip")
-    except (ImportError, PackageNotFoundError):  # running from the source tree
-        import tomllib
-
-        pyproject = Path(__file__).resolve().parent.parent / "pyproject.toml"
-        try:
-            return str(tomllib.loads(pyproject.read_text())["project"]["version"])
-        except (OSError, KeyError, tomllib.TOMLDecodeError):
-            return "unknown"
+    return __version__
 
 
 def _sha256(path: Path) -> str:
@@ -462,7 +453,8 @@ def _generator_hash(fmi_version: int) -> str:
     files = sorted(list(build.FRAMEWORK_DIR.glob("*")) + list(model_dir.glob("*"))
                    + [f for d in build.load_model(model_dir).include for f in d.glob("*")])
     files += [root / "cosim" / "build.py", Path(__file__).resolve(), Path(codegen.__file__).resolve()]
-    h = hashlib.sha256(f"{fmi_version}\0{build.compiler_id()}\0".encode())
+    # the version: written into the model description and the manifest
+    h = hashlib.sha256(f"{fmi_version}\0{build.compiler_id()}\0{optislip_version()}\0".encode())
     for f in files:
         if f.is_file() and f.suffix not in (".pyc",):
             h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
