@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import html
+import importlib.util
 import keyword
 import math
 import os
@@ -24,7 +25,7 @@ import subprocess
 import tempfile
 import tomllib
 import zipfile
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +34,7 @@ from xml.sax.saxutils import quoteattr
 
 from optislip import fmu_sources
 from optislip.common.atomic import atomic_path
+from optislip.cosim import platforms as plat
 
 Log = Callable[[str], None] | None
 FileData = str | bytes | os.PathLike
@@ -42,7 +44,7 @@ FRAMEWORK_DIR = fmu_sources.FRAMEWORK_DIR
 SOURCES_ROOT = fmu_sources.SOURCES_DIR
 CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-fvisibility=hidden", "-O2", "-fPIC", "-shared"]
 LDFLAGS = ["-Wl,-z,defs", "-lm"]
-PLATFORM_DIR = {2: "linux64", 3: "x86_64-linux"}
+PLATFORM_DIR = {2: "linux64", 3: "x86_64-linux"}  # the native (x86_64 Linux) folders; others: cosim.platforms
 
 # Units known to the generator, as SI base-unit exponents (FMI UnitDefinitions).
 UNITS: dict[str, dict[str, int]] = {
@@ -588,17 +590,45 @@ def _source_files(model_dir: Path, fmi_version: int, generated_sources: Mapping[
     return files
 
 
-def compile_binary(sources_dir: Path, c_files: Iterable[str], out_so: Path) -> None:
-    """Compile the C files of ``sources_dir`` into the shared library ``out_so`` with ``cc``."""
-    cc = os.environ.get("CC", "cc")
-    if shutil.which(cc) is None:
-        raise FileNotFoundError(f"C compiler {cc!r} not found on PATH (set CC or install cc)")
-    out_so.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [cc, *CFLAGS, "-I", str(sources_dir), "-I", str(fmi_include_dir()),
-           *[str(sources_dir / f) for f in c_files], "-o", str(out_so), *LDFLAGS]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise RuntimeError(f"compiling {out_so.name} failed ({' '.join(cmd)}):\n{proc.stderr}")
+def compile_binary(sources_dir: Path, c_files: Iterable[str], out_so: Path,
+                   target: str | None = None, identifier: str | None = None) -> None:
+    """Compile the C files of ``sources_dir`` into the shared library ``out_so`` for ``target`` (default: this
+    machine), with the system C compiler for the native target and ziglang otherwise (``cosim.platforms``)."""
+    name = target or plat.native_target()
+    if name is None:
+        raise ValueError(f"this machine is none of the targets {list(plat.TARGETS)}: name one")
+    if name == plat.native_target() and plat.system_cc() is None and \
+            importlib.util.find_spec("ziglang") is None:
+        cc = os.environ.get("CC", "cc")
+        raise FileNotFoundError(f"C compiler {cc!r} not found on PATH (set CC, install cc, or pip install ziglang)")
+    plat.compile_target(plat.TARGETS[name], sources_dir, c_files, fmi_include_dir(), out_so, CFLAGS,
+                             identifier or out_so.stem)
+
+
+def compile_binaries(sources_dir: Path, c_files: Sequence[str], binaries_dir: Path, fmi_version: int,
+                     identifier: str, targets: Sequence[str], log: Log = None) -> list[str]:
+    """Compile one binary per target into the FMI ``binaries/<folder>/<identifier>.<suffix>`` layout; the
+    two macOS architectures of FMI 2 become one universal Mach-O in ``darwin64``. Returns the folders."""
+    folders = plat.binary_folders(targets, fmi_version)
+    skipped = [t for t in targets if not any(t == x.name for ts in folders.values() for x in ts)]
+    if skipped:
+        _log(log, f"{identifier}: FMI {fmi_version}.0 has no binaries folder for {', '.join(skipped)} (left out)")
+    if not folders:
+        raise ValueError(f"platforms {list(targets)}: none has an FMI {fmi_version}.0 binaries folder "
+                         f"(FMI 2.0: {sorted({t.fmi2_folder for t in plat.TARGETS.values() if t.fmi2_folder})})")
+    for folder, ts in folders.items():
+        out = binaries_dir / folder / f"{identifier}{ts[0].suffix}"
+        if len(ts) == 1:
+            compile_binary(sources_dir, c_files, out, ts[0].name, identifier)
+            continue
+        slices = []
+        for t in ts:
+            thin = binaries_dir / f".{t.name}" / out.name
+            compile_binary(sources_dir, c_files, thin, t.name, identifier)
+            slices.append(thin.read_bytes())
+            shutil.rmtree(thin.parent)
+        _write(out, plat.fat_macho(slices))
+    return list(folders)
 
 
 def with_start_values(model: Model, start_values: Mapping[str, float]) -> Model:
@@ -628,7 +658,8 @@ def build_fmu(model_dir: str | os.PathLike, out_path: str | os.PathLike, fmi_ver
               resources: Mapping[str, FileData] | None = None, documentation: Mapping[str, FileData] | None = None,
               extra_files: Mapping[str, FileData] | None = None, annotations: Mapping[str, str] | None = None,
               description: str | None = None, start_values: Mapping[str, float] | None = None,
-              token: str | None = None, log: Log = None) -> Path:
+              token: str | None = None, log: Log = None,
+              platforms: str | Iterable[str] | None = None) -> Path:
     """Build one co-simulation FMU from a model folder and return its path.
 
     Parameters:
@@ -648,8 +679,11 @@ def build_fmu(model_dir: str | os.PathLike, out_path: str | os.PathLike, fmi_ver
             (checked against their min/max), e.g. a default the packaged model was validated with.
         token: the guid / instantiationToken (default: model.toml's), e.g. one derived from the packaged data.
         log: called with one line per built FMU (None: silent).
+        platforms: ``native`` (default), ``all`` or target names (``cosim.platforms.parse_platforms``): one
+            binary per target under ``binaries/``.
     """
     check_version(fmi_version)
+    targets = plat.parse_platforms(platforms)
     model = load_model(model_dir)
     if start_values:
         model = with_start_values(model, start_values)
@@ -685,7 +719,7 @@ def build_fmu(model_dir: str | os.PathLike, out_path: str | os.PathLike, fmi_ver
             if rel.split("/")[0] in ("binaries", "sources", "modelDescription.xml"):
                 raise ValueError(f"extra file {name!r} would overwrite a generated part of the FMU")
             _write(root / rel, data)
-        compile_binary(src, c_files, root / "binaries" / PLATFORM_DIR[fmi_version] / f"{identifier}.so")
+        folders = compile_binaries(src, c_files, root / "binaries", fmi_version, identifier, targets, log)
         out_path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(out_path) as tmp_zip, zipfile.ZipFile(tmp_zip, "w", zipfile.ZIP_DEFLATED) as zf:
             for p in sorted(root.rglob("*")):
@@ -695,7 +729,8 @@ def build_fmu(model_dir: str | os.PathLike, out_path: str | os.PathLike, fmi_ver
                     info.compress_type = zipfile.ZIP_DEFLATED
                     info.external_attr = 0o644 << 16
                     zf.writestr(info, p.read_bytes())
-    _log(log, f"built {out_path} (FMI {fmi_version}.0 co-simulation, {identifier}, {out_path.stat().st_size // 1024} kB)")
+    _log(log, f"built {out_path} (FMI {fmi_version}.0 co-simulation, {identifier}, {', '.join(folders)}, "
+              f"{out_path.stat().st_size // 1024} kB)")
     return out_path
 
 
@@ -715,19 +750,12 @@ def default_cache_dir() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "optislip"
 
 
-_COMPILER_ID: str | None = None
-
-
 def compiler_id() -> str:
-    """The C compiler's version banner (part of every build-cache key)."""
-    global _COMPILER_ID
-    if _COMPILER_ID is None:
-        cc = os.environ.get("CC", "cc")
-        try:
-            _COMPILER_ID = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
-        except OSError:
-            _COMPILER_ID = cc
-    return _COMPILER_ID
+    """The native C toolchain's version banner (system compiler, else ziglang; part of every build-cache key)."""
+    native = plat.native_target()
+    if native is None:
+        return os.environ.get("CC", "cc")
+    return plat.toolchain_id(plat.TARGETS[native])
 
 
 def _hash_files(h: "hashlib._Hash", paths: Iterable[Path], base: Path) -> None:
@@ -737,17 +765,19 @@ def _hash_files(h: "hashlib._Hash", paths: Iterable[Path], base: Path) -> None:
             h.update(p.read_bytes() + b"\0")
 
 
-def source_hash(name: str, fmi_version: int) -> str:
-    """Content hash of everything that goes into one FMU (sources, model.toml, generator, compiler)."""
+def source_hash(name: str, fmi_version: int, platforms: str | Iterable[str] | None = None) -> str:
+    """Content hash of everything that goes into one FMU (sources, model.toml, generator, the targets and
+    their compilers)."""
     h = hashlib.sha256()
     h.update(f"{name}\0{fmi_version}\0".encode())
-    h.update(compiler_id().encode())
+    for target in plat.parse_platforms(platforms):
+        h.update(f"{target}\0{plat.toolchain_id(plat.TARGETS[target])}\0".encode())
     _hash_files(h, FRAMEWORK_DIR.iterdir(), SOURCES_ROOT)
     _hash_files(h, (SOURCES_ROOT / name).rglob("*"), SOURCES_ROOT)
     for folder in load_model(SOURCES_ROOT / name).include:
         _hash_files(h, folder.rglob("*"), SOURCES_ROOT)
     here = Path(__file__).resolve().parent
-    _hash_files(h, [Path(__file__).resolve()], here)
+    _hash_files(h, [Path(__file__).resolve(), Path(plat.__file__).resolve()], here)
     try:
         h.update(fmi_include_dir().joinpath(f"fmi{fmi_version}Functions.h").read_bytes())
     except FileNotFoundError:
@@ -763,10 +793,12 @@ def source_hash(name: str, fmi_version: int) -> str:
     return h.hexdigest()[:20]
 
 
-def ensure_plain_fmu(name: str, fmi_version: int, cache: Path, log: Log = None) -> Path:
-    """The cached FMU of one plain model (``cache/fmi<v>/<name>-<hash>.fmu``), compiled on first use."""
-    target = cache / f"fmi{fmi_version}" / f"{name}-{source_hash(name, fmi_version)}.fmu"
+def ensure_plain_fmu(name: str, fmi_version: int, cache: Path, log: Log = None,
+                     platforms: str | Iterable[str] | None = None) -> Path:
+    """The cached FMU of one plain model (``cache/fmi<v>/<name>-<hash>.fmu``, the hash covering the targets),
+    compiled on first use."""
+    target = cache / f"fmi{fmi_version}" / f"{name}-{source_hash(name, fmi_version, platforms)}.fmu"
     if not target.is_file():
         target.parent.mkdir(parents=True, exist_ok=True)
-        build_fmu(SOURCES_ROOT / name, target, fmi_version, log=log)
+        build_fmu(SOURCES_ROOT / name, target, fmi_version, log=log, platforms=platforms)
     return target

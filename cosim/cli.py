@@ -153,11 +153,26 @@ def _fmi_version(value: str) -> int:
     raise argparse.ArgumentTypeError(f"--fmi must be 2 or 3, got {value!r}")
 
 
+def _platforms(value: str) -> tuple[str, ...]:
+    """--platforms: native, all or a comma-separated list of targets (cosim.platforms.parse_platforms)."""
+    from optislip.cosim.platforms import parse_platforms
+
+    try:
+        return parse_platforms(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("platforms: ")) from None
+
+
+PLATFORMS_HELP = ("native (default: this machine), all (what a release ships) or a comma-separated list of "
+                  "x86_64-linux, aarch64-linux, x86_64-windows, x86_64-darwin, aarch64-darwin "
+                  "(or the FMI 2 folders linux64, win64, darwin64)")
+
+
 def _cmd_build(args: argparse.Namespace) -> int:
     from optislip.cosim.fmus import build_all
 
     _out_dir(args.out)
-    build_all(Path(args.out), args.fmi, log=print)
+    build_all(Path(args.out), args.fmi, log=print, platforms=args.platforms)
     return 0
 
 
@@ -185,7 +200,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
     _in_file(args.model, "model", "an ONNX file")
     _out_file(args.out if args.out is not None else f"{args.name}.fmu")
-    export_estimator_fmu(Path(args.model), args.out, fmi_version=args.fmi, identifier=args.name, log=print)
+    export_estimator_fmu(Path(args.model), args.out, fmi_version=args.fmi, identifier=args.name, log=print,
+                         platforms=args.platforms)
     return 0
 
 
@@ -260,6 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("build", help="compile every FMU of the project")
     p.add_argument("--out", default="build/fmus", help="output folder (default build/fmus)")
     p.add_argument("--fmi", type=_fmi_versions, default=(2, 3), help="2, 3 or all (default all)")
+    p.add_argument("--platforms", type=_platforms, default="native", help=PLATFORMS_HELP)
     p.set_defaults(func=_cmd_build)
 
     p = add("train", help="generate the dataset and train the MLP estimator")
@@ -281,6 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="FMU path (default <name>.fmu)")
     p.add_argument("--fmi", type=_fmi_version, default=2, help="2 or 3 (default 2)")
     p.add_argument("--name", default="slip_estimator", help="model identifier (default slip_estimator)")
+    p.add_argument("--platforms", type=_platforms, default="native", help=PLATFORMS_HELP)
     p.set_defaults(func=_cmd_export)
 
     p = add("simulate", help="run one scenario")

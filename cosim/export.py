@@ -325,8 +325,8 @@ also across processes.</p>
 
 def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLike | None = None,
                          fmi_version: int = 2, identifier: str | None = "slip_estimator", log: Log = print,
-                         *, metadata_path: str | os.PathLike | None = None, onnx_bytes: bytes | None = None
-                         ) -> Path:
+                         *, metadata_path: str | os.PathLike | None = None, onnx_bytes: bytes | None = None,
+                         platforms: str | Iterable[str] | None = None) -> Path:
     """Export an MLP-shaped ONNX model as a self-contained estimator FMU; return the FMU path.
 
     Parameters:
@@ -339,6 +339,7 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
             it gives the training input ranges (the validity envelope) and the provenance.
         onnx_bytes: the content of ``onnx_path`` when the caller has read it already (the file is then not
             read again; the bytes are checked like the file's).
+        platforms: the binaries' targets (``native``, the default, ``all`` or names; ``cosim.platforms``).
 
     Raises ``codegen.UnsupportedModelError`` (naming node and operator) for graphs the generator cannot lower
     (operators outside ``codegen.SUPPORTED_OPS``, computed weights, unsupported broadcasts, malformed graphs,
@@ -419,7 +420,8 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
     path = build.build_fmu(model_dir, out_path, fmi_version, identifier=identifier,
                            generated_sources={"network.h": network_h, "estimator_config.h": config_h},
                            resources=resources, documentation=docs, annotations={"optislip": annotation},
-                           description=description, start_values=start_values, token=token, log=log)
+                           description=description, start_values=start_values, token=token, log=log,
+                           platforms=platforms)
     return path
 
 
@@ -436,9 +438,10 @@ def instantiation_token(onnx_sha256: str, identifier: str, fmi_version: int, mod
     return f"{{{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:32]}}}"
 
 
-def build_project_estimators(out_dir: str | os.PathLike, fmi_versions: Iterable[int] = (2, 3), log: Log = print
-                             ) -> dict[tuple[str, int], Path]:
-    """Export the shipped model (``models.DEFAULT_MODEL``) as ``<out_dir>/fmi<v>/slip_estimator.fmu``."""
+def build_project_estimators(out_dir: str | os.PathLike, fmi_versions: Iterable[int] = (2, 3), log: Log = print,
+                             platforms: str | Iterable[str] | None = None) -> dict[tuple[str, int], Path]:
+    """Export the shipped model (``models.DEFAULT_MODEL``) as ``<out_dir>/fmi<v>/slip_estimator.fmu`` with
+    binaries for ``platforms`` (default native)."""
     from optislip.models import DEFAULT_MODEL
 
     if not Path(DEFAULT_MODEL).is_file():
@@ -447,7 +450,8 @@ def build_project_estimators(out_dir: str | os.PathLike, fmi_versions: Iterable[
     out: dict[tuple[str, int], Path] = {}
     for v in fmi_versions:
         out[(ESTIMATOR_DIR_NAME, v)] = export_estimator_fmu(
-            DEFAULT_MODEL, Path(out_dir) / f"fmi{v}" / f"{ESTIMATOR_DIR_NAME}.fmu", v, ESTIMATOR_DIR_NAME, log)
+            DEFAULT_MODEL, Path(out_dir) / f"fmi{v}" / f"{ESTIMATOR_DIR_NAME}.fmu", v, ESTIMATOR_DIR_NAME, log,
+            platforms=platforms)
     return out
 
 
@@ -461,7 +465,8 @@ def _generator_hash(fmi_version: int) -> str:
     model_dir = root / "fmu_sources" / ESTIMATOR_DIR_NAME
     files = sorted(list(build.FRAMEWORK_DIR.glob("*")) + list(model_dir.glob("*"))
                    + [f for d in build.load_model(model_dir).include for f in d.glob("*")])
-    files += [root / "cosim" / "build.py", Path(__file__).resolve(), Path(codegen.__file__).resolve()]
+    files += [root / "cosim" / "build.py", root / "cosim" / "platforms.py", Path(__file__).resolve(),
+              Path(codegen.__file__).resolve()]
     h = hashlib.sha256(f"{fmi_version}\0{build.compiler_id()}\0".encode())
     for f in files:
         if f.is_file() and f.suffix not in (".pyc",):

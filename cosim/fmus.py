@@ -15,6 +15,7 @@ from typing import Iterable
 from optislip import fmu_sources
 from optislip.cosim import build
 from optislip.cosim.build import Log
+from optislip.cosim.platforms import parse_platforms as platforms_of
 
 __all__ = ["build_all", "ensure_fmus"]
 
@@ -24,23 +25,26 @@ def _is_generated(name: str) -> bool:
 
 
 def build_all(out_dir: str | os.PathLike, fmi_versions: Iterable[int] = (2, 3), log: Log = print, *,
-              estimators: bool = True) -> dict[tuple[str, int], Path]:
+              estimators: bool = True, platforms: str | Iterable[str] | None = None) -> dict[tuple[str, int], Path]:
     """Build every FMU of the project into ``out_dir/fmi2/<name>.fmu`` and ``out_dir/fmi3/<name>.fmu``.
 
     The plain models of ``fmu_sources`` are compiled by ``cosim.build``; then, unless ``estimators`` is
-    false, ``cosim.export.build_project_estimators`` adds the generated estimator FMUs.
+    false, ``cosim.export.build_project_estimators`` adds the generated estimator FMUs. ``platforms``:
+    ``native`` (default), ``all`` or target names (``cosim.platforms.parse_platforms``).
     Returns ``{(name, fmi_version): path}``.
     """
     out_dir = Path(out_dir)
     versions = tuple(fmi_versions)
     for v in versions:
         build.check_version(v)
+    targets = platforms_of(platforms)  # checked before anything is built
     jobs = [(name, v) for v in versions for name in build.plain_model_names()]
     results: dict[tuple[str, int], Path] = {}
 
     def one(job: tuple[str, int]) -> Path:
         name, v = job
-        return build.build_fmu(build.SOURCES_ROOT / name, out_dir / f"fmi{v}" / f"{name}.fmu", v, log=log)
+        return build.build_fmu(build.SOURCES_ROOT / name, out_dir / f"fmi{v}" / f"{name}.fmu", v, log=log,
+                               platforms=targets)
 
     with ThreadPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
         for job, path in zip(jobs, pool.map(one, jobs)):
@@ -48,7 +52,7 @@ def build_all(out_dir: str | os.PathLike, fmi_versions: Iterable[int] = (2, 3), 
     if estimators:
         from optislip.cosim import export
 
-        results.update(export.build_project_estimators(out_dir, versions, log) or {})
+        results.update(export.build_project_estimators(out_dir, versions, log, platforms=targets) or {})
     return results
 
 

@@ -17,7 +17,16 @@
  * terminate, reset, re-initialise and free. Prints "steps <n>" and "out <instance> <vr> <value>" lines
  * (%.17g) for the connection sources at the end, and exits 0; any FMI error exits 2.
  */
+#ifdef _WIN32
+/* the same driver cross-compiled for Windows (tests/test_platforms.py runs it under wine64) */
+#include <windows.h>
+#define dlopen(path, flags) ((void *)LoadLibraryA(path))
+#define dlsym(lib, name) ((void *)GetProcAddress((HMODULE)(lib), (name)))
+#define dlclose(lib) FreeLibrary((HMODULE)(lib))
+#define dlerror() "LoadLibraryA failed"
+#else
 #include <dlfcn.h>
+#endif
 #include <stdarg.h>
 #include <stdbool.h>
 #include <stdint.h>
