@@ -48,17 +48,6 @@ FMI2_ALIASES: dict[str, tuple[str, ...]] = {
     "linux64": ("x86_64-linux",), "win64": ("x86_64-windows",), "darwin64": ("x86_64-darwin", "aarch64-darwin"),
 }
 
-#: every FMI function a co-simulation binary must export (the framework implements all of them)
-FMI2_FUNCTIONS = (
-    "GetTypesPlatform", "GetVersion", "SetDebugLogging", "Instantiate", "FreeInstance", "SetupExperiment",
-    "EnterInitializationMode", "ExitInitializationMode", "Terminate", "Reset", "GetReal", "GetInteger",
-    "GetBoolean", "GetString", "SetReal", "SetInteger", "SetBoolean", "SetString", "GetFMUstate", "SetFMUstate",
-    "FreeFMUstate", "SerializedFMUstateSize", "SerializeFMUstate", "DeSerializeFMUstate",
-    "GetDirectionalDerivative", "SetRealInputDerivatives", "GetRealOutputDerivatives", "DoStep", "CancelStep",
-    "GetStatus", "GetRealStatus", "GetIntegerStatus", "GetBooleanStatus", "GetStringStatus",
-)
-
-
 def native_target() -> str | None:
     """The target of this machine (None when it is none of :data:`TARGETS`)."""
     machine = platform.machine().lower()

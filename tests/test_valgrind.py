@@ -14,29 +14,15 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
-from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from optislip.cosim.master import Master
-from optislip.cosim.scenarios import paper_scenario
-from optislip.cosim.system import Component, Connection, braking_system
-from harness.cloop import build_cloop, parse_output, write_plan
+from harness.cloop import build_cloop, five_fmu_system, parse_output, write_plan
 from harness.fixtures import all_fmus
 
 pytestmark = pytest.mark.valgrind
-
-
-def five_fmu_system(fmus):
-    """The RLS closed loop on D with the MLP estimator as a shadow (inputs connected, output unused)."""
-    sc = paper_scenario("D")
-    sys_ = braking_system(sc, controller="smc", estimator="rls", fmus=fmus, coupling="jacobi")
-    est = sys_.component("estimator")
-    shadow = Component("shadow", fmus["slip_estimator"], dict(est.start_values), role="estimator")
-    conns = [Connection(c.source, ("shadow", c.target[1])) for c in sys_.connections if c.target[0] == "estimator"]
-    return replace(sys_, components=sys_.components + (shadow,), connections=sys_.connections + tuple(conns),
-                   order=sys_.order + ("shadow",))
 
 
 @pytest.fixture(scope="module")

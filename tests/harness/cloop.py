@@ -1,4 +1,5 @@
-"""Build and drive ``cloop.c`` (a small C co-simulation master, Jacobi, for valgrind) on a ``System``."""
+"""Build and drive ``cloop.c`` (a small C co-simulation master, Jacobi) on a ``System``: natively for valgrind
+(tests/test_valgrind.py), cross-compiled with ziglang for wine64 and qemu-user (tests/test_platforms.py)."""
 
 from __future__ import annotations
 
@@ -21,9 +22,50 @@ def build_cloop(out_dir: str | Path) -> Path:
     return exe
 
 
-def write_plan(system, folder: str | Path, max_steps: int = 200000) -> Path:
-    """The cloop plan of ``system`` (FMUs extracted under ``folder``); start values and connections by vr."""
+def five_fmu_system(fmus):
+    """The RLS closed loop on D with the MLP estimator as a shadow (inputs connected, output unused): all five
+    models of the project in one loop."""
+    from dataclasses import replace
+
+    from optislip.cosim.scenarios import paper_scenario
+    from optislip.cosim.system import Component, Connection, braking_system
+
+    sc = paper_scenario("D")
+    sys_ = braking_system(sc, controller="smc", estimator="rls", fmus=fmus, coupling="jacobi")
+    est = sys_.component("estimator")
+    shadow = Component("shadow", fmus["slip_estimator"], dict(est.start_values), role="estimator")
+    conns = [Connection(c.source, ("shadow", c.target[1])) for c in sys_.connections if c.target[0] == "estimator"]
+    return replace(sys_, components=sys_.components + (shadow,), connections=sys_.connections + tuple(conns),
+                   order=sys_.order + ("shadow",))
+
+
+def build_cloop_for(target: str, out_dir: str | Path) -> Path:
+    """cloop.c cross-compiled with ziglang for one ``cosim.platforms`` target (same flags as the FMUs'
+    ``-ffp-contract=off``, so the driver adds no fused rounding of its own)."""
+    import sys
+
+    from optislip.cosim.platforms import TARGETS
+
+    t = TARGETS[target]
+    exe = Path(out_dir) / f"cloop-{target}{'.exe' if t.system == 'windows' else ''}"
+    cmd = [sys.executable, "-m", "ziglang", "cc", "-target", t.zig_triple, "-std=c99", "-D_DEFAULT_SOURCE", "-O1",
+           "-Wall", "-Wextra", "-Werror", "-ffp-contract=off", str(HERE / "cloop.c"), "-o", str(exe)]
+    subprocess.run(cmd + ([] if t.system == "windows" else ["-ldl"]), check=True, capture_output=True, text=True,
+                   cwd=out_dir)
+    return exe
+
+
+def host_path(path: Path, target: str) -> str:
+    """``path`` as the driver of ``target`` sees it (wine maps the Unix root to drive Z:)."""
+    return f"Z:{path.as_posix()}" if target.endswith("-windows") else str(path)
+
+
+def write_plan(system, folder: str | Path, max_steps: int = 200000, target: str = "x86_64-linux") -> Path:
+    """The cloop plan of ``system`` (FMUs extracted under ``folder``); start values and connections by vr.
+    ``target``: whose binaries the plan loads (a ``cosim.platforms`` target name)."""
     from fmpy import read_model_description
+
+    from optislip.cosim.platforms import TARGETS
 
     folder = Path(folder)
     index = {c.name: i for i, c in enumerate(system.components)}
@@ -35,9 +77,11 @@ def write_plan(system, folder: str | Path, max_steps: int = 200000) -> Path:
         dest = folder / f"{comp.name}-fmu"
         with zipfile.ZipFile(comp.fmu) as zf:
             zf.extractall(dest)
-        so = dest / "binaries" / ("x86_64-linux" if v3 else "linux64") / f"{md.coSimulation.modelIdentifier}.so"
+        t = TARGETS[target]
+        folder_name = t.name if v3 else t.fmi2_folder
+        so = dest / "binaries" / str(folder_name) / f"{md.coSimulation.modelIdentifier}{t.suffix}"
         token = md.instantiationToken if v3 else md.guid
-        lines.append(f"fmu {3 if v3 else 2} {so} {token} {(dest / 'resources').as_uri()}/")
+        lines.append(f"fmu {3 if v3 else 2} {host_path(so, target)} {token} {(dest / 'resources').as_uri()}/")
         vrs[comp.name] = {v.name: (v.valueReference, v.type) for v in md.modelVariables}
     for comp in system.components:
         for name, value in comp.start_values.items():
