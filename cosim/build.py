@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import html
-import importlib.util
 import keyword
 import math
 import os
@@ -597,10 +596,6 @@ def compile_binary(sources_dir: Path, c_files: Iterable[str], out_so: Path,
     name = target or plat.native_target()
     if name is None:
         raise ValueError(f"this machine is none of the targets {list(plat.TARGETS)}: name one")
-    if name == plat.native_target() and plat.system_cc() is None and \
-            importlib.util.find_spec("ziglang") is None:
-        cc = os.environ.get("CC", "cc")
-        raise FileNotFoundError(f"C compiler {cc!r} not found on PATH (set CC, install cc, or pip install ziglang)")
     plat.compile_target(plat.TARGETS[name], sources_dir, c_files, fmi_include_dir(), out_so, CFLAGS,
                              identifier or out_so.stem)
 

@@ -111,8 +111,10 @@ def zig_cc(triple: str) -> list[str]:
     import importlib.util
 
     if importlib.util.find_spec("ziglang") is None:
-        raise FileNotFoundError("the ziglang package is not installed (pip install ziglang): it is the C "
-                                "toolchain of the cross-platform builds and of machines without a C compiler")
+        cc = os.environ.get("CC", "cc")
+        raise FileNotFoundError(f"no C compiler for {triple}: {cc!r} is not on PATH (set CC or install cc) and "
+                                "the ziglang package is not installed (pip install ziglang: the C toolchain of "
+                                "the other platforms' binaries and of machines without a C compiler)")
     return [sys.executable, "-m", "ziglang", "cc", "-target", triple]
 
 

@@ -20,7 +20,8 @@ ROOT = Path(__file__).resolve().parents[1]
 #: Each entry is a module or a package prefix (``prefix.*``: the package and everything under it).
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("common", ("optislip.common.*",)),
-    ("fmu", ("optislip.fmu_sources.*", "optislip.models.*", "optislip.cosim.build", "optislip.cosim.fuzz",
+    ("fmu", ("optislip.fmu_sources.*", "optislip.models.*", "optislip.cosim.build", "optislip.cosim.platforms",
+             "optislip.cosim.fuzz",
              "optislip.cosim.state_corruption")),
     ("estimator", ("optislip.estimator", "optislip.estimator.onnx_guard", "optislip.estimator.onnx_model",
                    "optislip.estimator.codegen", "optislip.estimator.features", "optislip.estimator.reference",
