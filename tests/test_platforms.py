@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import struct
 import subprocess
 import sys
 import time
@@ -130,8 +131,12 @@ def test_every_binary_has_the_right_format_exports_and_only_c_runtime_dependenci
                 _check_thin(lief.parse(str(path)), targets[0], fmi_version, name, where)
                 continue
             fat = lief.MachO.parse(str(path))   # darwin64: one universal Mach-O, x86_64 and arm64
-            assert path.read_bytes()[:4] == b"\xca\xfe\xba\xbe", where
-            assert fat.size == 2, where
+            data = path.read_bytes()
+            magic, count = struct.unpack_from(">II", data)
+            assert (magic, count) == (0xCAFEBABE, 2) and fat.size == 2, where
+            for i in range(count):   # each slice page-aligned (16 KiB, arm64) inside the file, as lipo lays it out
+                _, _, offset, size, align = struct.unpack_from(">IIIII", data, 8 + 20 * i)
+                assert align == 14 and offset % (1 << align) == 0 and offset + size <= len(data), where
             for binary, target in zip(fat, targets):
                 _check_thin(binary, target, fmi_version, name, f"{where} {target.name}")
 
@@ -218,6 +223,11 @@ def test_platform_lists_are_checked_before_anything_is_built(tmp_path):
     with pytest.raises(ValueError, match=r"none has an FMI 2.0 binaries folder"):
         build.build_fmu(build.SOURCES_ROOT / "runway", tmp_path / "r.fmu", 2, platforms="aarch64-linux")
     assert not (tmp_path / "r.fmu").exists()
+
+
+def test_universal_mach_o_takes_only_thin_64_bit_mach_o_slices():
+    with pytest.raises(ValueError, match=r"a slice starts with 0x464c457f: expected a thin 64-bit Mach-O"):
+        platforms.fat_macho([b"\x7fELF" + bytes(12)])
 
 
 def test_cache_key_covers_the_targets(tmp_path):
