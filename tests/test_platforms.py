@@ -27,7 +27,7 @@ from pathlib import Path
 
 import pytest
 
-from harness.cloop import build_cloop_for, five_fmu_system, host_path, parse_output, write_plan
+from harness.cloop import build_cloop_for, five_fmu_system, host_path, parse_output, parse_trace, write_plan
 from harness.fixtures import MODELS, tiny_slip_estimator
 from optislip.cosim import build, platforms
 
@@ -36,6 +36,7 @@ lief = pytest.importorskip("lief")
 lief.logging.disable()  # lief warns about zig's (valid) empty Mach-O export-trie offsets
 
 RTOL = 1e-6
+WATCH = (("shadow", "slip_opt_hat"), ("estimator", "slip_opt_hat"), ("plant", "slip"))
 FMI2_FOLDERS = {"linux64": ("x86_64-linux",), "win64": ("x86_64-windows",),
                 "darwin64": ("x86_64-darwin", "aarch64-darwin")}
 ELF_MACHINE = {"x86_64": lief.ELF.ARCH.X86_64, "aarch64": lief.ELF.ARCH.AARCH64}
@@ -179,16 +180,17 @@ def drivers(tmp_path_factory) -> Path:
 
 
 def _run_loop(release, fmi_version: int, target: str, folder: Path, drivers: Path, prefix: list[str],
-              env: dict | None) -> tuple[int, dict]:
+              env: dict | None) -> tuple[int, dict, dict]:
     fmus = {n: release["fmus"][(n, fmi_version)] for n in MODELS}
-    plan = write_plan(five_fmu_system(fmus), folder, target=target)
+    # the MLP estimator's output (the shadow's: no connection reads it) is watched along the whole run
+    plan = write_plan(five_fmu_system(fmus), folder, target=target, watch=WATCH)
     exe = drivers / f"cloop-{target}{'.exe' if target.endswith('-windows') else ''}"
     if not exe.exists():
         build_cloop_for(target, drivers)
     proc = subprocess.run([*prefix, str(exe), host_path(plan, target)], capture_output=True, text=True,
                           timeout=300, env=env)
     assert proc.returncode == 0, (target, proc.returncode, proc.stderr[-2000:])
-    return parse_output(proc.stdout)
+    return (*parse_output(proc.stdout), parse_trace(proc.stdout))
 
 
 @pytest.mark.parametrize("fmi_version,target", [(2, "x86_64-windows"), (3, "x86_64-windows"),
@@ -197,11 +199,15 @@ def test_closed_loop_under_wine_and_qemu_agrees_with_linux64(release, drivers, w
                                                              target):
     prefix = _runner(target)
     env = wine_env if target.endswith("-windows") else None
-    steps, finals = _run_loop(release, fmi_version, target, tmp_path / "cross", drivers, prefix, env)
-    ref_steps, ref = _run_loop(release, fmi_version, "x86_64-linux", tmp_path / "native", drivers, [], None)
+    steps, finals, trace = _run_loop(release, fmi_version, target, tmp_path / "cross", drivers, prefix, env)
+    ref_steps, ref, ref_trace = _run_loop(release, fmi_version, "x86_64-linux", tmp_path / "native", drivers, [],
+                                          None)
     assert ref_steps > 5000  # the whole braking, not a stub
     assert steps == ref_steps
     assert set(finals) == set(ref) and len(ref) > 5
+    assert set(trace) == set(ref_trace) and len(ref_trace) == len(WATCH) * (-(-ref_steps // 250))
+    finals.update(trace)
+    ref.update(ref_trace)
     worst = max(abs(finals[k] - ref[k]) / max(abs(ref[k]), 1e-300) if ref[k] != finals[k] else 0.0 for k in ref)
     print(f"{target} FMI {fmi_version}: {steps} steps, max relative deviation from linux64 {worst:.3g}")
     assert worst <= RTOL, worst

@@ -10,12 +10,14 @@
  *   start <instance> <r|i|b> <vr> <value>                         (before initialisation)
  *   conn <src instance> <src vr> <dst instance> <dst vr>         (Float64 / Real)
  *   stop <instance> <vr>                                          (Boolean output: end of the run)
+ *   watch <instance> <vr>                                         (Float64 output printed along the run)
  *
  * Coupling: Jacobi (every instance steps, then every connection is transferred), with one transfer after
  * initialisation. Besides the plain loop it exercises every memory path of the framework once per
  * instance: at the middle of the run get/serialize/deserialize/set/free FMU state; at the end
  * terminate, reset, re-initialise and free. Prints "steps <n>" and "out <instance> <vr> <value>" lines
- * (%.17g) for the connection sources at the end, and exits 0; any FMI error exits 2.
+ * (%.17g) for the connection sources and watched outputs at the end, "at <step> <instance> <vr> <value>" for
+ * the watched outputs every 250 steps, and exits 0; any FMI error exits 2.
  */
 #ifdef _WIN32
 /* the same driver cross-compiled for Windows (tests/test_platforms.py runs it under wine64) */
@@ -94,6 +96,8 @@ static Start starts[MAX_LINES];
 static int n_starts;
 static Conn conns[MAX_LINES];
 static int n_conns;
+static Conn watches[MAX_LINES]; /* src, svr: the watched output */
+static int n_watches;
 static int stop_inst = -1;
 static uint32_t stop_vr;
 static double step = 1e-3;
@@ -313,6 +317,10 @@ static int read_plan(const char *path) {
             if (sscanf(line, "%*s %d %u %d %u", &c->src, &a, &c->dst, &b) != 4) goto bad;
             c->svr = a;
             c->dvr = b;
+        } else if (!strcmp(kw, "watch") && n_watches < MAX_LINES) {
+            unsigned vr;
+            if (sscanf(line, "%*s %d %u", &watches[n_watches].src, &vr) != 2) goto bad;
+            watches[n_watches++].svr = vr;
         } else if (!strcmp(kw, "stop")) {
             unsigned vr;
             if (sscanf(line, "%*s %d %u", &stop_inst, &vr) != 2) goto bad;
@@ -347,6 +355,9 @@ int main(int argc, char **argv) {
     for (n = 0; n < max_steps; n++) {
         const double t = (double)n * step;
         if (stopped()) break;
+        if (n % 250 == 0)
+            for (k = 0; k < n_watches; k++)
+                printf("at %ld %d %u %.17g\n", n, watches[k].src, watches[k].svr, get_real(watches[k].src, watches[k].svr));
         for (i = 0; i < n_fmus; i++) do_step(i, t);
         transfer();
         if (n == 1000)
@@ -354,6 +365,8 @@ int main(int argc, char **argv) {
     }
     printf("steps %ld\n", n);
     for (k = 0; k < n_conns; k++) printf("out %d %u %.17g\n", conns[k].src, conns[k].svr, get_real(conns[k].src, conns[k].svr));
+    for (k = 0; k < n_watches; k++)
+        printf("out %d %u %.17g\n", watches[k].src, watches[k].svr, get_real(watches[k].src, watches[k].svr));
     for (i = 0; i < n_fmus; i++) { /* the remaining life-cycle paths: terminate, reset, again, free */
         Fmu *f = &fmus[i];
         check(f->term(f->inst), "terminate", i);

@@ -60,9 +60,11 @@ def host_path(path: Path, target: str) -> str:
     return f"Z:{path.as_posix()}" if target.endswith("-windows") else str(path)
 
 
-def write_plan(system, folder: str | Path, max_steps: int = 200000, target: str = "x86_64-linux") -> Path:
+def write_plan(system, folder: str | Path, max_steps: int = 200000, target: str = "x86_64-linux",
+               watch: tuple[tuple[str, str], ...] = ()) -> Path:
     """The cloop plan of ``system`` (FMUs extracted under ``folder``); start values and connections by vr.
-    ``target``: whose binaries the plan loads (a ``cosim.platforms`` target name)."""
+    ``target``: whose binaries the plan loads (a ``cosim.platforms`` target name); ``watch``: (instance,
+    Float64 output) pairs printed every 250 steps and at the end."""
     from fmpy import read_model_description
 
     from optislip.cosim.platforms import TARGETS
@@ -91,6 +93,8 @@ def write_plan(system, folder: str | Path, max_steps: int = 200000, target: str 
     for c in system.connections:
         lines.append(f"conn {index[c.source[0]]} {vrs[c.source[0]][c.source[1]][0]} "
                      f"{index[c.target[0]]} {vrs[c.target[0]][c.target[1]][0]}")
+    for inst, var in watch:
+        lines.append(f"watch {index[inst]} {vrs[inst][var][0]}")
     if system.stop_signal:
         inst, var = system.stop_signal
         lines.append(f"stop {index[inst]} {vrs[inst][var][0]}")
@@ -109,3 +113,9 @@ def parse_output(text: str) -> tuple[int, dict[tuple[int, int], float]]:
         elif parts[:1] == ["out"]:
             out[(int(parts[1]), int(parts[2]))] = float(parts[3])
     return steps, out
+
+
+def parse_trace(text: str) -> dict[tuple[int, int, int], float]:
+    """{(step, instance index, vr): value} of the watched outputs from cloop's stdout."""
+    return {(int(p[1]), int(p[2]), int(p[3])): float(p[4])
+            for p in (line.split() for line in text.splitlines()) if p[:1] == ["at"]}
