@@ -15,7 +15,8 @@ by drag and thrust):
     d_k      = d_{k-1} + a (raw_k - d_{k-1}), a = dt / (tau + dt)  afterwards (tau = derivative_tau;
                                                                     tau = 0 gives d_k = raw_k)
     Tbar_k   = (integral of the held brake_torque input over [t_{k-1}, t_k]) / (integrated time)
-    mu_k     = (J d_k + Tbar_k) / (r M g)
+    N_k      = normal_force_k if normal_force_k > 0 else M g       (0, the start value: input not connected)
+    mu_k     = (J d_k + Tbar_k) / (r N_k)
 
 Sampling schedule (:meth:`ModelInversion.communication_point`): samples are due at the instants
 ``n * sample_period`` (n = 0, 1, 2, ...). At a communication point ``t`` a sample is taken iff
@@ -25,7 +26,7 @@ advanced in :meth:`ModelInversion.do_step` with the input held over ``[t, t + h]
 
 At a due sample, in this order:
 
-1. ``invalid``: v, omega or Tbar not finite, or v < 0, omega < 0, Tbar < 0 -> no pair; the inversion
+1. ``invalid``: v, omega, Tbar or normal_force not finite, or v < 0, omega < 0, Tbar < 0, normal_force < 0 -> no pair; the inversion
    restarts (previous omega, derivative filter and torque integral are forgotten; the torque integral
    restarts from this point); a warning is logged.
 2. ``slow``: v < min_speed -> no sample at all: nothing changes except the schedule (outputs held; the
@@ -33,6 +34,9 @@ At a due sample, in this order:
 3. ``first``: no previous sample since the start or a restart -> omega_{k-1} = omega_k, t_{k-1} = t_k,
    torque integral reset; lambda_k is reported, no pair.
 4. ``pair``: the equations above; then omega_{k-1} = omega_k, t_{k-1} = t_k, torque integral reset.
+
+A communication step longer than ``sample_period`` is warned about once (``step_warned``; status
+STATUS_STEP_TOO_LONG while the estimate is otherwise valid).
 
 Before the first taken sample, Tbar uses whatever was integrated since the start; the first sample only
 initialises and resets it, so that value never enters a pair. :meth:`ModelInversion.push` takes one sample
@@ -54,6 +58,49 @@ log = logging.getLogger(__name__)
 
 SCHEDULE_EPS = 1e-9
 
+# The ``status`` output of the estimator FMUs (fmu_sources/estimator_common/estimator_sampling.h).
+STATUS_ESTIMATING = 0          # valid: the estimator's own value
+STATUS_FILLING = 1             # window filling
+STATUS_BELOW_MIN_SPEED = 2     # v_meas < min_speed: no sample, outputs held
+STATUS_INPUT_NOT_USABLE = 3    # NaN, Inf or negative input: sample dropped
+STATUS_IMPLAUSIBLE_FRICTION = 4  # mu no tyre reaches: mass, inertia, radius or normal_force wrong
+STATUS_SLIP_INCONSISTENT = 5   # slip contradicts the friction: radius wrong
+STATUS_WHEEL_LOCKED = 6        # lambda ~ 1: lambda* not identifiable, last estimate held
+STATUS_STEP_TOO_LONG = 7       # valid, but stepped slower than sample_period
+STATUS_TEXT = {
+    STATUS_ESTIMATING: "estimating",
+    STATUS_FILLING: "filling the window",
+    STATUS_BELOW_MIN_SPEED: "below min_speed",
+    STATUS_INPUT_NOT_USABLE: "input not usable",
+    STATUS_IMPLAUSIBLE_FRICTION: "implausible friction: check mass, inertia, radius and normal_force",
+    STATUS_SLIP_INCONSISTENT: "slip inconsistent with the friction: check radius and the speed signals",
+    STATUS_WHEEL_LOCKED: "wheel locked: optimal slip not identifiable, last estimate held",
+    STATUS_STEP_TOO_LONG: "communication step longer than sample_period: estimate degraded",
+}
+STATUS_LOG_INTERVAL = 0.25  # s of simulated time between two logged changes of valid
+
+# Physical plausibility of a pair (slip_estimator/model.c uses the same numbers).
+LOCK_SLIP = 0.98            # lambda at or above: wheel locked
+MU_MAX = 1.3                # no tyre on a runway or road exceeds this friction
+MU_BRAKING_MIN = -0.1       # below this while braking: the J domega/dt term or the load is wrong
+MU_TORQUE_BRAKING = 0.02    # Tw / (r N) above this: braking
+SLIP_NOISE = 0.05           # |lambda| within this: measurement noise (training data reach -0.033)
+MU_TRACTION = 0.05          # friction clearly transmitted: lambda must be positive
+MU_FREE = 0.01              # |mu| and Tw / (r N) below this: free-rolling wheel, lambda must be ~0
+FAULT_PAIRS = 5             # this many bad pairs in a row latch the fault until reset
+
+
+def classify_pair(lam: float, mu: float, mu_torque: float) -> int:
+    """The plausibility class of a pair: STATUS_ESTIMATING (plausible), STATUS_WHEEL_LOCKED,
+    STATUS_IMPLAUSIBLE_FRICTION or STATUS_SLIP_INCONSISTENT. ``mu_torque`` = Tbar / (r N) of the pair."""
+    if lam >= LOCK_SLIP:
+        return STATUS_WHEEL_LOCKED
+    if mu > MU_MAX or (mu < MU_BRAKING_MIN and mu_torque > MU_TORQUE_BRAKING):
+        return STATUS_IMPLAUSIBLE_FRICTION
+    if (lam < -SLIP_NOISE and mu > MU_TRACTION) or (lam > SLIP_NOISE and abs(mu) < MU_FREE and mu_torque < MU_FREE):
+        return STATUS_SLIP_INCONSISTENT
+    return STATUS_ESTIMATING
+
 
 @dataclass(frozen=True)
 class InversionSample:
@@ -66,6 +113,7 @@ class InversionSample:
     mu: float = math.nan
     torque_mean: float = math.nan
     omega_dot: float = math.nan
+    mu_torque: float = math.nan
 
     @property
     def is_pair(self) -> bool:
@@ -88,7 +136,7 @@ class ModelInversion:
         self.sample_period = _check_positive("sample_period", sample_period)
         self.min_speed = _check_positive("min_speed", min_speed, allow_zero=True)
         self.derivative_tau = _check_positive("derivative_tau", derivative_tau, allow_zero=True)
-        self._rMg = vehicle.radius * vehicle.mass * vehicle.g
+        self._Mg = vehicle.mass * vehicle.g
         self.reset()
 
     def reset(self) -> None:
@@ -102,14 +150,17 @@ class ModelInversion:
         self._torque_int = 0.0
         self._torque_time = 0.0
         self.n_invalid = 0
+        self.step_warned = False
 
     # -- schedule and torque integral (FMU behaviour) ------------------------------------------------------
     def due(self, t: float) -> bool:
         """Whether a sample is due at communication point ``t``."""
         return t >= self._next_index * self.sample_period - SCHEDULE_EPS * self.sample_period
 
-    def communication_point(self, t: float, v_meas: float, omega_meas: float) -> Optional[InversionSample]:
-        """Take the sample due at communication point ``t`` (inputs already set); None if none is due."""
+    def communication_point(self, t: float, v_meas: float, omega_meas: float,
+                            normal_force: float = 0.0) -> Optional[InversionSample]:
+        """Take the sample due at communication point ``t`` (inputs already set; ``normal_force`` 0: not
+        connected); None if none is due."""
         if not self.due(t):
             return None
         self._next_index = math.floor(t / self.sample_period + SCHEDULE_EPS) + 1
@@ -117,17 +168,23 @@ class ModelInversion:
             tbar = self._torque_int / self._torque_time
         else:
             tbar = 0.0  # nothing integrated yet: only possible at a first sample, where Tbar is not used
-        return self._sample(t, v_meas, omega_meas, tbar)
+        return self._sample(t, v_meas, omega_meas, tbar, normal_force)
 
     def do_step(self, h: float, brake_torque: float) -> None:
-        """Integrate the held ``brake_torque`` input over a communication step of length ``h``."""
+        """Integrate the held ``brake_torque`` input over a communication step of length ``h``; warn once when
+        ``h`` exceeds ``sample_period``."""
+        if h > self.sample_period * (1.0 + SCHEDULE_EPS) and not self.step_warned:
+            self.step_warned = True
+            log.warning("communication step %g s is longer than sample_period = %g s: the estimate degrades "
+                        "(status %d); step at most every sample_period", h, self.sample_period, STATUS_STEP_TOO_LONG)
         self._torque_int += brake_torque * h
         self._torque_time += h
 
     # -- one sample ------------------------------------------------------------------------------------------
-    def push(self, t: float, v_meas: float, omega_meas: float, brake_torque_mean: float) -> InversionSample:
+    def push(self, t: float, v_meas: float, omega_meas: float, brake_torque_mean: float,
+             normal_force: float = 0.0) -> InversionSample:
         """Take one sample at time ``t`` with the mean torque over [t_prev, t] given directly."""
-        return self._sample(t, v_meas, omega_meas, brake_torque_mean)
+        return self._sample(t, v_meas, omega_meas, brake_torque_mean, normal_force)
 
     def _restart(self) -> None:
         self._have_prev = False
@@ -136,12 +193,13 @@ class ModelInversion:
         self._torque_int = 0.0
         self._torque_time = 0.0
 
-    def _sample(self, t: float, v: float, w: float, tbar: float) -> InversionSample:
-        finite = all(isinstance(q, (int, float, np.floating)) and math.isfinite(q) for q in (v, w, tbar))
-        if not finite or v < 0.0 or w < 0.0 or tbar < 0.0:
+    def _sample(self, t: float, v: float, w: float, tbar: float, fn: float = 0.0) -> InversionSample:
+        finite = all(isinstance(q, (int, float, np.floating)) and math.isfinite(q) for q in (v, w, tbar, fn))
+        if not finite or v < 0.0 or w < 0.0 or tbar < 0.0 or fn < 0.0:
             self.n_invalid += 1
             log.warning("estimator inputs at t = %.6g s are not usable (v_meas = %r m/s, omega_meas = %r rad/s, "
-                        "mean brake_torque = %r N.m; expected finite values >= 0): sample dropped", t, v, w, tbar)
+                        "mean brake_torque = %r N.m, normal_force = %r N; expected finite values >= 0): sample dropped",
+                        t, v, w, tbar, fn)
             self._restart()
             return InversionSample("invalid", t)
         if v < self.min_speed or v == 0.0:
@@ -162,17 +220,20 @@ class ModelInversion:
             self._d, self._have_d = raw, True
         else:
             self._d += dt / (self.derivative_tau + dt) * (raw - self._d)
-        mu = (veh.inertia * self._d + tbar) / self._rMg
+        load = fn if fn > 0.0 else self._Mg  # the wheel's load; 0 = not connected: the static mass * g
+        mu = (veh.inertia * self._d + tbar) / (veh.radius * load)
         self._t_prev, self._w_prev = t, w
         self._torque_int = 0.0
         self._torque_time = 0.0
-        return InversionSample("pair", t, lam=lam, mu=mu, torque_mean=tbar, omega_dot=self._d)
+        return InversionSample("pair", t, lam=lam, mu=mu, torque_mean=tbar, omega_dot=self._d,
+                               mu_torque=tbar / (veh.radius * load))
 
 
 def invert_signals(t: np.ndarray, v_meas: np.ndarray, omega_meas: np.ndarray, brake_torque: np.ndarray, *,
                    vehicle: Vehicle = Vehicle(), sample_period: float = 1e-3, min_speed: float = 3.0,
-                   derivative_tau: float = 0.0) -> dict[str, np.ndarray]:
+                   derivative_tau: float = 0.0, normal_force: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Run the FMU-exact inversion over signals at communication points ``t`` (row k: inputs at t_k;
+    ``normal_force``: the wheel load at t_k, None: not connected;
     ``brake_torque[k]`` is the torque applied over [t_k, t_{k+1}]), e.g. an output of
     :func:`estimator.reference.simulate_reference`. Returns the pairs: ``t``, ``lam``, ``mu``, ``torque_mean``,
     ``omega_dot`` (one entry per pair)."""
@@ -180,10 +241,11 @@ def invert_signals(t: np.ndarray, v_meas: np.ndarray, omega_meas: np.ndarray, br
     inv = ModelInversion(vehicle, sample_period=sample_period, min_speed=min_speed, derivative_tau=derivative_tau)
     pairs: list[InversionSample] = []
     for k in range(t.size):
-        s = inv.communication_point(float(t[k]), float(v_meas[k]), float(omega_meas[k]))
+        fn = 0.0 if normal_force is None else float(normal_force[k])
+        s = inv.communication_point(float(t[k]), float(v_meas[k]), float(omega_meas[k]), fn)
         if s is not None and s.is_pair:
             pairs.append(s)
         if k + 1 < t.size:
             inv.do_step(float(t[k + 1] - t[k]), float(brake_torque[k]))
     return {name: np.array([getattr(p, name) for p in pairs], dtype=float)
-            for name in ("t", "lam", "mu", "torque_mean", "omega_dot")}
+            for name in ("t", "lam", "mu", "torque_mean", "omega_dot", "mu_torque")}

@@ -119,9 +119,11 @@ class RLSEstimator(StreamingEstimator):
         self.slip_opt_hat = self.clip(self.lam_hat + d)
 
     def _sample_without_pair(self, t: float) -> None:
+        self._set_validity(t, True, self._ok_status())
         self._output(t)
 
-    def _pair(self, lam: float, mu: float, t: float) -> None:
+    def _pair(self, lam: float, mu: float, t: float, mu_torque: float = math.nan) -> None:
+        self._set_validity(t, True, self._ok_status())
         if lam >= self.lambda_min:
             self._update(lam, mu)
         self._output(t)

@@ -17,15 +17,21 @@ Outputs (attributes), updated at each taken sample:
 
 * ``slip_meas``: lambda of the latest sample with usable inputs and v >= min_speed (first samples included);
 * ``mu_meas``: mu of the latest pair;
-* ``valid``: False after a sample with unusable inputs, True again at the next usable one (True at start);
-* ``slip_opt_hat``: ``fallback_slip_opt`` after an unusable sample and (MLP) while the window is not full,
-  else the estimator's value clipped to [slip_opt_min, slip_opt_max]; held while v < min_speed;
+* ``valid`` and ``status`` (``inversion.STATUS_*``): RLS: valid False after a sample with unusable inputs,
+  True again at the next usable one (True at start). MLP: as the slip_estimator FMU: False at start, while
+  the window fills, after unusable inputs, while an implausible pair (``inversion.classify_pair``) is in the
+  window, after ``FAULT_PAIRS`` of them in a row (latched) and while the wheel is locked; each change of
+  ``valid`` is logged (at most one message per ``STATUS_LOG_INTERVAL`` s);
+* ``slip_opt_hat``: ``fallback_slip_opt`` after an unusable sample and (MLP) while not valid, except while the
+  wheel is locked (the last valid estimate is held), else the estimator's value clipped to
+  [slip_opt_min, slip_opt_max]; held while v < min_speed;
 * ``window_fill`` / ``window_full``: pairs in the window (MLP) or RLS updates done.
 """
 
 from __future__ import annotations
 
 import inspect
+import logging
 import math
 from collections import deque
 from pathlib import Path
@@ -35,7 +41,10 @@ import numpy as np
 
 from optislip.common.vehicle import Vehicle
 
+from . import inversion as inv
 from .inversion import InversionSample, ModelInversion
+
+log = logging.getLogger(__name__)
 from .onnx_model import OnnxSlipModel, pad_partial_window
 
 
@@ -68,7 +77,27 @@ class StreamingEstimator:
         self.slip_meas = 0.0
         self.mu_meas = 0.0
         self.valid = True
+        self.status = inv.STATUS_ESTIMATING
+        self._log_valid: Optional[bool] = None
+        self._log_t = -math.inf
+        self._log_suppressed = 0
         self._reset_estimator()
+
+    def _set_validity(self, t: float, valid: bool, status: int) -> None:
+        """Set ``valid`` and ``status``; log a change of ``valid`` (rate-limited as the FMU)."""
+        self.valid, self.status = valid, status
+        if valid == self._log_valid:
+            return
+        self._log_valid = valid
+        if t - self._log_t >= inv.STATUS_LOG_INTERVAL:
+            log.info("t = %.6g s: valid = %s, status %d (%s)%s", t, valid, status, inv.STATUS_TEXT[status],
+                     f"; {self._log_suppressed} earlier change(s) not logged" if self._log_suppressed else "")
+            self._log_t, self._log_suppressed = t, 0
+        else:
+            self._log_suppressed += 1
+
+    def _ok_status(self) -> int:
+        return inv.STATUS_STEP_TOO_LONG if self.inversion.step_warned else inv.STATUS_ESTIMATING
 
     def _reset_estimator(self) -> None:
         raise NotImplementedError
@@ -90,66 +119,76 @@ class StreamingEstimator:
         return min(max(value, self.slip_opt_min), self.slip_opt_max)
 
     # -- driving ----------------------------------------------------------------------------------------------
-    def communication_point(self, t: float, v_meas: float, omega_meas: float) -> float:
-        """FMU-exact: take the sample due at ``t`` (if any); returns ``slip_opt_hat``."""
-        s = self.inversion.communication_point(t, v_meas, omega_meas)
+    def communication_point(self, t: float, v_meas: float, omega_meas: float, normal_force: float = 0.0) -> float:
+        """FMU-exact: take the sample due at ``t`` (if any); returns ``slip_opt_hat``. ``normal_force`` 0: not
+        connected (mass * g)."""
+        s = self.inversion.communication_point(t, v_meas, omega_meas, normal_force)
         if s is not None:
             self._handle(s)
         return self.slip_opt_hat
 
     def do_step(self, h: float, brake_torque: float) -> None:
         """FMU-exact: the torque applied over the next ``h`` seconds."""
+        warned = self.inversion.step_warned
         self.inversion.do_step(h, brake_torque)
+        if self.inversion.step_warned and not warned and self.valid:  # as the FMU: at the warning only
+            self.status = inv.STATUS_STEP_TOO_LONG
 
-    def push(self, t: float, v_meas: float, omega_meas: float, brake_torque_mean: float) -> float:
+    def push(self, t: float, v_meas: float, omega_meas: float, brake_torque_mean: float,
+             normal_force: float = 0.0) -> float:
         """One sample with the mean torque since the previous sample; returns ``slip_opt_hat``."""
-        self._handle(self.inversion.push(t, v_meas, omega_meas, brake_torque_mean))
+        self._handle(self.inversion.push(t, v_meas, omega_meas, brake_torque_mean, normal_force))
         return self.slip_opt_hat
 
-    def push_pair(self, lam: float, mu: float, t: float = 0.0) -> float:
-        """One (lambda, mu) pair directly (no inversion); returns ``slip_opt_hat``."""
+    def push_pair(self, lam: float, mu: float, t: float = 0.0, mu_torque: float | None = None) -> float:
+        """One (lambda, mu) pair directly (no inversion); returns ``slip_opt_hat``. ``mu_torque`` (Tw / (r N),
+        for the plausibility checks) defaults to ``mu`` (wheel acceleration term negligible)."""
         lam, mu = float(lam), float(mu)
         if not (math.isfinite(lam) and math.isfinite(mu)):
             raise ValueError(f"push_pair needs finite lambda and mu, got {lam!r}, {mu!r}")
-        self._handle(InversionSample("pair", float(t), lam=lam, mu=mu))
+        self._handle(InversionSample("pair", float(t), lam=lam, mu=mu, mu_torque=mu if mu_torque is None else float(mu_torque)))
         return self.slip_opt_hat
 
     def _handle(self, s: InversionSample) -> None:
         if s.kind == "slow":
+            self.status = inv.STATUS_BELOW_MIN_SPEED
             return
         if s.kind == "invalid":
-            self.valid = False
+            self._set_validity(s.t, False, inv.STATUS_INPUT_NOT_USABLE)
             self.slip_opt_hat = self.fallback_slip_opt
             return
-        self.valid = True
         self.slip_meas = s.lam
         if s.kind == "first":
             self._sample_without_pair(s.t)
             return
         self.mu_meas = s.mu
-        self._pair(s.lam, s.mu, s.t)
+        self._pair(s.lam, s.mu, s.t, s.mu_torque)
 
-    def _pair(self, lam: float, mu: float, t: float) -> None:
+    def _pair(self, lam: float, mu: float, t: float, mu_torque: float) -> None:
         raise NotImplementedError
 
     def _sample_without_pair(self, t: float) -> None:
         raise NotImplementedError
 
     def run_signals(self, t: np.ndarray, v_meas: np.ndarray, omega_meas: np.ndarray,
-                    brake_torque: np.ndarray) -> dict[str, np.ndarray]:
+                    brake_torque: np.ndarray, normal_force: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """FMU-exact run over signals at communication points (``brake_torque[k]`` applied over
-        [t_k, t_{k+1}]); returns the outputs at each communication point (arrays like ``t``)."""
+        [t_k, t_{k+1}]; ``normal_force`` None: not connected); returns the outputs at each communication
+        point (arrays like ``t``)."""
         t = np.asarray(t, dtype=float)
-        names = ("slip_opt_hat", "slip_meas", "mu_meas", "valid", "window_fill")
-        out = {n: np.empty(t.size, dtype=bool if n == "valid" else (np.int32 if n == "window_fill" else float))
+        names = ("slip_opt_hat", "slip_meas", "mu_meas", "valid", "window_fill", "status")
+        out = {n: np.empty(t.size, dtype=bool if n == "valid" else (np.int32 if n in ("window_fill", "status")
+                                                                       else float))
                for n in names}
         for k in range(t.size):
-            self.communication_point(float(t[k]), float(v_meas[k]), float(omega_meas[k]))
+            fn = 0.0 if normal_force is None else float(normal_force[k])
+            self.communication_point(float(t[k]), float(v_meas[k]), float(omega_meas[k]), fn)
             out["slip_opt_hat"][k] = self.slip_opt_hat
             out["slip_meas"][k] = self.slip_meas
             out["mu_meas"][k] = self.mu_meas
             out["valid"][k] = self.valid
             out["window_fill"][k] = self.window_fill
+            out["status"][k] = self.status
             if k + 1 < t.size:
                 self.do_step(float(t[k + 1] - t[k]), float(brake_torque[k]))
         out["t"] = t.copy()
@@ -184,6 +223,12 @@ class MLPEstimator(StreamingEstimator):
 
     def _reset_estimator(self) -> None:
         self._pairs: deque[tuple[float, float]] = deque(maxlen=self.window)
+        self.valid, self.status = False, inv.STATUS_FILLING
+        self._bad_left = 0          # pairs until the latest implausible pair has left the window
+        self._bad_status = inv.STATUS_ESTIMATING
+        self._bad_run = 0           # implausible pairs in a row
+        self.fault = inv.STATUS_ESTIMATING  # latched parameter fault (until reset)
+        self._last_hat: Optional[float] = None
 
     @property
     def window_fill(self) -> int:
@@ -196,10 +241,42 @@ class MLPEstimator(StreamingEstimator):
     def _sample_without_pair(self, t: float) -> None:
         pass
 
-    def _pair(self, lam: float, mu: float, t: float) -> None:
+    def _pair(self, lam: float, mu: float, t: float, mu_torque: float) -> None:
+        cls = inv.classify_pair(lam, mu, mu_torque)
+        if cls == inv.STATUS_WHEEL_LOCKED:  # no information on lambda*: hold, the window stays as it is
+            if self.fault != inv.STATUS_ESTIMATING:
+                self.slip_opt_hat = self.fallback_slip_opt
+                self._set_validity(t, False, self.fault)
+            else:
+                self.slip_opt_hat = self.fallback_slip_opt if self._last_hat is None else self._last_hat
+                self._set_validity(t, False, inv.STATUS_WHEEL_LOCKED)
+            return
+        if cls != inv.STATUS_ESTIMATING:
+            self._bad_left, self._bad_status = self.window, cls
+            self._bad_run = min(self._bad_run + 1, inv.FAULT_PAIRS)
+            if self._bad_run >= inv.FAULT_PAIRS and self.fault == inv.STATUS_ESTIMATING:
+                self.fault = cls
+                log.warning("t = %.6g s: %d implausible (slip, friction) pairs in a row, the latest (%g, %g): %s; "
+                            "the output stays at fallback_slip_opt = %g until reset", t, inv.FAULT_PAIRS, lam, mu,
+                            inv.STATUS_TEXT[cls], self.fallback_slip_opt)
+        else:
+            self._bad_run = 0
+            self._bad_left = max(self._bad_left - 1, 0)
         self._pairs.append((lam, mu))
+        if self.fault != inv.STATUS_ESTIMATING or self._bad_left > 0:
+            self.slip_opt_hat = self.fallback_slip_opt
+            self._set_validity(t, False, self.fault if self.fault != inv.STATUS_ESTIMATING else self._bad_status)
+            return
         if len(self._pairs) < self.model.min_window_pairs:
             self.slip_opt_hat = self.fallback_slip_opt
+            self._set_validity(t, False, inv.STATUS_FILLING)
             return
         self._x[0, :] = pad_partial_window(np.asarray(self._pairs), self.window).astype(np.float32).reshape(-1)
-        self.slip_opt_hat = self.clip(float(self.model.predict(self._x)[0]))
+        y = float(self.model.predict(self._x)[0])
+        if not math.isfinite(y):
+            self.slip_opt_hat = self.fallback_slip_opt
+            self._set_validity(t, False, inv.STATUS_IMPLAUSIBLE_FRICTION)
+            return
+        self.slip_opt_hat = self.clip(y)
+        self._last_hat = self.slip_opt_hat
+        self._set_validity(t, True, self._ok_status())

@@ -86,9 +86,16 @@ class FmuDriver:
             else:
                 (self.s.setInteger if self.version == 2 else self.s.setInt32)([var.valueReference], [int(value)])
 
-    def set_inputs(self, v: float, w: float, tw: float) -> None:
+    def set_inputs(self, v: float, w: float, tw: float, fn: float | None = None) -> None:
         vrs = [self.vr("v_meas"), self.vr("omega_meas"), self.vr("brake_torque")]
-        (self.s.setReal if self.version == 2 else self.s.setFloat64)(vrs, [v, w, tw])
+        vals = [v, w, tw]
+        if fn is not None:  # None: normal_force not connected (never set)
+            vrs.append(self.vr("normal_force"))
+            vals.append(fn)
+        (self.s.setReal if self.version == 2 else self.s.setFloat64)(vrs, vals)
+
+    def status(self) -> int:
+        return int((self.s.getInteger if self.version == 2 else self.s.getInt32)([self.vr("status")])[0])
 
     def outputs(self) -> tuple[float, float, float, bool, int]:
         reals = (self.s.getReal if self.version == 2 else self.s.getFloat64)(
@@ -116,15 +123,17 @@ class FmuDriver:
     def step(self, t: float, h: float) -> None:
         self.s.doStep(t, h)
 
-    def run(self, t, v, w, tw) -> dict[str, np.ndarray]:
+    def run(self, t, v, w, tw, fn=None) -> dict[str, np.ndarray]:
         """Master loop of docs/contracts.md: set v, omega (and the torque of [t_k, t_k+1]), read, step."""
         n = len(t)
         out = {k: np.empty(n) for k in ("slip_opt_hat", "slip_meas", "mu_meas", "valid", "window_fill")}
+        out["status"] = np.empty(n, dtype=int)
         for k in range(n):
-            self.set_inputs(float(v[k]), float(w[k]), float(tw[k]))
+            self.set_inputs(float(v[k]), float(w[k]), float(tw[k]), None if fn is None else float(fn[k]))
             o = self.outputs()
             for key, val in zip(out, o):
                 out[key][k] = val
+            out["status"][k] = self.status()
             if k + 1 < n:
                 self.step(float(t[k]), float(t[k + 1] - t[k]))
         out["valid"] = out["valid"].astype(bool)
@@ -219,7 +228,7 @@ def test_fmpy_validate_has_zero_problems(fmus, version):
 def test_parity_with_onnxruntime_on_10000_random_windows(fmus, unzipped, model_path, version):
     rng = np.random.default_rng(100 + version)
     n = 10_060  # 1 initialising sample + 10,059 pairs -> 10,010 full windows
-    lam = rng.uniform(0.0, 1.0, n)
+    lam = rng.uniform(0.0, 0.97, n)   # below LOCK_SLIP: a locked-wheel pair is not entered (issue 14)
     mu = rng.uniform(0.01, 1.3, n)
     t, v, w, tw = signals_for_pairs(lam, mu)
     veh = Vehicle(inertia=1e-6)
@@ -267,14 +276,11 @@ def test_closed_loop_windows_match_python_reference_and_onnxruntime(fmus, unzipp
     np.testing.assert_array_equal(out["window_fill"], py["window_fill"])
     np.testing.assert_allclose(out["slip_meas"], py["slip_meas"], rtol=0, atol=1e-12)
     np.testing.assert_allclose(out["mu_meas"], py["mu_meas"], rtol=0, atol=1e-12)
-    # valid (issue 4): window full, inputs usable, every pair of the window inside the training envelope
-    pairs = invert_signals(r["t"], r["v"], r["omega"], r["brake_torque"])
-    inside = ((pairs["lam"] >= ENVELOPE["lambda"][0]) & (pairs["lam"] <= ENVELOPE["lambda"][1])
-              & (pairs["mu"] >= ENVELOPE["mu"][0]) & (pairs["mu"] <= ENVELOPE["mu"][1]))
-    n_pairs = np.cumsum(np.isin(r["t"], pairs["t"]))  # pairs taken up to each point
-    window_inside = np.array([bool(k >= P and inside[k - P:k].all()) for k in n_pairs])
-    expected_valid = window_inside & py["valid"]
+    # valid and status (issues 4, 14): window full, inputs usable, every pair of the window physically
+    # plausible; the Python reference states the same rules (estimator.inversion.classify_pair)
+    expected_valid = py["valid"]
     np.testing.assert_array_equal(out["valid"], expected_valid)
+    np.testing.assert_array_equal(out["status"], py["status"])
     assert expected_valid.sum() > 5000
     diff = np.abs(out["slip_opt_hat"][expected_valid] - py["slip_opt_hat"][expected_valid])
     print(f"FMI {version}: {expected_valid.sum()} closed-loop windows, max |FMU - onnxruntime| = {diff.max():.2e}")
@@ -496,8 +502,9 @@ def test_shipped_model_parity_on_10000_random_windows(tmp_path, version):
     window = int(meta["input"]["window_pairs"])
     rng = np.random.default_rng(7 + version)
     n = 10_001 + window
-    lam = rng.uniform(env["lambda"][0], env["lambda"][1], n)
-    mu = rng.uniform(max(env["mu"][0], 0.01), env["mu"][1], n)
+    # inside the training envelope and physically plausible (issue 14: no lock, mu <= 1.3)
+    lam = rng.uniform(max(env["lambda"][0], 0.0), min(env["lambda"][1], 0.97), n)
+    mu = rng.uniform(max(env["mu"][0], 0.01), min(env["mu"][1], 1.3), n)
     t, v, w, tw = signals_for_pairs(lam, mu)
     pairs = invert_signals(t, v, w, tw, vehicle=Vehicle(inertia=1e-6), sample_period=TS)
     x = np.stack([pairs["lam"], pairs["mu"]], axis=1).reshape(-1)
@@ -547,7 +554,7 @@ def test_partial_window_estimates_equal_onnxruntime_on_padded_windows(tmp_path, 
     fmu_path = export_estimator_fmu(model, tmp_path / f"partial{version}.fmu", version, log=None)
     rng = np.random.default_rng(11)
     n = 40
-    lam, mu = rng.uniform(0.0, 1.0, n), rng.uniform(0.01, 1.3, n)
+    lam, mu = rng.uniform(0.0, 0.97, n), rng.uniform(0.01, 1.3, n)  # below LOCK_SLIP (issue 14)
     t, v, w, tw = signals_for_pairs(lam, mu)
     fmu = FmuDriver(fmu_path, unzip(fmu_path, tmp_path / f"u{version}"), {"inertia": 1e-6, **WIDE})
     out = fmu.run(t, v, w, tw)
@@ -610,7 +617,7 @@ def test_slope_feature_model_fmu_equals_onnxruntime_on_moving_and_creeping_windo
     n = 600
     lam = np.concatenate([rng.uniform(0.02, 0.9, n),                                 # jumping
                           0.13 + np.cumsum(rng.normal(0.0, 1e-6, n)),                # creeping
-                          np.full(n // 2, 1.0)])                                    # locked
+                          np.full(n // 2, 0.9)])  # constant (zero slip variance; 1.0 is now a locked wheel, held)
     mu = np.concatenate([rng.uniform(0.05, 1.2, n), 0.8 + 0.3 * (lam[n:2 * n] - 0.13), np.full(n // 2, 1.17)])
     t, v, w, tw = signals_for_pairs(lam, mu)
     pairs = invert_signals(t, v, w, tw, vehicle=Vehicle(inertia=1e-6), sample_period=TS)

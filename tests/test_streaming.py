@@ -4,6 +4,7 @@ import numpy as np
 import onnx
 import pytest
 
+from optislip.estimator.inversion import STATUS_ESTIMATING, STATUS_FILLING, STATUS_INPUT_NOT_USABLE
 from optislip.common.friction import SURFACES
 from optislip.estimator.onnx_model import mlp_to_onnx
 from optislip.estimator.reference import simulate_reference
@@ -66,10 +67,11 @@ def test_invalid_sample_gives_fallback_and_recovers(tmp_path):
     good = est.slip_opt_hat
     est.push((P + 1) * 1e-3, float("nan"), 60.0, 3000.0)
     assert not est.valid and est.slip_opt_hat == est.fallback_slip_opt
-    est.push((P + 2) * 1e-3, 20.0, 59.9, 3000.0)   # first sample after a restart: no pair yet
-    assert est.valid and est.slip_opt_hat == est.fallback_slip_opt
+    est.push((P + 2) * 1e-3, 20.0, 59.9, 3000.0)   # first sample after a restart: no pair yet, valid held (FMU)
+    assert not est.valid and est.slip_opt_hat == est.fallback_slip_opt and est.status == STATUS_INPUT_NOT_USABLE
     est.push((P + 3) * 1e-3, 20.0, 59.89, 3000.0)
     assert est.window_full and est.slip_opt_hat != est.fallback_slip_opt and np.isfinite(good)
+    assert est.valid and est.status == STATUS_ESTIMATING
 
 
 def test_fmu_exact_driving_equals_push_loop(tmp_path):
@@ -83,7 +85,10 @@ def test_fmu_exact_driving_equals_push_loop(tmp_path):
         manual.append(b.push(o["t"][k], o["v"][k], o["omega"][k], o["brake_torque"][k - 1]))
     np.testing.assert_array_equal(out["slip_opt_hat"], manual)
     assert out["window_fill"][0] == 0 and out["window_fill"][P] == P and out["window_fill"].dtype == np.int32
-    assert np.all(out["valid"])
+    # valid as the FMU: false while the window fills (status 1), then true (status 0)
+    m = a.model.min_window_pairs  # the k-th point holds k pairs
+    assert not out["valid"][:m].any() and np.all(out["status"][:m] == STATUS_FILLING)
+    assert np.all(out["valid"][m:]) and np.all(out["status"][m:] == STATUS_ESTIMATING)
     np.testing.assert_allclose(out["slip_meas"], o["slip"], atol=1e-12)
 
 

@@ -8,10 +8,13 @@
  *
  * on top of invert_sample(), and gets model_calculate_outputs() and model_do_step() from here.
  *
- * The model's Variables need v_meas, omega_meas, brake_torque, mass, inertia, radius, g,
+ * The model's Variables need v_meas, omega_meas, brake_torque, normal_force, mass, inertia, radius, g,
  * sample_period, min_speed, derivative_tau, fallback_slip_opt, slip_opt_hat, slip_meas, mu_meas,
- * valid; its ModelState next_index, fresh_point, have_prev, t_prev, w_prev, have_d, d,
- * torque_int, torque_time, n_invalid.
+ * valid, status; its ModelState next_index, fresh_point, have_prev, t_prev, w_prev, have_d, d,
+ * torque_int, torque_time, n_invalid, step_warned, log_status, log_t, log_suppressed.
+ *
+ * normal_force: the wheel's load on the ground (N). 0 (its start value) means "not connected": the
+ * inversion then uses mass * g, the behaviour before the input existed.
  */
 #ifndef OPTISLIP_ESTIMATOR_SAMPLING_H
 #define OPTISLIP_ESTIMATOR_SAMPLING_H
@@ -19,6 +22,33 @@
 #include <math.h>
 
 #define SCHEDULE_EPS 1e-9 /* same as estimator/inversion.py: tolerance on n Ts, relative to Ts */
+#define STATUS_LOG_INTERVAL 0.25 /* s of simulated time between two logged changes of valid (rate limit) */
+
+/* The `status` output (estimator/inversion.py STATUS_*; model description and documentation list them). */
+enum {
+    STATUS_ESTIMATING = 0,        /* valid: slip_opt_hat is the estimator's own value */
+    STATUS_FILLING = 1,           /* window filling (too few pairs yet) */
+    STATUS_BELOW_MIN_SPEED = 2,   /* v_meas < min_speed: no sample, outputs held */
+    STATUS_INPUT_NOT_USABLE = 3,  /* NaN, Inf or negative input: sample dropped */
+    STATUS_IMPLAUSIBLE_FRICTION = 4, /* mu no tyre reaches: check mass, inertia, radius, normal_force */
+    STATUS_SLIP_INCONSISTENT = 5, /* slip contradicts the friction: check radius (and the speed signals) */
+    STATUS_WHEEL_LOCKED = 6,      /* lambda ~ 1: lambda* not identifiable, last estimate held */
+    STATUS_STEP_TOO_LONG = 7      /* valid, but stepped slower than sample_period: estimate degraded */
+};
+
+static const char *status_text(int status) {
+    switch (status) {
+    case STATUS_ESTIMATING: return "estimating";
+    case STATUS_FILLING: return "filling the window";
+    case STATUS_BELOW_MIN_SPEED: return "below min_speed";
+    case STATUS_INPUT_NOT_USABLE: return "input not usable";
+    case STATUS_IMPLAUSIBLE_FRICTION: return "implausible friction: check mass, inertia, radius and normal_force";
+    case STATUS_SLIP_INCONSISTENT: return "slip inconsistent with the friction: check radius and the speed signals";
+    case STATUS_WHEEL_LOCKED: return "wheel locked: optimal slip not identifiable, last estimate held";
+    case STATUS_STEP_TOO_LONG: return "communication step longer than sample_period: estimate degraded";
+    default: return "unknown";
+    }
+}
 
 typedef enum {
     SAMPLE_INVALID, /* unusable inputs: warning logged, output falls back, inversion restarted */
@@ -60,9 +90,38 @@ static void reset_sampling(Variables *v, ModelState *s) {
     s->t_prev = 0.0;
     s->w_prev = 0.0;
     s->n_invalid = 0;
+    s->step_warned = false;
+    s->log_valid = -1;
+    s->log_t = -INFINITY;
+    s->log_suppressed = 0;
     v->slip_meas = 0.0;
     v->mu_meas = 0.0;
     v->window_fill = 0;
+}
+
+/* Set valid and status; log a change of valid with its reason, at most once per STATUS_LOG_INTERVAL of
+ * simulated time (changes in between are counted and reported with the next logged one). */
+static void set_validity(ModelInstance *inst, double t, bool valid, int status) {
+    Variables *v = model_variables(inst);
+    ModelState *s = model_state(inst);
+    const int32_t now = valid ? 1 : 0;
+    v->valid = valid;
+    v->status = status;
+    if (now == s->log_valid) return;
+    s->log_valid = now;
+    if (t - s->log_t >= STATUS_LOG_INTERVAL) {
+        if (s->log_suppressed > 0)
+            model_log_info(inst, "t = %.6g s: valid = %s, status %d (%s); %d earlier change(s) of valid not logged "
+                           "(at most one message per %g s)", t, valid ? "true" : "false", status, status_text(status),
+                           (int)s->log_suppressed, STATUS_LOG_INTERVAL);
+        else
+            model_log_info(inst, "t = %.6g s: valid = %s, status %d (%s)", t, valid ? "true" : "false", status,
+                           status_text(status));
+        s->log_t = t;
+        s->log_suppressed = 0;
+    } else if (s->log_suppressed < INT32_MAX) {
+        s->log_suppressed++;
+    }
 }
 
 /* An unusable sample (what = the reason): warning, fallback output, the inversion restarts from here. */
@@ -75,7 +134,7 @@ static SampleKind drop_sample(ModelInstance *inst, double t, const char *what, d
                       "mean brake_torque = %g N.m; %s): sample dropped, output falls back to %g",
                       t, vm, wm, tbar, what, v->fallback_slip_opt);
     restart_inversion(s);
-    v->valid = false;
+    set_validity(inst, t, false, STATUS_INPUT_NOT_USABLE);
     v->slip_opt_hat = v->fallback_slip_opt;
     return SAMPLE_INVALID;
 }
@@ -85,7 +144,7 @@ static SampleKind drop_sample(ModelInstance *inst, double t, const char *what, d
 static SampleKind invert_sample(ModelInstance *inst, double t, double *lam, double *mu) {
     Variables *v = model_variables(inst);
     ModelState *s = model_state(inst);
-    const double vm = v->v_meas, wm = v->omega_meas;
+    const double vm = v->v_meas, wm = v->omega_meas, fn = v->normal_force;
     const double tbar = s->torque_time > 0.0 ? s->torque_int / s->torque_time : 0.0;
 
     s->next_index = floor(t / v->sample_period + SCHEDULE_EPS) + 1.0;
@@ -93,7 +152,15 @@ static SampleKind invert_sample(ModelInstance *inst, double t, double *lam, doub
         /* never let these values near the estimate; the inversion restarts from here */
         return drop_sample(inst, t, "expected finite values >= 0", vm, wm, tbar);
     }
-    if (vm < v->min_speed || vm == 0.0) return SAMPLE_HELD;
+    if (!isfinite(fn) || fn < 0.0) {
+        model_log_warning(inst, "normal_force = %g N at t = %.6g s is not usable: expected a finite load >= 0 "
+                          "(0: not connected, mass * g is used)", fn, t);
+        return drop_sample(inst, t, "normal_force not usable", vm, wm, tbar);
+    }
+    if (vm < v->min_speed || vm == 0.0) {
+        v->status = STATUS_BELOW_MIN_SPEED;
+        return SAMPLE_HELD;
+    }
 
     *lam = (vm - v->radius * wm) / vm;
     /* huge (finite) inputs can overflow the inversion: its outputs must stay finite */
@@ -111,11 +178,14 @@ static SampleKind invert_sample(ModelInstance *inst, double t, double *lam, doub
         const double dt = t - s->t_prev;
         const double raw = (wm - s->w_prev) / dt;
         const double d = !s->have_d ? raw : s->d + dt / (v->derivative_tau + dt) * (raw - s->d);
-        const double m = (v->inertia * d + tbar) / (v->radius * v->mass * v->g);
+        /* the wheel's load: the normal_force input when connected (> 0), else the static mass * g */
+        const double load = fn > 0.0 ? fn : v->mass * v->g;
+        const double m = (v->inertia * d + tbar) / (v->radius * load);
         if (!isfinite(m)) return drop_sample(inst, t, "the friction (J domega/dt + Tw) / (r M g) is not finite", vm, wm, tbar);
         s->d = d;
         s->have_d = true;
         *mu = m;
+        s->mu_torque = tbar / (v->radius * load);
         s->t_prev = t;
         s->w_prev = wm;
         s->torque_int = 0.0;
@@ -141,6 +211,15 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
     ModelState *s = model_state(inst);
     ModelStatus status = MODEL_OK;
     s->fresh_point = false;
+    if (h > v->sample_period * (1.0 + SCHEDULE_EPS) && !s->step_warned) {
+        /* once: the window then spans P steps, not P sample periods, which the estimator was not made for */
+        s->step_warned = true;
+        model_log_warning(inst, "communication step %g s at t = %.6g s is longer than sample_period = %g s: the "
+                          "estimate degrades (status %d); step the FMU at most every sample_period (fmpy: "
+                          "simulate_fmu(..., output_interval=sample_period))", h, t, v->sample_period,
+                          STATUS_STEP_TOO_LONG);
+        if (v->valid) v->status = STATUS_STEP_TOO_LONG;
+    }
     if (sample_due(v, s, t)) status = take_sample(inst, t);
     /* the mean torque between samples: the input is held over [t, t + h] */
     s->torque_int += v->brake_torque * h;

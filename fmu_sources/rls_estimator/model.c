@@ -47,6 +47,7 @@ void model_reset(ModelInstance *inst) {
     s->updates = 0;
     v->slip_opt_hat = clip_output(v, s->lam_hat);
     v->valid = true;
+    v->status = STATUS_ESTIMATING;
 }
 
 ModelStatus model_initialize(ModelInstance *inst) {
@@ -115,10 +116,10 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
     case SAMPLE_HELD:
         return MODEL_OK;
     case SAMPLE_FIRST:
-        v->valid = true;
+        set_validity(inst, t, true, s->step_warned ? STATUS_STEP_TOO_LONG : STATUS_ESTIMATING);
         break;
     case SAMPLE_PAIR:
-        v->valid = true;
+        set_validity(inst, t, true, s->step_warned ? STATUS_STEP_TOO_LONG : STATUS_ESTIMATING);
         if (lam >= v->lambda_min) rls_update(v, s, lam, mu);
         v->window_fill = s->updates;
         break;

@@ -8,7 +8,17 @@
  * the model was trained on partial windows) the generated MLP (network.h, from the ONNX file) maps
  * x = (lambda_1, mu_1, ..., lambda_P, mu_P), oldest first, to the optimal slip; a partial window is padded
  * at its old end with copies of its oldest pair. estimator_config.h (written by cosim/export.py) gives P,
- * the minimum fill and the training envelope.
+ * the minimum fill and the training envelope (documented; the FMU checks physical plausibility instead).
+ *
+ * Plausibility (estimator/inversion.py classify_pair is the Python reference): a pair is
+ *   locked        lambda >= LOCK_SLIP: every locked pair is (1, Tw/(r N)) whatever the surface, so it is not
+ *                 entered; the last valid estimate is held;
+ *   implausible   mu > MU_MAX (no tyre), or mu < MU_BRAKING_MIN while braking (mu_torque > MU_TORQUE_BRAKING):
+ *                 wrong mass, inertia, radius or normal_force;
+ *   inconsistent  lambda < -SLIP_NOISE while mu > MU_TRACTION (friction braking needs positive slip), or
+ *                 lambda > SLIP_NOISE while the wheel is free (|mu| < MU_FREE, no torque): radius wrong.
+ * A bad pair invalidates the estimate while it is in the window (as the old envelope check did); FAULT_PAIRS
+ * bad pairs in a row latch the reason (a parameter error) until reset: the output stays at the fallback.
  *
  * Sampling: a sample is due at the first communication point t >= n Ts (n = 0, 1, ...). It is taken by
  * the first model_calculate_outputs after the importer set inputs at that point, or at the start of
@@ -31,6 +41,15 @@
 #error "EST_MIN_WINDOW_PAIRS must lie in 1 .. EST_WINDOW_PAIRS"
 #endif
 
+#define LOCK_SLIP 0.98
+#define MU_MAX 1.3
+#define MU_BRAKING_MIN (-0.1)
+#define MU_TORQUE_BRAKING 0.02
+#define SLIP_NOISE 0.05
+#define MU_TRACTION 0.05
+#define MU_FREE 0.01
+#define FAULT_PAIRS 5
+
 #define WINDOW_CAPACITY ((int)(sizeof(((ModelState *)0)->window_lam) / sizeof(double)))
 
 #if NETWORK_INPUTS != 2 * EST_WINDOW_PAIRS
@@ -50,6 +69,13 @@ void model_reset(ModelInstance *inst) {
     reset_sampling(v, s);
     s->head = 0;
     s->fill = 0;
+    s->bad_left = 0;
+    s->bad_status = STATUS_ESTIMATING;
+    s->bad_run = 0;
+    s->fault = STATUS_ESTIMATING;
+    s->have_hat = false;
+    s->last_hat = v->fallback_slip_opt;
+    v->status = STATUS_FILLING;
     for (i = 0; i < WINDOW_CAPACITY; i++) {
         s->window_lam[i] = 0.0;
         s->window_mu[i] = 0.0;
@@ -66,20 +92,21 @@ ModelStatus model_initialize(ModelInstance *inst) {
     return MODEL_OK;
 }
 
-/* Inside the training envelope (or, without one, physically plausible)? */
-static bool pair_in_envelope(double lam, double mu) {
-#if EST_HAS_ENVELOPE
-    return lam >= EST_LAMBDA_MIN && lam <= EST_LAMBDA_MAX && mu >= EST_MU_MIN && mu <= EST_MU_MAX;
-#else
-    return lam >= 0.0 && lam <= 1.0 && mu >= 0.0;
-#endif
+/* The plausibility class of a pair (STATUS_ESTIMATING: plausible); mu_torque = Tw / (r N) of the pair. */
+static int classify_pair(double lam, double mu, double mu_torque) {
+    if (lam >= LOCK_SLIP) return STATUS_WHEEL_LOCKED;
+    if (mu > MU_MAX || (mu < MU_BRAKING_MIN && mu_torque > MU_TORQUE_BRAKING)) return STATUS_IMPLAUSIBLE_FRICTION;
+    if ((lam < -SLIP_NOISE && mu > MU_TRACTION) || (lam > SLIP_NOISE && fabs(mu) < MU_FREE && mu_torque < MU_FREE))
+        return STATUS_SLIP_INCONSISTENT;
+    return STATUS_ESTIMATING;
 }
 
 /* The window holds at least EST_MIN_WINDOW_PAIRS pairs: run the network on it (oldest pair first; the
  * positions a partial window lacks hold its oldest pair) and set the outputs. */
-static void estimate(Variables *v, ModelState *s) {
+static void estimate(ModelInstance *inst, double t) {
+    Variables *v = model_variables(inst);
+    ModelState *s = model_state(inst);
     network_real_t x[NETWORK_INPUTS], y[NETWORK_OUTPUTS];
-    bool inside = true;
     /* until the ring is full its pairs sit at 0 .. fill-1 (oldest at 0); then head is the oldest */
     const int oldest = s->fill < EST_WINDOW_PAIRS ? 0 : s->head;
     const int missing = EST_WINDOW_PAIRS - s->fill;
@@ -88,18 +115,19 @@ static void estimate(Variables *v, ModelState *s) {
         int j = (oldest + (i < missing ? 0 : i - missing)) % EST_WINDOW_PAIRS;
         x[2 * i] = (network_real_t)s->window_lam[j];
         x[2 * i + 1] = (network_real_t)s->window_mu[j];
-        if (!pair_in_envelope(s->window_lam[j], s->window_mu[j])) inside = false;
     }
     network_forward(x, y);
-    if (inside && isfinite((double)y[0])) {
+    if (isfinite((double)y[0])) {
         double lam_opt = (double)y[0];
         if (lam_opt < v->slip_opt_min) lam_opt = v->slip_opt_min;
         if (lam_opt > v->slip_opt_max) lam_opt = v->slip_opt_max;
         v->slip_opt_hat = lam_opt;
-        v->valid = true;
+        s->last_hat = lam_opt;
+        s->have_hat = true;
+        set_validity(inst, t, true, s->step_warned ? STATUS_STEP_TOO_LONG : STATUS_ESTIMATING);
     } else {
         v->slip_opt_hat = v->fallback_slip_opt;
-        v->valid = false;
+        set_validity(inst, t, false, STATUS_IMPLAUSIBLE_FRICTION);
     }
 }
 
@@ -116,16 +144,42 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
     case SAMPLE_PAIR:
         break;
     }
+    {
+        const int cls = classify_pair(lam, mu, s->mu_torque);
+        if (cls == STATUS_WHEEL_LOCKED) { /* no information on lambda*: hold, keep the window as it is */
+            v->slip_opt_hat = s->have_hat ? s->last_hat : v->fallback_slip_opt;
+            set_validity(inst, t, false, s->fault != STATUS_ESTIMATING ? s->fault : STATUS_WHEEL_LOCKED);
+            if (s->fault != STATUS_ESTIMATING) v->slip_opt_hat = v->fallback_slip_opt;
+            return MODEL_OK;
+        }
+        if (cls != STATUS_ESTIMATING) {
+            s->bad_left = EST_WINDOW_PAIRS; /* invalid until this pair has left the window */
+            s->bad_status = cls;
+            if (s->bad_run < FAULT_PAIRS) s->bad_run++;
+            if (s->bad_run >= FAULT_PAIRS && s->fault == STATUS_ESTIMATING) {
+                s->fault = cls;
+                model_log_warning(inst, "t = %.6g s: %d implausible (slip, friction) pairs in a row, the latest "
+                                  "(%g, %g): %s; the output stays at fallback_slip_opt = %g until reset", t,
+                                  FAULT_PAIRS, lam, mu, status_text(cls), v->fallback_slip_opt);
+            }
+        } else {
+            s->bad_run = 0;
+            if (s->bad_left > 0) s->bad_left--;
+        }
+    }
     s->window_lam[s->head] = lam;
     s->window_mu[s->head] = mu;
     s->head = (s->head + 1) % EST_WINDOW_PAIRS;
     if (s->fill < EST_WINDOW_PAIRS) s->fill++;
     v->window_fill = s->fill;
-    if (s->fill < EST_MIN_WINDOW_PAIRS) {
-        v->valid = false;
+    if (s->fault != STATUS_ESTIMATING || s->bad_left > 0) {
         v->slip_opt_hat = v->fallback_slip_opt;
+        set_validity(inst, t, false, s->fault != STATUS_ESTIMATING ? s->fault : s->bad_status);
+    } else if (s->fill < EST_MIN_WINDOW_PAIRS) {
+        v->slip_opt_hat = v->fallback_slip_opt;
+        set_validity(inst, t, false, STATUS_FILLING);
     } else {
-        estimate(v, s);
+        estimate(inst, t);
     }
     return MODEL_OK;
 }
@@ -135,5 +189,6 @@ const char *model_state_problem(const Variables *v, const ModelState *s) {
     if (s->head < 0 || s->head >= EST_WINDOW_PAIRS) return "window head outside 0..P-1";
     if (s->fill < 0 || s->fill > EST_WINDOW_PAIRS) return "window fill outside 0..P";
     if (s->fill < EST_WINDOW_PAIRS && s->head != s->fill) return "window head differs from fill before the window is full";
+    if (s->bad_left < 0 || s->bad_left > EST_WINDOW_PAIRS) return "bad_left outside 0..P";
     return NULL;
 }
