@@ -50,7 +50,7 @@ def test_second_differently_shaped_mlp_exports_and_matches_onnxruntime(p30_model
     assert validate_fmu(str(fmu_path)) == []
     rng = np.random.default_rng(version)
     n = 2_030
-    lam, mu = rng.uniform(0, 1, n), rng.uniform(0.01, 1.2, n)
+    lam, mu = rng.uniform(0, 0.97, n), rng.uniform(0.01, 1.2, n)  # no locked wheel (lambda >= 0.98, issue 14)
     t, v, w, tw = signals_for_pairs(lam, mu)
     fmu = FmuDriver(fmu_path, unzip(fmu_path, tmp_path / "u"), {"inertia": 1e-6, **WIDE})
     assert fmu.md.coSimulation.modelIdentifier == "p30_estimator"
@@ -62,7 +62,7 @@ def test_second_differently_shaped_mlp_exports_and_matches_onnxruntime(p30_model
     full = out["window_fill"] == 30
     assert full.sum() == windows.shape[0] == n - 30
     ref = ort_run(p30_model, windows).reshape(-1)
-    # no metadata JSON: only physical checks (0 <= lambda <= 1, mu >= 0), all met here
+    # physical plausibility checks (estimator.inversion.classify_pair), all met here
     assert out["valid"][full].all()
     assert np.max(np.abs(out["slip_opt_hat"][full] - ref)) <= 1e-5
 
