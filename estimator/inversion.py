@@ -85,8 +85,7 @@ MU_MAX = 1.3                # no tyre on a runway or road exceeds this friction
 MU_BRAKING_MIN = -0.1       # below this while braking: the J domega/dt term or the load is wrong
 MU_TORQUE_BRAKING = 0.02    # Tw / (r N) above this: braking
 SLIP_NOISE = 0.05           # |lambda| within this: measurement noise (training data reach -0.033)
-MU_TRACTION = 0.05          # friction clearly transmitted: lambda must be positive
-MU_FREE = 0.01              # |mu| and Tw / (r N) below this: free-rolling wheel, lambda must be ~0
+MU_FREE = 0.01              # |mu| below this: no friction force, the wheel rolls freely, lambda must be ~0
 FAULT_PAIRS = 5             # this many bad pairs in a row latch the fault until reset
 
 
@@ -97,7 +96,9 @@ def classify_pair(lam: float, mu: float, mu_torque: float) -> int:
         return STATUS_WHEEL_LOCKED
     if mu > MU_MAX or (mu < MU_BRAKING_MIN and mu_torque > MU_TORQUE_BRAKING):
         return STATUS_IMPLAUSIBLE_FRICTION
-    if (lam < -SLIP_NOISE and mu > MU_TRACTION) or (lam > SLIP_NOISE and abs(mu) < MU_FREE and mu_torque < MU_FREE):
+    # an unpowered wheel never turns faster than the ground (lambda < 0 beyond noise), and a wheel that
+    # transmits no friction force rolls freely (lambda ~ 0): otherwise the radius (or a speed signal) is wrong
+    if lam < -SLIP_NOISE or (lam > SLIP_NOISE and abs(mu) < MU_FREE):
         return STATUS_SLIP_INCONSISTENT
     return STATUS_ESTIMATING
 

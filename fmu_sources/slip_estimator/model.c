@@ -15,8 +15,8 @@
  *                 entered; the last valid estimate is held;
  *   implausible   mu > MU_MAX (no tyre), or mu < MU_BRAKING_MIN while braking (mu_torque > MU_TORQUE_BRAKING):
  *                 wrong mass, inertia, radius or normal_force;
- *   inconsistent  lambda < -SLIP_NOISE while mu > MU_TRACTION (friction braking needs positive slip), or
- *                 lambda > SLIP_NOISE while the wheel is free (|mu| < MU_FREE, no torque): radius wrong.
+ *   inconsistent  lambda < -SLIP_NOISE (an unpowered wheel never turns faster than the ground), or
+ *                 lambda > SLIP_NOISE while no friction force acts (|mu| < MU_FREE): radius wrong.
  * A bad pair invalidates the estimate while it is in the window (as the old envelope check did); FAULT_PAIRS
  * bad pairs in a row latch the reason (a parameter error) until reset: the output stays at the fallback.
  *
@@ -46,7 +46,6 @@
 #define MU_BRAKING_MIN (-0.1)
 #define MU_TORQUE_BRAKING 0.02
 #define SLIP_NOISE 0.05
-#define MU_TRACTION 0.05
 #define MU_FREE 0.01
 #define FAULT_PAIRS 5
 
@@ -96,8 +95,9 @@ ModelStatus model_initialize(ModelInstance *inst) {
 static int classify_pair(double lam, double mu, double mu_torque) {
     if (lam >= LOCK_SLIP) return STATUS_WHEEL_LOCKED;
     if (mu > MU_MAX || (mu < MU_BRAKING_MIN && mu_torque > MU_TORQUE_BRAKING)) return STATUS_IMPLAUSIBLE_FRICTION;
-    if ((lam < -SLIP_NOISE && mu > MU_TRACTION) || (lam > SLIP_NOISE && fabs(mu) < MU_FREE && mu_torque < MU_FREE))
-        return STATUS_SLIP_INCONSISTENT;
+    /* an unpowered wheel never turns faster than the ground, and one that transmits no friction force
+     * rolls freely: otherwise the radius (or a speed signal) is wrong */
+    if (lam < -SLIP_NOISE || (lam > SLIP_NOISE && fabs(mu) < MU_FREE)) return STATUS_SLIP_INCONSISTENT;
     return STATUS_ESTIMATING;
 }
 
