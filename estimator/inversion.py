@@ -86,7 +86,8 @@ MU_BRAKING_MIN = -0.1       # below this while braking: the J domega/dt term or 
 MU_TORQUE_BRAKING = 0.02    # Tw / (r N) above this: braking
 SLIP_NOISE = 0.05           # |lambda| within this: measurement noise (training data reach -0.033)
 MU_FREE = 0.01              # |mu| below this: no friction force, the wheel rolls freely, lambda must be ~0
-FAULT_PAIRS = 5             # this many bad pairs in a row latch the fault until reset
+FAULT_HIT = 10              # fault score per bad pair (-1 per plausible pair, floor 0)
+FAULT_LATCH = 50            # score that latches the fault until reset: 5 bad pairs in a row, or > 1 in 11
 
 
 def classify_pair(lam: float, mu: float, mu_torque: float) -> int:

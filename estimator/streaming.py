@@ -20,7 +20,7 @@ Outputs (attributes), updated at each taken sample:
 * ``valid`` and ``status`` (``inversion.STATUS_*``): RLS: valid False after a sample with unusable inputs,
   True again at the next usable one (True at start). MLP: as the slip_estimator FMU: False at start, while
   the window fills, after unusable inputs, while an implausible pair (``inversion.classify_pair``) is in the
-  window, after ``FAULT_PAIRS`` of them in a row (latched) and while the wheel is locked; each change of
+  window, once the fault score reaches ``FAULT_LATCH`` (latched) and while the wheel is locked; each change of
   ``valid`` is logged (at most one message per ``STATUS_LOG_INTERVAL`` s);
 * ``slip_opt_hat``: ``fallback_slip_opt`` after an unusable sample and (MLP) while not valid, except while the
   wheel is locked (the last valid estimate is held), else the estimator's value clipped to
@@ -226,7 +226,7 @@ class MLPEstimator(StreamingEstimator):
         self.valid, self.status = False, inv.STATUS_FILLING
         self._bad_left = 0          # pairs until the latest implausible pair has left the window
         self._bad_status = inv.STATUS_ESTIMATING
-        self._bad_run = 0           # implausible pairs in a row
+        self._bad_run = 0           # fault score (inversion.FAULT_HIT per bad pair, -1 per plausible one)
         self.fault = inv.STATUS_ESTIMATING  # latched parameter fault (until reset)
         self._last_hat: Optional[float] = None
 
@@ -253,14 +253,15 @@ class MLPEstimator(StreamingEstimator):
             return
         if cls != inv.STATUS_ESTIMATING:
             self._bad_left, self._bad_status = self.window, cls
-            self._bad_run = min(self._bad_run + 1, inv.FAULT_PAIRS)
-            if self._bad_run >= inv.FAULT_PAIRS and self.fault == inv.STATUS_ESTIMATING:
+            if self._bad_run < inv.FAULT_LATCH:
+                self._bad_run += inv.FAULT_HIT
+            if self._bad_run >= inv.FAULT_LATCH and self.fault == inv.STATUS_ESTIMATING:
                 self.fault = cls
-                log.warning("t = %.6g s: %d implausible (slip, friction) pairs in a row, the latest (%g, %g): %s; "
-                            "the output stays at fallback_slip_opt = %g until reset", t, inv.FAULT_PAIRS, lam, mu,
+                log.warning("t = %.6g s: implausible (slip, friction) pairs persist, the latest (%g, %g): %s; "
+                            "the output stays at fallback_slip_opt = %g until reset", t, lam, mu,
                             inv.STATUS_TEXT[cls], self.fallback_slip_opt)
         else:
-            self._bad_run = 0
+            self._bad_run = max(self._bad_run - 1, 0)
             self._bad_left = max(self._bad_left - 1, 0)
         self._pairs.append((lam, mu))
         if self.fault != inv.STATUS_ESTIMATING or self._bad_left > 0:

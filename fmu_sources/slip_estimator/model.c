@@ -17,8 +17,10 @@
  *                 wrong mass, inertia, radius or normal_force;
  *   inconsistent  lambda < -SLIP_NOISE (an unpowered wheel never turns faster than the ground), or
  *                 lambda > SLIP_NOISE while no friction force acts (|mu| < MU_FREE): radius wrong.
- * A bad pair invalidates the estimate while it is in the window (as the old envelope check did); FAULT_PAIRS
- * bad pairs in a row latch the reason (a parameter error) until reset: the output stays at the fallback.
+ * A bad pair invalidates the estimate while it is in the window (as the old envelope check did). A fault score
+ * (+FAULT_HIT per bad pair, -1 per plausible pair, floor 0) reaching FAULT_LATCH latches the reason (a
+ * parameter error: 5 bad pairs in a row, or more than 1 in 11 for long) until reset: the output stays at the
+ * fallback. Isolated noisy pairs never latch.
  *
  * Sampling: a sample is due at the first communication point t >= n Ts (n = 0, 1, ...). It is taken by
  * the first model_calculate_outputs after the importer set inputs at that point, or at the start of
@@ -47,7 +49,8 @@
 #define MU_TORQUE_BRAKING 0.02
 #define SLIP_NOISE 0.05
 #define MU_FREE 0.01
-#define FAULT_PAIRS 5
+#define FAULT_HIT 10   /* fault score added per bad pair */
+#define FAULT_LATCH 50 /* score that latches the fault: 5 bad pairs in a row, or a bad rate above 1/11 */
 
 #define WINDOW_CAPACITY ((int)(sizeof(((ModelState *)0)->window_lam) / sizeof(double)))
 
@@ -155,15 +158,15 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
         if (cls != STATUS_ESTIMATING) {
             s->bad_left = EST_WINDOW_PAIRS; /* invalid until this pair has left the window */
             s->bad_status = cls;
-            if (s->bad_run < FAULT_PAIRS) s->bad_run++;
-            if (s->bad_run >= FAULT_PAIRS && s->fault == STATUS_ESTIMATING) {
+            if (s->bad_run < FAULT_LATCH) s->bad_run += FAULT_HIT;
+            if (s->bad_run >= FAULT_LATCH && s->fault == STATUS_ESTIMATING) {
                 s->fault = cls;
-                model_log_warning(inst, "t = %.6g s: %d implausible (slip, friction) pairs in a row, the latest "
-                                  "(%g, %g): %s; the output stays at fallback_slip_opt = %g until reset", t,
-                                  FAULT_PAIRS, lam, mu, status_text(cls), v->fallback_slip_opt);
+                model_log_warning(inst, "t = %.6g s: implausible (slip, friction) pairs persist, the latest (%g, %g): "
+                                  "%s; the output stays at fallback_slip_opt = %g until reset", t, lam, mu,
+                                  status_text(cls), v->fallback_slip_opt);
             }
         } else {
-            s->bad_run = 0;
+            if (s->bad_run > 0) s->bad_run--;
             if (s->bad_left > 0) s->bad_left--;
         }
     }
@@ -190,5 +193,8 @@ const char *model_state_problem(const Variables *v, const ModelState *s) {
     if (s->fill < 0 || s->fill > EST_WINDOW_PAIRS) return "window fill outside 0..P";
     if (s->fill < EST_WINDOW_PAIRS && s->head != s->fill) return "window head differs from fill before the window is full";
     if (s->bad_left < 0 || s->bad_left > EST_WINDOW_PAIRS) return "bad_left outside 0..P";
+    if (s->bad_run < 0 || s->bad_run > FAULT_LATCH + FAULT_HIT) return "fault score outside its range";
+    if (s->fault < STATUS_ESTIMATING || s->fault > STATUS_STEP_TOO_LONG) return "fault status outside the enumeration";
+    if (s->bad_status < STATUS_ESTIMATING || s->bad_status > STATUS_STEP_TOO_LONG) return "bad status outside the enumeration";
     return NULL;
 }
