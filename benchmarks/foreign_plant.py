@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from ctypes import byref
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Optional, Sequence
@@ -162,8 +163,19 @@ class EstimatorFMU:
         if self.version == 2:
             from fmpy.fmi2 import FMU2Slave
 
+            from fmpy.fmi1 import calloc, free
+            from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE, fmi2CallbackFunctions,
+                                   fmi2CallbackLoggerTYPE)
+            from fmpy.logging import addLoggerProxy
+
             self.s = FMU2Slave(guid=self.md.guid, unzipDirectory=self.dir, modelIdentifier=ident, instanceName="est")
-            self.s.instantiate(loggingOn=True)
+            cb = fmi2CallbackFunctions()
+            cb.logger = fmi2CallbackLoggerTYPE(lambda c, n, st, cat, msg: self.messages.append(msg.decode()))
+            cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+            cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+            addLoggerProxy(byref(cb))
+            self._cb = cb  # keep the callbacks alive as long as the instance
+            self.s.instantiate(callbacks=cb, loggingOn=True)
             self.s.setupExperiment(startTime=0.0)
             self.s.enterInitializationMode()
             self._set_real, self._get_real, self._get_int = self.s.setReal, self.s.getReal, self.s.getInteger
@@ -171,7 +183,7 @@ class EstimatorFMU:
             from fmpy.fmi3 import FMU3Slave
 
             self.s = FMU3Slave(guid=self.md.guid, unzipDirectory=self.dir, modelIdentifier=ident, instanceName="est")
-            self.s.instantiate(loggingOn=True)
+            self.s.instantiate(loggingOn=True, logMessage=lambda env, st, cat, msg: self.messages.append(msg.decode()))
             self.s.enterInitializationMode(startTime=0.0)
             self._set_real, self._get_real, self._get_int = self.s.setFloat64, self.s.getFloat64, self.s.getInt32
         for name, value in params.items():
@@ -215,6 +227,7 @@ class RunOutcome:
     t: np.ndarray = field(default_factory=lambda: np.zeros(0))
     slip_opt_hat: np.ndarray = field(default_factory=lambda: np.zeros(0))
     status: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    messages: list[str] = field(default_factory=list)   # the estimator FMU's log messages
 
 
 def run_case(case: GearCase, fmu: Optional[Path], *, coupling: str = "gauss-seidel", connect_normal_force: bool = True,
@@ -290,7 +303,9 @@ def run_case(case: GearCase, fmu: Optional[Path], *, coupling: str = "gauss-seid
         if v <= STOP_SPEED:
             stopped = True
             break
+    messages: list[str] = []
     if est is not None:
+        messages = list(est.messages)
         est.close()
     sts_a = np.array(sts, dtype=int)
     ts_a = np.array(ts)
@@ -303,7 +318,8 @@ def run_case(case: GearCase, fmu: Optional[Path], *, coupling: str = "gauss-seid
         first_fault = float(ts_a[fault_any[0]] - FREE_ROLL)  # already during free rolling (negative)
     vf = float(np.mean(np.array(valids)[mask])) if sts and mask.any() else float("nan")
     return RunOutcome(distance=x_brake, stopped=stopped, valid_fraction=vf, status_counts=counts,
-                      first_fault_after_braking=first_fault, t=ts_a, slip_opt_hat=np.array(hats), status=sts_a)
+                      first_fault_after_braking=first_fault, t=ts_a, slip_opt_hat=np.array(hats), status=sts_a,
+                      messages=messages)
 
 
 # ------------------------------------------------------------------------------------------ main

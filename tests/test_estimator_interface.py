@@ -1,0 +1,278 @@
+"""The estimator FMU as a drop-in for other people's braking simulations (issue 14), checked from outside.
+
+normal_force input (connected / not connected), the status output and its enumeration, physical
+plausibility checks that reveal wrong mass, radius and inertia within the first second of braking (on the
+foreign aircraft plant of benchmarks/foreign_plant.py, written apart from optislip's plant and master),
+wheel-lock hold, the one-time warning for communication steps longer than sample_period (also through
+fmpy.simulate_fmu as documented), and rate-limited logging of changes of valid.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import shutil
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from optislip.common.vehicle import Vehicle
+from optislip.estimator import inversion as inv
+
+pytestmark = [pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler"), pytest.mark.slow]
+
+ROOT = Path(__file__).resolve().parent.parent
+VEH = Vehicle()
+MG = VEH.mass * VEH.g
+TS = 1e-3
+FALLBACK = 0.1
+
+
+def _foreign_plant():
+    """benchmarks/foreign_plant.py, loaded once from its file (benchmarks/ is not a package)."""
+    name = "optislip_bench_foreign_plant"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / "foreign_plant.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod  # dataclasses resolve their annotations through sys.modules
+        spec.loader.exec_module(mod)
+    return sys.modules[name]
+
+
+@pytest.fixture(scope="module")
+def shipped_fmus() -> dict[int, Path]:
+    from optislip.cosim.export import ensure_estimator_fmu
+
+    return {v: ensure_estimator_fmu(fmi_version=v) for v in (2, 3)}
+
+
+@pytest.fixture(scope="module")
+def drivers(shipped_fmus, tmp_path_factory):
+    """Opens an FmuDriver (tests/test_slip_estimator_fmu.py) on the shipped estimator."""
+    from test_slip_estimator_fmu import FmuDriver, unzip
+
+    dirs = {v: unzip(p, tmp_path_factory.mktemp(f"ship{v}")) for v, p in shipped_fmus.items()}
+
+    def open_(version: int, params: dict | None = None):
+        return FmuDriver(shipped_fmus[version], dirs[version], params)
+
+    return open_
+
+
+def braking_signals(n: int = 400, h: float = TS, lam0: float = 0.08):
+    """Smooth plausible braking signals: v falling from 50 m/s, slip around lam0, mu ~ 0.5."""
+    t = np.arange(n) * h
+    v = 50.0 - 5.0 * t
+    lam = lam0 + 0.03 * np.sin(2 * np.pi * 3.0 * t)
+    w = v * (1.0 - lam) / VEH.radius
+    tw = 0.5 * VEH.radius * MG + 300.0 * np.cos(2 * np.pi * 2.0 * t)
+    return t, v, w, tw
+
+
+# ---------------------------------------------------------------------------------------- normal_force
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_normal_force_not_connected_is_mass_g_and_connected_load_scales_mu(drivers, version):
+    from optislip.estimator.streaming import MLPEstimator
+    from optislip.models import DEFAULT_MODEL
+
+    t, v, w, tw = braking_signals()
+    runs = {}
+    for name, fn in {"unset": None, "zero": np.zeros_like(t), "mg": np.full_like(t, MG),
+                     "varying": MG * (0.75 + 0.2 * np.cos(2 * np.pi * 1.5 * t))}.items():
+        d = drivers(version)
+        runs[name] = d.run(t, v, w, tw, fn)
+        d.close()
+    for name in ("zero", "mg"):  # 0 = not connected = the static load mass * g, bit for bit
+        for key in ("slip_opt_hat", "mu_meas", "valid", "status"):
+            np.testing.assert_array_equal(runs[name][key], runs["unset"][key])
+    fn = MG * (0.75 + 0.2 * np.cos(2 * np.pi * 1.5 * t))
+    a, b = runs["unset"], runs["varying"]
+    pair = np.arange(t.size) >= 1  # the first sample only starts the inversion
+    np.testing.assert_allclose(b["mu_meas"][pair] * fn[pair], a["mu_meas"][pair] * MG, rtol=1e-12)
+    assert np.all(b["valid"][60:]) and np.all(b["status"][60:] == inv.STATUS_ESTIMATING)
+    # the Python reference does the same
+    py = MLPEstimator(DEFAULT_MODEL).run_signals(t, v, w, tw, fn)
+    np.testing.assert_allclose(b["mu_meas"], py["mu_meas"], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(b["status"], py["status"])
+    np.testing.assert_array_equal(b["valid"], py["valid"])
+    assert np.abs(b["slip_opt_hat"] - py["slip_opt_hat"]).max() <= 1e-5
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -1.0])
+def test_unusable_normal_force_is_refused_naming_it(drivers, bad):
+    t, v, w, tw = braking_signals(200)
+    fn = np.full_like(t, MG)
+    fn[150] = bad
+    d = drivers(2)
+    out = d.run(t, v, w, tw, fn)
+    d.close()
+    assert out["valid"][149] and not out["valid"][150]
+    assert out["status"][150] == inv.STATUS_INPUT_NOT_USABLE and out["slip_opt_hat"][150] == FALLBACK
+    assert np.all(np.isfinite(out["mu_meas"])) and np.all(np.isfinite(out["slip_opt_hat"]))
+    warnings = [m for st, m in d.messages if st == 1]
+    assert any("normal_force" in m and "not usable" in m for m in warnings), warnings
+    assert out["status"][153] == inv.STATUS_ESTIMATING  # recovers: restart, then pairs again
+
+
+def test_rls_estimator_takes_normal_force_and_reports_status(built_fmus, tmp_path):
+    from test_slip_estimator_fmu import FmuDriver, unzip
+
+    fmu = built_fmus[("rls_estimator", 2)]
+    t, v, w, tw = braking_signals(200)
+    fn = np.full_like(t, 0.6 * MG)
+    res = {}
+    for name, f in (("unset", None), ("fn", fn)):
+        d = FmuDriver(fmu, unzip(fmu, tmp_path / name))
+        res[name] = d.run(t, v, w, tw, f)
+        d.close()
+    np.testing.assert_allclose(res["fn"]["mu_meas"][1:] * 0.6, res["unset"]["mu_meas"][1:], rtol=1e-12)
+    assert np.all(res["fn"]["status"] == inv.STATUS_ESTIMATING) and res["fn"]["valid"].all()
+
+
+# ---------------------------------------------------------------------------------------- wrong parameters
+
+
+def aircraft_case(fp):
+    """A 13.5 t main-gear wheel on a wet runway (lambda* ~ 0.12), load 0.55-0.85 of static, 30 ms actuator."""
+    return fp.GearCase(name="a320ish", load_t=13.5, radius=0.5, inertia=30.0,
+                       segments=((0.0, fp.surface_with_peak(0.12, 0.6)),), load_profile=(0.7, 0.15, 0.5),
+                       actuator_tau=0.03, torque_rate=5e5, omega_noise=0.03, omega_quantum=0.01, v0=60.0, seed=5)
+
+
+WRONG = {
+    "mass 1600 kg (car default) on 13.5 t": ({"mass": 1600.0}, False, inv.STATUS_IMPLAUSIBLE_FRICTION),
+    "all car defaults": ({"mass": 1600.0, "inertia": 0.45, "radius": 0.3}, False, None),
+    "radius +10 %": ({"radius": 0.55}, True, inv.STATUS_SLIP_INCONSISTENT),
+    "radius -10 %": ({"radius": 0.45}, True, inv.STATUS_SLIP_INCONSISTENT),
+    "inertia x10": ({"inertia": 300.0}, True, inv.STATUS_IMPLAUSIBLE_FRICTION),
+}
+
+
+@pytest.mark.parametrize("what", list(WRONG))
+def test_wrong_parameter_is_reported_within_one_second_and_output_falls_back(shipped_fmus, what):
+    fp = _foreign_plant()
+    params, connect, expected = WRONG[what]
+    out = fp.run_case(aircraft_case(fp), shipped_fmus[2], estimator_params=params, connect_normal_force=connect,
+                      t_max=fp.FREE_ROLL + 1.0)
+    assert out.first_fault_after_braking is not None and out.first_fault_after_braking <= 1.0
+    statuses = set(out.status[out.t >= fp.FREE_ROLL + 0.5].tolist())
+    if expected is not None:
+        assert statuses == {expected}, statuses  # latched: one reason for the rest of the run
+    else:
+        assert statuses <= {inv.STATUS_IMPLAUSIBLE_FRICTION, inv.STATUS_SLIP_INCONSISTENT}, statuses
+    late = out.t >= fp.FREE_ROLL + 0.5
+    assert np.all(out.slip_opt_hat[late] == FALLBACK)
+    assert any("persist" in m and "until reset" in m for m in out.messages), out.messages
+    # rate limit: a handful of messages, never one per step
+    assert len(out.messages) <= 10, out.messages
+
+
+@pytest.mark.parametrize("connect", [True, False])
+def test_right_parameters_raise_no_fault_on_the_foreign_plant(shipped_fmus, connect):
+    fp = _foreign_plant()
+    out = fp.run_case(aircraft_case(fp), shipped_fmus[2], connect_normal_force=connect, t_max=fp.FREE_ROLL + 2.0)
+    assert out.first_fault_after_braking is None, out.status_counts
+    assert out.valid_fraction > 0.95
+    assert not any("persist" in m for m in out.messages)
+
+
+# ---------------------------------------------------------------------------------------- wheel lock
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_locked_wheel_holds_the_last_estimate(drivers, version):
+    from optislip.estimator.streaming import MLPEstimator
+    from optislip.models import DEFAULT_MODEL
+
+    t, v, w, tw = braking_signals(400)
+    w = w.copy()
+    w[200:300] = 0.0   # locked: every pair would be (1, Tw / (r M g)) whatever the surface
+    tw = tw.copy()
+    d = drivers(version)
+    out = d.run(t, v, w, tw)
+    d.close()
+    assert out["valid"][199] and out["status"][199] == inv.STATUS_ESTIMATING
+    held = out["slip_opt_hat"][199]
+    # 200: the drop of omega gives a huge negative J domega/dt (implausible), then lock from 201 on
+    assert np.all(out["status"][201:300] == inv.STATUS_WHEEL_LOCKED)
+    assert not out["valid"][201:300].any() and np.all(out["slip_opt_hat"][201:300] == held)
+    assert np.all(out["window_fill"][201:300] == out["window_fill"][200])  # locked pairs are not entered
+    py = MLPEstimator(DEFAULT_MODEL).run_signals(t, v, w, tw)
+    np.testing.assert_array_equal(out["status"], py["status"])
+    np.testing.assert_array_equal(out["valid"], py["valid"])
+    assert np.abs(out["slip_opt_hat"] - py["slip_opt_hat"]).max() <= 1e-5
+
+
+# ---------------------------------------------------------------------------------------- step length
+
+
+@pytest.mark.parametrize("h, warned", [(TS, False), (2 * TS, True), (0.5 * TS, False)])
+def test_step_longer_than_sample_period_warns_once(drivers, h, warned):
+    t, v, w, tw = braking_signals(int(round(0.4 / h)), h)
+    d = drivers(2)
+    out = d.run(t, v, w, tw)
+    d.close()
+    msgs = [m for st, m in d.messages if "longer than sample_period" in m]
+    assert len(msgs) == (1 if warned else 0), msgs
+    ok = out["valid"]
+    assert ok[-1]
+    assert np.all(out["status"][ok] == (inv.STATUS_STEP_TOO_LONG if warned else inv.STATUS_ESTIMATING))
+
+
+def test_fmpy_simulate_fmu_documented_call_steps_at_the_sample_period(shipped_fmus):
+    """fmpy doubles its default output interval until <= 1000 points (64 ms for the 60 s default
+    experiment): the documented call passes output_interval = sample_period."""
+    from fmpy import simulate_fmu
+
+    tt = np.linspace(0.0, 2.0, 201)
+    lam = 0.08
+    sig = np.zeros(tt.size, dtype=[("time", float), ("v_meas", float), ("omega_meas", float), ("brake_torque", float)])
+    sig["time"] = tt
+    sig["v_meas"] = 40.0 - 5.0 * tt
+    sig["omega_meas"] = sig["v_meas"] * (1.0 - lam) / VEH.radius
+    sig["brake_torque"] = 0.5 * VEH.radius * MG
+    good = simulate_fmu(str(shipped_fmus[2]), stop_time=2.0, input=sig, output=["status", "valid"],
+                        output_interval=1e-3)
+    default = simulate_fmu(str(shipped_fmus[2]), stop_time=2.0, input=sig, output=["status", "valid"])
+    assert good["valid"][-1] and inv.STATUS_STEP_TOO_LONG not in set(good["status"].tolist())
+    assert default["valid"][-1] and default["status"][-1] == inv.STATUS_STEP_TOO_LONG
+
+
+# ---------------------------------------------------------------------------------------- logging, docs
+
+
+def test_changes_of_valid_are_logged_rate_limited(drivers):
+    t, v, w, tw = braking_signals(2000)
+    v = v.copy()
+    v[100::40] = math.nan   # valid drops and comes back every 40 ms for 2 s (~100 changes)
+    d = drivers(2)
+    out = d.run(t, v, w, tw)
+    d.close()
+    changes = int(np.count_nonzero(np.diff(out["valid"].astype(int))))
+    assert changes > 80
+    logged = [m for st, m in d.messages if ": valid = " in m]
+    assert 2 <= len(logged) <= 2.0 / inv.STATUS_LOG_INTERVAL + 1, logged
+    assert any("not logged" in m for m in logged)
+
+
+def test_status_enumeration_call_order_and_network_documented(shipped_fmus):
+    from fmpy import read_model_description
+
+    md = read_model_description(str(shipped_fmus[2]))
+    var = {v.name: v for v in md.modelVariables}
+    assert var["status"].causality == "output" and var["status"].type == "Integer"
+    assert var["normal_force"].causality == "input" and float(var["normal_force"].start) == 0.0
+    for code in range(8):
+        assert f"{code} " in var["status"].description
+    with zipfile.ZipFile(shipped_fmus[2]) as z:
+        html = z.read("documentation/index.html").decode()
+    for text in inv.STATUS_TEXT.values():
+        assert text.split(":")[0] in html
+    for phrase in ("normal_force", "output_interval", "doStep", "256", "128"):
+        assert phrase in html, phrase
+    assert "[250, 250]" not in html
