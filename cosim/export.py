@@ -322,7 +322,7 @@ positive when braking, set at each communication point and held over the followi
 <li>Slip &lambda; = (v &minus; r&omega;)/v (0 = free rolling, 1 = locked wheel).</li>
 <li><code>normal_force</code>: the wheel's load on the ground N, in newtons. On an aircraft it runs between
 about 0.5 and 0.9 of the static load during a rollout; connect it when it is known (strut sensors, the
-aircraft model). Its start value 0 means <em>not connected</em>: the inversion then uses <code>mass</code> &middot;
+aircraft model). Its start value 0 means "not connected": the inversion then uses <code>mass</code> &middot;
 <code>g</code>. NaN, Inf or a negative value makes the sample unusable (status 3).</li>
 <li>Friction from the wheel equation: &mu; = (J d&omega;/dt + T&#772;<sub>w</sub>) / (r N), N =
 <code>normal_force</code> if &gt; 0, else M g, with
