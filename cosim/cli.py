@@ -30,9 +30,9 @@ def _cmd_build(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from optislip.estimator.train import train_from_config
+    from optislip.estimator.train_command import train
 
-    train_from_config(args.config, args.out, log=print)
+    train(config=args.config, recipe=args.recipe, out=args.out, work=args.work, log=lambda s: print(s, flush=True))
     return 0
 
 
@@ -103,11 +103,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_build)
 
     p = sub.add_parser("train", help="generate the dataset and train the MLP estimator")
+    p.add_argument("--recipe", default=None,
+                   help="a recipe: 'default' rebuilds the shipped default estimator from nothing (all stages), "
+                        "'quick' a small model in about two minutes, or a recipe TOML file")
     p.add_argument("--config", default=None,
-                   help="TOML config (default: the paper's, estimator/configs/paper.toml; "
-                        "estimator/configs/improved.toml trains the shipped default estimator)")
+                   help="one TOML training config (default: the paper's, estimator/configs/paper.toml)")
+    p.add_argument("--work", default=None,
+                   help="a recipe's work dir: stage models, stamps, window sets; a rerun resumes there "
+                        "(default $OPTISLIP_DATA_CACHE/../recipes/<recipe>)")
     p.add_argument("--out", default=None,
-                   help="output ONNX path (default models/paper_mlp.onnx, or models/slip_mlp.onnx for an improved config)")
+                   help="output ONNX path (a config: default models/paper_mlp.onnx, or "
+                        "models/candidates/improved.onnx for an improved config; a recipe: a copy of its result)")
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("evaluate", help="Table I: RMSE of a model on the dataset splits")

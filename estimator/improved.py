@@ -55,6 +55,7 @@ IMPROVED_CONFIG = CONFIG_DIR / "improved.toml"
 METADATA_FORMAT = "optislip-slip-mlp/1"
 PARITY_TOLERANCE = 1e-5
 GENERATOR_VERSION = "closed-loop-windows/2"   # bump when estimator/closed_loop_data.py changes its output
+TRAINER_VERSION = "improved-trainer/1"        # bump when train_improved gives other weights for the same inputs
 
 _MODEL_KEYS = {"hidden": list, "activation": str, "features": str}
 _TRAIN_KEYS = {"seed": int, "optimizer": str, "lr": float, "epochs": int, "batch_size": int,
@@ -76,7 +77,19 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
     if not path.is_file():
         raise ValueError(f"configuration file {str(path)!r} does not exist")
     with open(path, "rb") as fh:
-        raw = tomllib.load(fh)
+        try:
+            raw = tomllib.load(fh)
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"configuration file {str(path)!r} is not valid TOML: {exc}") from None
+    return improved_config_from_raw(raw, str(path))
+
+
+def improved_config_from_raw(raw: dict[str, Any], source: str,
+                             model_path: Callable[[str], str] = _repo_path) -> dict[str, Any]:
+    """Validate the tables of an improved-estimator config (``raw``, as read from TOML; ``source`` names it in
+    messages); ``model_path`` turns a ``training.init`` / ``dagger.policy`` entry into a file path (a recipe
+    maps stage names to its work dir). One ``ValueError`` lists every problem."""
+    path = source
     problems = [f"{k}: unknown key (known: {', '.join(sorted(_TOP_KEYS))})" for k in raw if k not in _TOP_KEYS]
     paper = raw.get("paper", {})
     paper_cfg_path = paper.get("config", "paper.toml")
@@ -104,10 +117,10 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
             continue
         want = _TRAIN_KEYS[k]
         if k == "init":   # warm start from a trained model
-            if not isinstance(v, str) or not Path(_repo_path(v)).is_file():
+            if not isinstance(v, str) or not Path(model_path(v)).is_file():
                 problems.append(f"training.{k} = {v!r}: expected the path of an ONNX model to start from")
             else:
-                training[k] = _repo_path(v)
+                training[k] = model_path(v)
             continue
         if want is float and not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
                                   and v >= 0):
@@ -147,7 +160,7 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
         if not pols or not all(isinstance(x, str) for x in pols):
             problems.append(f"dagger.policy = {pol!r}: expected \"self\", an ONNX path or a list of paths")
         else:
-            pols = [x if x == "self" else _repo_path(x) for x in pols]
+            pols = [x if x == "self" else model_path(x) for x in pols]
             dagger["policy"] = pols if isinstance(pol, list) else pols[0]
             for x in pols:
                 if x != "self" and not Path(x).is_file():
@@ -308,26 +321,34 @@ def ensemble_onnx(paths: Sequence[str | Path], out_path: str | Path) -> Path:
 # Training
 
 
-def build_training_data(cfg: dict[str, Any], log: Callable[[str], None] = print) -> dict[str, Any]:
-    """The paper dataset (its splits) and the closed-loop windows (train, and validation from another seed)."""
+def build_training_data(cfg: dict[str, Any], log: Callable[[str], None] = print,
+                        cache_dir: str | Path | None = None) -> dict[str, Any]:
+    """The paper dataset (its splits) and the closed-loop windows (train, and validation from another seed);
+    ``cache_dir``: where the window sets are cached (None: :func:`window_cache_dir`)."""
     t0 = time.perf_counter()
     paper = build_dataset(cfg["paper"], log=log)
     cl_cfg: ClosedLoopConfig = cfg["closed_loop"]
     from dataclasses import replace
 
     tr = cfg["training"]
-    cl_train = cached_closed_loop_windows(cl_cfg, log=log)
+    cl_train = cached_closed_loop_windows(cl_cfg, log=log, cache_dir=cache_dir)
     cl_val = cached_closed_loop_windows(replace(cl_cfg, seed=tr["validation_seed"], runs=tr["validation_runs"]),
-                                        log=None)
+                                        log=None, cache_dir=cache_dir)
     log(f"training data: paper train {len(paper.splits['train'])} windows, closed-loop train {len(cl_train)}, "
         f"closed-loop validation {len(cl_val)} ({time.perf_counter() - t0:.0f} s)")
     return {"paper": paper, "cl_train": cl_train, "cl_val": cl_val}
 
 
+def window_cache_dir() -> Path:
+    """``$OPTISLIP_DATA_CACHE``, default ``~/.cache/optislip_data/windows`` (outside the FMU cache
+    ``~/.cache/optislip`` that tools may wipe)."""
+    return Path(os.environ.get("OPTISLIP_DATA_CACHE", Path.home() / ".cache" / "optislip_data" / "windows"))
+
+
 def cached_closed_loop_windows(cfg: ClosedLoopConfig, log: Callable[[str], None] | None = None, *,
-                               policy: str | Path | None = None, policy_share: float = 0.0) -> WindowSet:
-    """:func:`build_closed_loop_windows`, cached under ``$OPTISLIP_DATA_CACHE`` (default
-    ``~/.cache/optislip_data/windows``, outside the FMU cache ``~/.cache/optislip`` that tools may wipe) by a
+                               policy: str | Path | None = None, policy_share: float = 0.0,
+                               cache_dir: str | Path | None = None) -> WindowSet:
+    """:func:`build_closed_loop_windows`, cached under ``cache_dir`` (None: :func:`window_cache_dir`) by a
     hash of the config, the policy model and ``GENERATOR_VERSION`` (bump it whenever the generator's output
     changes)."""
     import hashlib
@@ -339,7 +360,7 @@ def cached_closed_loop_windows(cfg: ClosedLoopConfig, log: Callable[[str], None]
         del fields_["min_window_pairs"]
     key = hashlib.sha256((json.dumps(fields_, sort_keys=True, default=list) + GENERATOR_VERSION + pol)
                          .encode()).hexdigest()[:20]
-    root = Path(os.environ.get("OPTISLIP_DATA_CACHE", Path.home() / ".cache" / "optislip_data" / "windows"))
+    root = Path(cache_dir) if cache_dir is not None else window_cache_dir()
     path = root / f"closed_loop_{key}.npz"
     if path.is_file():
         with np.load(path) as z:
@@ -397,27 +418,31 @@ def _warm_start(net, init: tuple | dict, model_cfg: dict[str, Any], slope_featur
             net.first_excite.weight.zero_()
 
 
-def train_improved(config_path: str | Path | None = None, out_path: str | Path = "models/candidates/improved.onnx",
+def train_improved(config_path: str | Path | dict[str, Any] | None = None,
+                   out_path: str | Path = "models/candidates/improved.onnx",
                    log: Callable[[str], None] = print, data: dict[str, Any] | None = None, *,
-                   dagger: bool = True, policies: list[str] | None = None) -> Path:
+                   dagger: bool = True, policies: list[str] | None = None,
+                   cache_dir: str | Path | None = None) -> Path:
     """Train the improved estimator per the config and write ONNX + metadata JSON; returns the ONNX path.
 
     With a ``[dagger]`` section (and ``dagger`` True) the closed-loop training windows are extended by
     on-policy windows, one set per entry of ``dagger.policy``: runs whose set-point comes from that policy
     estimator in the loop. An entry ``"self"`` at position i is the model this config trains with the first i
     policies only (written to ``<out>_round<i>.onnx``), so ``["self", "self"]`` is two DAgger rounds started
-    from the config without on-policy data. ``policies`` overrides the list (used for those rounds)."""
+    from the config without on-policy data. ``policies`` overrides the list (used for those rounds).
+    ``config_path`` may also be a config already loaded (:func:`improved_config_from_raw`); ``cache_dir``: where
+    the closed-loop window sets are cached (None: :func:`window_cache_dir`)."""
     import torch
 
     from .train import build_mlp, onnx_parity
 
-    cfg = load_improved_config(config_path)
+    cfg = config_path if isinstance(config_path, dict) else load_improved_config(config_path)
     out_path = Path(out_path)
     if out_path.suffix != ".onnx":
         raise ValueError(f"output path must end in .onnx, got {str(out_path)!r}")
     tr = cfg["training"]
     if data is None:
-        data = build_training_data(cfg, log)
+        data = build_training_data(cfg, log, cache_dir=cache_dir)
     paper, cl_train, cl_val = data["paper"], data["cl_train"], data["cl_val"]
     dg = cfg["dagger"] if dagger else None
     if dg is not None and policies is None:
@@ -430,15 +455,15 @@ def train_improved(config_path: str | Path | None = None, out_path: str | Path =
         extras = [cl_train]
         for i, pol in enumerate(policies):
             if pol == "self":
-                pol = train_improved(config_path, out_path.with_name(out_path.stem + f"_round{i}.onnx"), log,
-                                     data, policies=list(policy_path))
+                pol = train_improved(cfg, out_path.with_name(out_path.stem + f"_round{i}.onnx"), log,
+                                     data, policies=list(policy_path), cache_dir=cache_dir)
             policy_path.append(str(pol))
             # Policy i: seed + i, so that adding a policy to the list keeps the earlier windows (and cache).
             tm = dg.get("t_max")
             tm = (tm[i] if isinstance(tm, list) else tm) if tm is not None else cfg["closed_loop"].t_max
             extra = cached_closed_loop_windows(replace(cfg["closed_loop"], seed=dg["seed"] + i, runs=dg["runs"],
                                                        t_max=float(tm)),
-                                               log, policy=pol, policy_share=dg["share"])
+                                               log, policy=pol, policy_share=dg["share"], cache_dir=cache_dir)
             log(f"on-policy windows (policy {pol}): {len(extra)}")
             extras.append(extra)
         cl_train = WindowSet.concat(extras, cl_train.x.shape[1])

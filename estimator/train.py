@@ -191,37 +191,16 @@ def _versions() -> dict[str, str]:
             "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__, "platform": platform.platform()}
 
 
-def _is_improved_config(config_path: str | Path) -> bool:
-    """Whether a TOML config describes the improved estimator (it has a ``[closed_loop]`` table)."""
-    import tomllib
-
-    path = Path(config_path)
-    if not path.is_file():
-        return False  # load_config reports the missing file
-    with open(path, "rb") as fh:
-        try:
-            return "closed_loop" in tomllib.load(fh)
-        except tomllib.TOMLDecodeError:
-            return False  # load_config reports the syntax error
-
-
 def train_from_config(config_path: str | Path | None = None, out_path: str | Path | None = None,
                       log: Callable[[str], None] = print) -> Path:
     """Train from a config file, write ``out_path`` plus its metadata JSON; return the ONNX path.
 
     ``config_path`` None: the paper's configuration (``configs/paper.toml``), written by default to
-    ``models.PAPER_MODEL``. A config of the improved estimator (one with a ``[closed_loop]`` table, e.g.
-    ``configs/improved.toml``) is trained by ``estimator.improved.train_improved``, by default into
-    ``models.DEFAULT_MODEL`` (the shipped default estimator). Raises if the onnxruntime/torch parity
-    exceeds 1e-5."""
-    import torch  # noqa: F401  (fail early with a clear message when the extra is missing)
+    ``models.PAPER_MODEL``. (Improved-estimator configs and recipes: :mod:`estimator.train_command`.) Raises
+    if the onnxruntime/torch parity exceeds 1e-5."""
+    from .train_command import require_torch
 
-    if config_path is not None and _is_improved_config(config_path):
-        from optislip.models import DEFAULT_MODEL
-
-        from .improved import train_improved
-
-        return train_improved(config_path, out_path if out_path is not None else DEFAULT_MODEL, log=log)
+    require_torch()
     if out_path is None:
         from optislip.models import PAPER_MODEL
 

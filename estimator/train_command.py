@@ -1,0 +1,61 @@
+"""``optislip train``: one entry for a single training config or a multi-stage recipe.
+
+torch is the optional ``train`` extra; without it the command ends in one line naming the extra to install.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import tomllib
+from pathlib import Path
+from typing import Callable
+
+TRAIN_EXTRA_HINT = "pip install 'optislip[train]'"
+
+
+class MissingExtraError(ValueError):
+    """A command needs an optional dependency that is not installed (the message names the extra)."""
+
+
+def require_torch() -> None:
+    """Raise :class:`MissingExtraError` (one line: what is missing and what to install) without torch."""
+    if importlib.util.find_spec("torch") is None:
+        raise MissingExtraError(f"training needs PyTorch, which is not installed; install the train extra: "
+                                f"{TRAIN_EXTRA_HINT}")
+
+
+def _is_improved_config(config_path: str | Path) -> bool:
+    """Whether a TOML config describes the improved estimator (it has a ``[closed_loop]`` table)."""
+    path = Path(config_path)
+    if not path.is_file():
+        return False  # load_config reports the missing file
+    with open(path, "rb") as fh:
+        try:
+            return "closed_loop" in tomllib.load(fh)
+        except tomllib.TOMLDecodeError:
+            return False  # load_config reports the syntax error
+
+
+def train(config: str | Path | None = None, recipe: str | Path | None = None, out: str | Path | None = None,
+          work: str | Path | None = None, log: Callable[[str], None] = print) -> Path:
+    """Train per ``recipe`` (a shipped name such as ``default`` or ``quick``, or a recipe file) or per one
+    ``config`` (the paper's by default; a config with a ``[closed_loop]`` table trains the improved estimator);
+    returns the model's path. A recipe's stages go to ``work`` (default beside the window cache) and the
+    result is copied to ``out`` if given; a config's model goes to ``out`` (default the paper model
+    ``models/paper_mlp.onnx``, or ``models/candidates/improved.onnx`` for an improved config)."""
+    if config is not None and recipe is not None:
+        raise ValueError("give either --config or --recipe, not both")
+    require_torch()
+    if recipe is not None:
+        from .recipe import run_recipe
+
+        return run_recipe(recipe, work_dir=work, out_path=out, log=log)
+    if work is not None:
+        raise ValueError("--work is for recipes (their stages and window sets); a single config has none")
+    if config is not None and _is_improved_config(config):
+        from .improved import train_improved
+
+        return train_improved(config, out if out is not None else "models/candidates/improved.onnx", log=log)
+    from .train import train_from_config
+
+    return train_from_config(config, out, log=log)
