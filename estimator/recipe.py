@@ -138,7 +138,7 @@ def load_recipe(recipe: str | Path) -> Recipe:
     seen: set[str] = set()
     for i, st in enumerate(stages_raw):
         name = st.get("name")
-        where = f"stages[{i}]" + (f" ({name})" if isinstance(name, str) else "")
+        where = f"stages[{i}]" + (f" ({name})" if isinstance(name, str) and _NAME.fullmatch(name) else "")
         if not (isinstance(name, str) and _NAME.fullmatch(name)):
             problems.append(f"{where}.name = {name!r}: expected lower-case letters, digits and '_' "
                             "(at most 40, starting with a letter)")
@@ -195,8 +195,8 @@ def _library_versions() -> dict[str, str]:
 
 def stage_stamp(stage: Stage, model_of: Callable[[str], Path]) -> str:
     """The hash of every input of ``stage``: its config with each referenced stage replaced by the SHA-256 of
-    that stage's model (``model_of(name)``), the paper dataset config file, the window generator and library
-    versions."""
+    that stage's model (``model_of(name)``) and the paper dataset config file by the SHA-256 of its content,
+    the window generator, trainer and library versions."""
     from .improved import GENERATOR_VERSION, TRAINER_VERSION
 
     cfg = copy.deepcopy(stage.raw)
@@ -204,10 +204,11 @@ def stage_stamp(stage: Stage, model_of: Callable[[str], Path]) -> str:
         cfg["training"]["init"] = sha256_file(model_of(cfg["training"]["init"]))
     if "dagger" in cfg:
         cfg["dagger"]["policy"] = [sha256_file(model_of(p)) for p in _policies(cfg)]
-    paper = Path(cfg.get("paper", {}).get("config", "paper.toml"))
-    paper = paper if paper.is_absolute() else CONFIG_DIR / paper
+    # the paper dataset config by its content, not its path (a moved copy is the same input)
+    paper = Path(cfg.setdefault("paper", {}).get("config", "paper.toml"))
+    paper = paper if paper.is_absolute() or paper.is_file() else CONFIG_DIR / paper
+    cfg["paper"]["config"] = sha256_file(paper) if paper.is_file() else str(paper)
     doc = {"format": STAMP_FORMAT, "config": cfg, "generator": GENERATOR_VERSION, "trainer": TRAINER_VERSION,
-           "paper_config_sha256": sha256_file(paper) if paper.is_file() else None,
            "versions": _library_versions()}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 

@@ -5,7 +5,6 @@ torch is the optional ``train`` extra; without it the command ends in one line n
 
 from __future__ import annotations
 
-import importlib.util
 import tomllib
 from pathlib import Path
 from typing import Callable
@@ -19,9 +18,11 @@ class MissingExtraError(ValueError):
 
 def require_torch() -> None:
     """Raise :class:`MissingExtraError` (one line: what is missing and what to install) without torch."""
-    if importlib.util.find_spec("torch") is None:
+    try:
+        import torch  # noqa: F401
+    except ImportError:
         raise MissingExtraError(f"training needs PyTorch, which is not installed; install the train extra: "
-                                f"{TRAIN_EXTRA_HINT}")
+                                f"{TRAIN_EXTRA_HINT}") from None
 
 
 def _is_improved_config(config_path: str | Path) -> bool:
