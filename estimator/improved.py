@@ -55,6 +55,7 @@ IMPROVED_CONFIG = CONFIG_DIR / "improved.toml"
 METADATA_FORMAT = "optislip-slip-mlp/1"
 PARITY_TOLERANCE = 1e-5
 GENERATOR_VERSION = "closed-loop-windows/2"   # bump when estimator/closed_loop_data.py changes its output
+MIN_STEPS = 20                                # optimiser steps the one-cycle schedule needs at least
 TRAINER_VERSION = "improved-trainer/1"        # bump when train_improved gives other weights for the same inputs
 
 _MODEL_KEYS = {"hidden": list, "activation": str, "features": str}
@@ -513,6 +514,10 @@ def train_improved(config_path: str | Path | dict[str, Any] | None = None,
     n = xt.shape[0]
     bs = tr["batch_size"]
     steps = tr["epochs"] * math.ceil(n / bs)
+    if steps < MIN_STEPS:   # torch's OneCycleLR divides by zero at 10 steps and has no warm-up below
+        raise ValueError(f"training: {steps} optimiser steps (training.epochs = {tr['epochs']} x "
+                         f"{math.ceil(n / bs)} batches of training.batch_size = {bs} over {n} windows); the "
+                         f"one-cycle schedule needs at least {MIN_STEPS}: raise epochs or lower batch_size")
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tr["lr"], total_steps=steps, pct_start=0.1)
     uw = tr["undershoot_weight"]
 

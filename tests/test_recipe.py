@@ -47,6 +47,7 @@ stride = 20
 hidden = [8]
 [defaults.training]
 epochs = {a_epochs}
+batch_size = 64
 validation_runs = 4
 [[stages]]
 name = "a"
@@ -196,6 +197,18 @@ def test_bad_recipes_are_refused_before_any_training_with_the_value_named(tmp_pa
     with pytest.raises(RecipeError, match=message):
         run_recipe(recipe, work_dir=tmp_path / "work", log=lambda s: None)
     assert not (tmp_path / "work").exists() or not list((tmp_path / "work").rglob("*.onnx"))
+
+
+def test_too_few_optimiser_steps_are_refused_with_the_numbers(tmp_path):
+    """torch's one-cycle schedule divides by zero at exactly 10 steps: refused (< 20), not a traceback."""
+    recipe = write_recipe(tmp_path, extra='[[stages]]\nname = "d"\ntraining = { epochs = 1, batch_size = 4096 }\n')
+    recipe.write_text(recipe.read_text().replace('result = "c"', 'result = "d"'))
+    with pytest.raises(ValueError, match=r"training: 1 optimiser steps \(training\.epochs = 1 x 1 batches of "
+                                         r"training\.batch_size = 4096 over \d+ windows\); the one-cycle schedule "
+                                         r"needs at least 20: raise epochs or lower batch_size"):
+        run_recipe(recipe, work_dir=tmp_path / "work", log=lambda s: None)
+    assert not (tmp_path / "work" / "stages" / "d.onnx").exists()
+    assert not (tmp_path / "work" / "stages" / "d.stamp.json").exists()
 
 
 def test_a_stage_referring_to_a_later_stage_is_refused(tmp_path):
