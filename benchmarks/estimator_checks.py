@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from optislip import cosim  # noqa: E402
 import optislip.cosim.export as export  # noqa: E402
 import optislip.cosim.scenarios as scen  # noqa: E402
-from optislip.estimator.improved import comparison_table, paper_comparison  # noqa: E402
+from optislip.estimator.closed_loop_check import comparison_table, paper_comparison  # noqa: E402
 
 #: Samples after the lock before the window (P = 50) holds only locked pairs (lock-check).
 P_SETTLE = 50

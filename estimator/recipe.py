@@ -197,7 +197,8 @@ def stage_stamp(stage: Stage, model_of: Callable[[str], Path]) -> str:
     """The hash of every input of ``stage``: its config with each referenced stage replaced by the SHA-256 of
     that stage's model (``model_of(name)``) and the paper dataset config file by the SHA-256 of its content,
     the window generator, trainer and library versions."""
-    from .improved import GENERATOR_VERSION, TRAINER_VERSION
+    from .data_sources import GENERATOR_VERSION
+    from .improved import TRAINER_VERSION
 
     cfg = copy.deepcopy(stage.raw)
     if cfg.get("training", {}).get("init") is not None:
@@ -215,7 +216,7 @@ def stage_stamp(stage: Stage, model_of: Callable[[str], Path]) -> str:
 
 def default_work_dir(recipe: Recipe) -> Path:
     """``<window cache>/../recipes/<recipe name>``: beside the window cache, outside the repository."""
-    from .improved import window_cache_dir
+    from .data_sources import window_cache_dir
 
     return window_cache_dir().parent / "recipes" / recipe.name
 

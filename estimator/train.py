@@ -16,10 +16,7 @@ from __future__ import annotations
 
 import json
 import os
-import platform
-import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -27,36 +24,10 @@ import numpy as np
 
 from .config import DEFAULT_CONFIG, load_config
 from .dataset import Dataset, build_dataset
-from .onnx_model import INPUT_NAME, OUTPUT_NAME, OnnxSlipModel, mlp_to_onnx, sha256_file
-
-PARITY_TOLERANCE = 1e-5
-METADATA_FORMAT = "optislip-slip-mlp/1"
-
-
-def metadata_path(onnx_path: str | Path) -> Path:
-    """The metadata JSON that belongs to an ONNX model: same name, ``.json``."""
-    return Path(onnx_path).with_suffix(".json")
-
-
-def build_mlp(window: int, hidden: list[int], activation: str):
-    """The torch MLP: Linear(2P, h1) act ... Linear(hk, 1)."""
-    import torch.nn as nn
-
-    layers: list[Any] = []
-    width = 2 * window
-    for h in hidden:
-        layers += [nn.Linear(width, h), nn.ReLU() if activation == "relu" else nn.Tanh()]
-        width = h
-    layers.append(nn.Linear(width, 1))
-    return nn.Sequential(*layers)
-
-
-def _weights(net) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    import torch.nn as nn
-
-    lin = [m for m in net if isinstance(m, nn.Linear)]
-    return ([m.weight.detach().cpu().numpy().astype(np.float32) for m in lin],
-            [m.bias.detach().cpu().numpy().astype(np.float32) for m in lin])
+from .fit import fit
+from .mlp import (METADATA_FORMAT, PARITY_TOLERANCE, build_mlp, export_onnx, library_versions, metadata_path,
+                  onnx_parity)
+from .onnx_model import INPUT_NAME, OUTPUT_NAME, OnnxSlipModel, sha256_file
 
 
 def train_model(data: Dataset, cfg: dict[str, Any], log: Callable[[str], None] = print) -> tuple[Any, dict]:
@@ -100,67 +71,19 @@ def train_model(data: Dataset, cfg: dict[str, Any], log: Callable[[str], None] =
                      for i in range(0, xv.shape[0], 65536))
         return sq / xv.shape[0]
 
-    best = (float("inf"), -1, None)
-    history: list[dict[str, float]] = []
-    bs = tr["batch_size"]
-    t_start = time.perf_counter()
-    for epoch in range(1, tr["epochs"] + 1):
-        t0 = time.perf_counter()
-        net.train()
-        perm = torch.randperm(xt.shape[0], generator=gen)
-        total = 0.0
-        for i in range(0, xt.shape[0], bs):
-            idx = perm[i:i + bs]
-            opt.zero_grad(set_to_none=True)
-            loss = loss_fn(net(xt[idx]), yt[idx])
-            loss.backward()
-            opt.step()
-            total += float(loss.detach()) * idx.shape[0]
-        train_loss = total / xt.shape[0]
-        lr_used = float(opt.param_groups[0]["lr"])
-        if sched is not None:
-            sched.step()
+    def evaluate(epoch: int, train_loss: float, lr: float) -> tuple[float, dict[str, Any], str]:
         vloss = val_loss()
-        history.append({"epoch": epoch, "train_mse": train_loss, "validation_mse": vloss, "lr": lr_used,
-                        "seconds": time.perf_counter() - t0})
         # Without a validation split the training loss decides.
         score = vloss if np.isfinite(vloss) else train_loss
-        improved = score < best[0]
-        if improved:
-            best = (score, epoch, {k: v.detach().clone() for k, v in net.state_dict().items()})
-        log(f"epoch {epoch:3d}/{tr['epochs']}  train mse {train_loss:.3e}  val mse {vloss:.3e}  "
-            f"(val rmse {np.sqrt(vloss):.4f}){'  *' if improved else ''}  {time.perf_counter() - t0:.1f} s")
-        if not np.isfinite(train_loss):
-            raise RuntimeError(f"training diverged at epoch {epoch} (train loss {train_loss}); lower training.lr")
-        if tr["patience"] > 0 and epoch - best[1] >= tr["patience"]:
-            log(f"early stop: no better validation loss for {tr['patience']} epochs (best epoch {best[1]})")
-            break
-    net.load_state_dict(best[2])
-    net.eval()
-    return net, {"history": history, "best_epoch": best[1], "epochs_run": len(history),
-                 "train_seconds": time.perf_counter() - t_start}
+        return score, {"train_mse": train_loss, "validation_mse": vloss, "lr": lr}, \
+            f"train mse {train_loss:.3e}  val mse {vloss:.3e}  (val rmse {np.sqrt(vloss):.4f})"
 
+    def batch_loss(idx):
+        return loss_fn(net(xt[idx]), yt[idx])
 
-def export_onnx(net, window: int, activation: str, path: Path, doc: str = "") -> None:
-    """Write ``net`` as ONNX to ``path``."""
-    import onnx
-
-    weights, biases = _weights(net)
-    model = mlp_to_onnx(weights, biases, activation, window, doc)
-    onnx.save(model, str(path))
-
-
-def onnx_parity(net, onnx_path: Path, x: np.ndarray) -> float:
-    """Max |onnxruntime - torch| over the windows ``x``."""
-    import torch
-
-    if x.shape[0] == 0:
-        return 0.0
-    with torch.no_grad():
-        ref = np.concatenate([net(torch.from_numpy(x[i:i + 65536])).numpy().reshape(-1)
-                              for i in range(0, x.shape[0], 65536)])
-    got = OnnxSlipModel(onnx_path).predict(x)
-    return float(np.max(np.abs(got.astype(np.float64) - ref.astype(np.float64))))
+    info = fit(net, xt.shape[0], batch_loss, opt, epochs=tr["epochs"], batch_size=tr["batch_size"], generator=gen,
+               evaluate=evaluate, epoch_schedule=sched, patience=tr["patience"], log=log)
+    return net, info
 
 
 def rmse_by_split(model: OnnxSlipModel, data: Dataset) -> dict[str, float]:
@@ -180,15 +103,6 @@ def input_ranges(data: Dataset) -> dict[str, list[float]]:
     x = data.splits["train"].x
     return {"lambda": [float(x[:, 0::2].min()), float(x[:, 0::2].max())],
             "mu": [float(x[:, 1::2].min()), float(x[:, 1::2].max())]}
-
-
-def _versions() -> dict[str, str]:
-    import onnx
-    import onnxruntime
-    import torch
-
-    return {"python": platform.python_version(), "numpy": np.__version__, "torch": torch.__version__,
-            "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__, "platform": platform.platform()}
 
 
 def train_from_config(config_path: str | Path | None = None, out_path: str | Path | None = None,
@@ -243,7 +157,7 @@ def train_from_config(config_path: str | Path | None = None, out_path: str | Pat
             "training_seed": cfg["training"]["seed"],
             "dataset_sizes": {k: len(v) for k, v in data.splits.items()},
             "dataset_curves": int(data.curves.shape[0]),
-            "versions": _versions(),
+            "versions": library_versions(),
             "metrics": {"rmse": rmse, "best_epoch": info["best_epoch"], "epochs_run": info["epochs_run"],
                         "train_seconds": info["train_seconds"], "history": info["history"]},
             "onnx_parity": {"max_abs_diff": parity, "tolerance": PARITY_TOLERANCE,
@@ -261,19 +175,3 @@ def train_from_config(config_path: str | Path | None = None, out_path: str | Pat
     log("rmse: " + ", ".join(f"{k} {v:.4f}" for k, v in rmse.items()))
     log(f"wrote {out_path} and {mpath} (training {info['train_seconds']:.0f} s, {info['epochs_run']} epochs)")
     return out_path
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m estimator.train [--config FILE] [--out PATH.onnx]``."""
-    import argparse
-
-    p = argparse.ArgumentParser(prog="python -m estimator.train", description=__doc__.split("\n")[0])
-    p.add_argument("--config", default=None, help="TOML config (default: estimator/configs/paper.toml)")
-    p.add_argument("--out", default=None, help="output .onnx (default: models/paper_mlp.onnx for the paper's config, models/slip_mlp.onnx for an improved config)")
-    args = p.parse_args(argv)
-    train_from_config(args.config, args.out, log=lambda s: print(s, flush=True))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -114,7 +114,7 @@ def test_config_errors_name_every_bad_key():
 
 
 def _random_normalised_model(tmp_path, P=6, hidden=(16, 8), seed=0, min_window_pairs=None):
-    from optislip.estimator.improved import normalised_mlp_onnx
+    from optislip.estimator.mlp import normalised_mlp_onnx
 
     rng = np.random.default_rng(seed)
     widths = [2 * P, *hidden, 1]
@@ -154,7 +154,7 @@ def test_batch_estimator_equals_the_streaming_estimator(tmp_path, min_pairs):
     """The in-loop estimator of the fast check (improved.BatchEstimator) gives the outputs of the streaming
     reference (estimator.streaming.MLPEstimator) on the same signals, also for a model that estimates from
     a partial window (min_window_pairs)."""
-    from optislip.estimator.improved import BatchEstimator
+    from optislip.estimator.closed_loop_data import BatchEstimator
     from optislip.estimator.streaming import MLPEstimator
 
     P = 6
@@ -272,7 +272,7 @@ def test_numpy_closed_loop_check_runs_the_estimator_in_the_loop(tmp_path):
     from types import SimpleNamespace
 
     from optislip.estimator.friction import get_surface
-    from optislip.estimator.improved import closed_loop_eval
+    from optislip.estimator.closed_loop_check import closed_loop_eval
 
     path, *_ = _random_normalised_model(tmp_path, P=6)
 

@@ -104,7 +104,8 @@ def test_warm_start_reproduces_the_starting_mlp_exactly(tmp_path):
     import onnx
 
     from optislip.estimator.features import build_slope_net
-    from optislip.estimator.improved import _warm_start, normalised_mlp_onnx, read_normalised_mlp
+    from optislip.estimator.improved import _warm_start
+    from optislip.estimator.mlp import normalised_mlp_onnx, read_normalised_mlp
     from optislip.estimator.onnx_model import OnnxSlipModel
 
     rng = np.random.default_rng(4)
@@ -146,7 +147,7 @@ def test_warm_start_from_a_slope_feature_model_continues_it_exactly(tmp_path):
     assert np.abs(got - OnnxSlipModel(path).predict(x)).max() <= 1e-6
     with pytest.raises(ValueError, match="needs features"):
         _warm_start(net, init, {"hidden": [24, 12], "activation": "relu"}, False, str(path))
-    from optislip.estimator.improved import normalised_mlp_onnx
+    from optislip.estimator.mlp import normalised_mlp_onnx
 
     plain = tmp_path / "plain.onnx"
     onnx.save(normalised_mlp_onnx([np.zeros((4, 2 * P), np.float32), np.zeros((1, 4), np.float32)],

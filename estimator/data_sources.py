@@ -1,0 +1,89 @@
+"""The training data sources of the improved estimator: the paper's sweep windows (:mod:`estimator.dataset`),
+simulated closed-loop windows and on-policy (DAgger) windows (:mod:`estimator.closed_loop_data`), each
+closed-loop window set cached by content.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .closed_loop_data import ClosedLoopConfig, build_closed_loop_windows
+from .dataset import WindowSet, build_dataset
+from .onnx_model import sha256_file
+
+GENERATOR_VERSION = "closed-loop-windows/2"   # bump when estimator/closed_loop_data.py changes its output
+
+
+def build_training_data(cfg: dict[str, Any], log: Callable[[str], None] = print,
+                        cache_dir: str | Path | None = None) -> dict[str, Any]:
+    """The paper dataset (its splits) and the closed-loop windows (train, and validation from another seed);
+    ``cache_dir``: where the window sets are cached (None: :func:`window_cache_dir`)."""
+    t0 = time.perf_counter()
+    paper = build_dataset(cfg["paper"], log=log)
+    cl_cfg: ClosedLoopConfig = cfg["closed_loop"]
+    tr = cfg["training"]
+    cl_train = cached_closed_loop_windows(cl_cfg, log=log, cache_dir=cache_dir)
+    cl_val = cached_closed_loop_windows(replace(cl_cfg, seed=tr["validation_seed"], runs=tr["validation_runs"]),
+                                        log=None, cache_dir=cache_dir)
+    log(f"training data: paper train {len(paper.splits['train'])} windows, closed-loop train {len(cl_train)}, "
+        f"closed-loop validation {len(cl_val)} ({time.perf_counter() - t0:.0f} s)")
+    return {"paper": paper, "cl_train": cl_train, "cl_val": cl_val}
+
+
+def window_cache_dir() -> Path:
+    """``$OPTISLIP_DATA_CACHE``, default ``~/.cache/optislip_data/windows`` (outside the FMU cache
+    ``~/.cache/optislip`` that tools may wipe)."""
+    return Path(os.environ.get("OPTISLIP_DATA_CACHE", Path.home() / ".cache" / "optislip_data" / "windows"))
+
+
+def cached_closed_loop_windows(cfg: ClosedLoopConfig, log: Callable[[str], None] | None = None, *,
+                               policy: str | Path | None = None, policy_share: float = 0.0,
+                               cache_dir: str | Path | None = None) -> WindowSet:
+    """:func:`build_closed_loop_windows`, cached under ``cache_dir`` (None: :func:`window_cache_dir`) by a
+    hash of the config, the policy model and ``GENERATOR_VERSION`` (bump it whenever the generator's output
+    changes)."""
+    pol = "" if policy is None else sha256_file(policy) + f"/{policy_share}"
+    fields_ = asdict(cfg)
+    if not fields_["min_window_pairs"]:  # added later: its default keeps the keys of earlier caches
+        del fields_["min_window_pairs"]
+    key = hashlib.sha256((json.dumps(fields_, sort_keys=True, default=list) + GENERATOR_VERSION + pol)
+                         .encode()).hexdigest()[:20]
+    root = Path(cache_dir) if cache_dir is not None else window_cache_dir()
+    path = root / f"closed_loop_{key}.npz"
+    if path.is_file():
+        with np.load(path) as z:
+            if log:
+                log(f"closed-loop windows from cache {path}")
+            return WindowSet(z["x"], z["y"], z["curve"])
+    ws = build_closed_loop_windows(cfg, log=log, policy=policy, policy_share=policy_share)
+    root.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=root, suffix=".npz")
+    os.close(fd)
+    np.savez(tmp, x=ws.x, y=ws.y, curve=ws.curve)
+    os.replace(tmp, path)
+    return ws
+
+
+def on_policy_window_set(cfg: dict[str, Any], i: int, policy: str | Path, log: Callable[[str], None] = print,
+                         cache_dir: str | Path | None = None) -> WindowSet:
+    """The on-policy windows of policy ``i`` (the ``policy`` model): ``dagger.runs`` closed-loop runs,
+    ``dagger.share`` of them with the set-point from that policy in the loop, seed ``dagger.seed + i`` (so
+    adding a policy to the list keeps the earlier windows and their cache), horizon ``dagger.t_max`` (one
+    number or one per policy; default the closed-loop runs' ``t_max``)."""
+    dg = cfg["dagger"]
+    tm = dg.get("t_max")
+    tm = (tm[i] if isinstance(tm, list) else tm) if tm is not None else cfg["closed_loop"].t_max
+    ws = cached_closed_loop_windows(replace(cfg["closed_loop"], seed=dg["seed"] + i, runs=dg["runs"],
+                                            t_max=float(tm)),
+                                    log, policy=policy, policy_share=dg["share"], cache_dir=cache_dir)
+    log(f"on-policy windows (policy {policy}): {len(ws)}")
+    return ws
