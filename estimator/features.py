@@ -39,8 +39,11 @@ SLOPE_EPS = 1e-10
 KIND = "slope-features/1"     # ONNX metadata "features" of a model with this front-end
 
 
-def feature_constants(window: int) -> dict[str, np.ndarray]:
-    """The constant matrices of the front-end for P = ``window`` pairs (float32, interleaved input)."""
+def feature_constants(window: int, eps: float = SLOPE_EPS,
+                      excitation_scales: Sequence[float] = EXCITATION_SCALES) -> dict[str, np.ndarray]:
+    """The constant matrices of the front-end for P = ``window`` pairs (float32, interleaved input); ``eps`` and
+    ``excitation_scales``: the denominator floor and excitation scales (defaults: today's constants; a model
+    trained with others keeps them, e.g. slope_v1 of the default recipe)."""
     P = window
     a1 = np.zeros((2 * P, 2 * P), np.float32)       # x -> (lambda_i - lambda_P ..., mu_i - mu_P ...)
     for i in range(P):
@@ -53,9 +56,9 @@ def feature_constants(window: int) -> dict[str, np.ndarray]:
     a2l[:P] = centre
     a2m[P:] = centre
     return {"A1": a1, "A2l": a2l, "A2m": a2m, "ones": np.ones((P, 1), np.float32),
-            "eps": np.array([[SLOPE_EPS]], np.float32),
+            "eps": np.array([[eps]], np.float32),
             "ks": (1.0 / np.array(SLOPE_SCALES, np.float32)).reshape(1, -1),
-            "ke": (1.0 / np.array(EXCITATION_SCALES, np.float32)).reshape(1, -1)}
+            "ke": (1.0 / np.array(excitation_scales, np.float32)).reshape(1, -1)}
 
 
 def window_slope(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -70,17 +73,22 @@ def window_slope(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (dl * dm).sum(axis=1) / (den + SLOPE_EPS), den
 
 
-def build_slope_net(window: int, hidden: Sequence[int], activation: str, mean: np.ndarray, std: np.ndarray):
-    """The torch module: raw windows (N, 2P) in, lambda* (N, 1) out (normalisation and features inside)."""
+def build_slope_net(window: int, hidden: Sequence[int], activation: str, mean: np.ndarray, std: np.ndarray,
+                    eps: float = SLOPE_EPS, excitation_scales: Sequence[float] = EXCITATION_SCALES):
+    """The torch module: raw windows (N, 2P) in, lambda* (N, 1) out (normalisation and features inside);
+    ``eps``, ``excitation_scales``: the front-end's constants (:func:`feature_constants`)."""
     import torch
     import torch.nn as nn
 
-    c = feature_constants(window)
+    c = feature_constants(window, eps, excitation_scales)
     n_s, n_e = c["ks"].shape[1], c["ke"].shape[1]
 
     class SlopeFeatureMLP(nn.Module):
         def __init__(self) -> None:
             super().__init__()
+            # plain attributes, not buffers: the state dict (warm starts, best-epoch copies) stays as it was
+            self.eps = float(eps)
+            self.excitation_scales = tuple(float(e) for e in excitation_scales)
             for name in ("A1", "A2l", "A2m", "ks", "ke"):
                 self.register_buffer(name, torch.from_numpy(c[name]))
             self.register_buffer("mean", torch.from_numpy(np.asarray(mean, np.float32).reshape(1, -1)))
@@ -99,7 +107,7 @@ def build_slope_net(window: int, hidden: Sequence[int], activation: str, mean: n
             d = x @ self.A1
             dl, dm = d @ self.A2l, d @ self.A2m
             den0 = (dl * dl).sum(dim=1, keepdim=True)
-            slope = (dl * dm).sum(dim=1, keepdim=True) / (den0 + SLOPE_EPS)
+            slope = (dl * dm).sum(dim=1, keepdim=True) / (den0 + self.eps)
             return torch.tanh(slope @ self.ks), torch.tanh(den0 @ self.ke)
 
         def forward(self, x):
@@ -116,7 +124,7 @@ def slope_net_onnx(net, window: int, activation: str, doc: str = "", metadata: d
     import torch.nn as nn
     from onnx import TensorProto, helper, numpy_helper
 
-    c = feature_constants(window)
+    c = feature_constants(window, net.eps, net.excitation_scales)
     inits = dict(c)
     sd = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in net.state_dict().items()}
     inits["input_mean"], inits["input_std"] = sd["mean"], sd["std"]

@@ -51,7 +51,7 @@ IMPROVED_CONFIG = CONFIG_DIR / "improved.toml"
 MIN_STEPS = 20                                # optimiser steps the one-cycle schedule needs at least
 TRAINER_VERSION = "improved-trainer/1"        # bump when train_improved gives other weights for the same inputs
 
-_MODEL_KEYS = {"hidden": list, "activation": str, "features": str}
+_MODEL_KEYS = {"hidden": list, "activation": str, "features": str, "slope_eps": float, "excitation_scales": list}
 _TRAIN_KEYS = {"seed": int, "optimizer": str, "lr": float, "epochs": int, "batch_size": int,
                "undershoot_weight": float, "closed_loop_weight": float, "weight_decay": float, "threads": int,
                "validation_seed": int, "validation_runs": int, "init": str}
@@ -102,6 +102,17 @@ def improved_config_from_raw(raw: dict[str, Any], source: str,
     if model["features"] not in ("none", "slope"):
         problems.append(f"model.features = {model['features']!r}: expected 'none' or 'slope' (the window-slope "
                         "front-end of estimator.features)")
+    # the front-end's constants (default: estimator.features' own); only a slope front-end has them
+    for k in ("slope_eps", "excitation_scales"):
+        if k in model and model["features"] != "slope":
+            problems.append(f"model.{k}: only for features = \"slope\" (the window-slope front-end)")
+    eps = model.get("slope_eps", 1.0)
+    if not (isinstance(eps, float) and math.isfinite(eps) and eps > 0):
+        problems.append(f"model.slope_eps = {eps!r}: expected a finite number > 0 (the slope's denominator floor)")
+    scales = model.get("excitation_scales", [1.0])
+    if not (isinstance(scales, list) and scales and all(isinstance(e, float) and math.isfinite(e) and e > 0
+                                                        for e in scales)):
+        problems.append(f"model.excitation_scales = {scales!r}: expected a list of numbers > 0")
     training = {"seed": 0, "optimizer": "adam", "lr": 2e-3, "epochs": 12, "batch_size": 512,
                 "undershoot_weight": 2.0, "closed_loop_weight": 1.0, "weight_decay": 0.0, "threads": 1,
                 "validation_seed": 1001, "validation_runs": 192, **raw.get("training", {})}
@@ -293,7 +304,11 @@ def train_improved(config_path: str | Path | dict[str, Any] | None = None,
         from .features import build_slope_net
 
         xt = torch.from_numpy(np.ascontiguousarray(xs, np.float32))
-        net = build_slope_net(P, cfg["model"]["hidden"], cfg["model"]["activation"], mean, std)
+        from .features import EXCITATION_SCALES, SLOPE_EPS
+
+        net = build_slope_net(P, cfg["model"]["hidden"], cfg["model"]["activation"], mean, std,
+                              eps=cfg["model"].get("slope_eps", SLOPE_EPS),
+                              excitation_scales=cfg["model"].get("excitation_scales", EXCITATION_SCALES))
         scale = (np.zeros_like(mean), np.ones_like(std))
     else:
         xt = torch.from_numpy((xs - mean) / std)

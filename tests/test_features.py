@@ -154,3 +154,50 @@ def test_warm_start_from_a_slope_feature_model_continues_it_exactly(tmp_path):
                                   [np.zeros(4, np.float32), np.zeros(1, np.float32)], "relu", P, init["mean"], init["std"]),
               str(plain))
     assert read_slope_net(plain) is None
+
+
+@pytest.mark.parametrize("model, message", [
+    ('features = "slope"\nslope_eps = 0.0', r"model\.slope_eps = 0\.0: expected a finite number > 0"),
+    ('features = "slope"\nslope_eps = "tiny"', r"model\.slope_eps = 'tiny': expected a finite number > 0"),
+    ('features = "slope"\nexcitation_scales = []', r"model\.excitation_scales = \[\]: expected a list of numbers > 0"),
+    ('features = "slope"\nexcitation_scales = [1e-3, -1e-5]',
+     r"model\.excitation_scales = \[0\.001, -1e-05\]: expected a list of numbers > 0"),
+    ('slope_eps = 1e-20', r"model\.slope_eps: only for features = \"slope\""),
+])
+def test_config_front_end_constants_are_checked(tmp_path, model, message):
+    from optislip.estimator.improved import load_improved_config
+
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(f"[model]\n{model}\n")
+    with pytest.raises(ValueError, match=message):
+        load_improved_config(cfg)
+
+
+def test_front_end_constants_reach_the_onnx_graph_and_the_torch_module(tmp_path):
+    """A model trained with other front-end constants (slope_v1 of the default recipe) keeps them: the torch
+    module and its ONNX graph compute the same features with them."""
+    torch = pytest.importorskip("torch")
+    import onnx
+    from onnx import numpy_helper
+
+    from optislip.estimator.features import build_slope_net, slope_net_onnx
+
+    P, scales = 10, [1e-1, 1e-3, 1e-5, 1e-7, 1e-9, 1e-11]
+    torch.manual_seed(0)
+    net = build_slope_net(P, [8], "relu", np.zeros(2 * P), np.ones(2 * P), eps=1e-20, excitation_scales=scales)
+    path = tmp_path / "m.onnx"
+    onnx.save(slope_net_onnx(net, P, "relu"), str(path))
+    init = {t.name: numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer}
+    assert init["eps"].item() == np.float32(1e-20)
+    assert np.array_equal(init["ke"], (1.0 / np.array(scales, np.float32)).reshape(1, -1))
+    assert net.first_excite.weight.shape == (8, len(scales))
+    # a creeping window (slips moving by 1e-7): the floor 1e-20 still trusts its slope, 1e-10 would not
+    lam = 0.1 + 1e-7 * np.arange(P)
+    x = np.stack([lam, 0.5 + 0.2 * (lam - 0.1)], axis=1).reshape(1, -1).astype(np.float32)
+    from optislip.estimator.onnx_model import OnnxSlipModel
+
+    with torch.no_grad():
+        ref = net(torch.from_numpy(x)).numpy().ravel()
+        fs, _ = net.features(torch.from_numpy(x))
+    assert abs(OnnxSlipModel(path).predict(x)[0] - ref[0]) <= 1e-5
+    assert float(fs[0, -1]) > 0.01   # tanh(slope / 10): slope ~ 0.2 is seen
