@@ -4,7 +4,7 @@ A window taken while a controller holds the slip (or while an open-loop wheel cr
 equilibrium) is nearly constant: its (lambda, mu) point alone does not tell on which side of the peak it
 lies, so a plain MLP answers with a prior and settles at a biased fixed point (snow/PI: +0.006 for the
 whole run). The least-squares slope of mu over lambda inside the window does tell, and in measured windows
-it follows the curve's slope closely even when lambda moves by 1e-5 (docs/improved_estimator.md). An MLP
+it follows the curve's slope closely even when lambda moves by 1e-5 (docs/history/improved_estimator.md). An MLP
 cannot learn that ratio from raw inputs (it would need weights of order 1e5), so it is given as features:
 
     d_i      = (lambda_i - lambda_P, mu_i - mu_P)           differences to the newest pair (exact in float)
