@@ -56,13 +56,16 @@ _TRAIN_KEYS = {"seed": int, "optimizer": str, "lr": float, "epochs": int, "batch
                "undershoot_weight": float, "closed_loop_weight": float, "weight_decay": float, "threads": int,
                "validation_seed": int, "validation_runs": int, "init": str}
 _TOP_KEYS = {"paper", "closed_loop", "model", "training", "dagger", "fmu"}
-REPO_ROOT = Path(__file__).resolve().parent.parent
 _DAGGER_KEYS = ("policy", "runs", "share", "seed", "t_max")
 
 
-def _repo_path(path: str) -> str:
-    """A model path of a config: as given if it exists (or is absolute), else relative to the repository root."""
-    return path if Path(path).is_file() or Path(path).is_absolute() else str(REPO_ROOT / path)
+def _path_beside(config: Path) -> Callable[[str], str]:
+    """The model-path rule of a config file: as given if absolute or found from the working directory, else
+    relative to the config file's folder (never the repository's: an installed package has none)."""
+    def resolve(path: str) -> str:
+        return path if Path(path).is_absolute() or Path(path).is_file() else str(config.parent / path)
+
+    return resolve
 
 
 def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
@@ -75,11 +78,11 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
             raw = tomllib.load(fh)
         except tomllib.TOMLDecodeError as exc:
             raise ValueError(f"configuration file {str(path)!r} is not valid TOML: {exc}") from None
-    return improved_config_from_raw(raw, str(path))
+    return improved_config_from_raw(raw, str(path), _path_beside(path))
 
 
 def improved_config_from_raw(raw: dict[str, Any], source: str,
-                             model_path: Callable[[str], str] = _repo_path) -> dict[str, Any]:
+                             model_path: Callable[[str], str] = str) -> dict[str, Any]:
     """Validate the tables of an improved-estimator config (``raw``, as read from TOML; ``source`` names it in
     messages); ``model_path`` turns a ``training.init`` / ``dagger.policy`` entry into a file path (a recipe
     maps stage names to its work dir). One ``ValueError`` lists every problem."""

@@ -267,3 +267,22 @@ def test_the_quick_recipe_beats_the_papers_table1_test_rmse(tmp_path):
     rmse = json.loads((tmp_path / "quick.json").read_text())["metrics"]["rmse"]
     print(f"quick recipe: {seconds:.0f} s, Table I {rmse}")
     assert out.is_file() and rmse["test"] < TABLE1["test"]
+
+
+def test_the_recipes_ship_as_package_data_and_load_from_an_installed_tree(tmp_path):
+    """The package as setuptools builds it (pyproject's package data), imported from outside the repository:
+    both recipes are there and load (their stages name no repository path)."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    lib = tmp_path / "lib"
+    subprocess.run([sys.executable, "-c", "import setuptools; setuptools.setup()", "-q", "build_py",
+                    "--build-lib", str(lib)], cwd=root, check=True, capture_output=True, timeout=120)
+    code = ("import optislip.estimator.recipe as r; "
+            "print(r.__file__); print(r.recipe_names()); "
+            "print([s.name for s in r.load_recipe('default').stages], r.load_recipe('quick').result)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=dict(os.environ, PYTHONPATH=str(lib)),
+                         capture_output=True, text=True, check=True, timeout=120).stdout.splitlines()
+    assert out[0] == str(lib / "optislip" / "estimator" / "recipe.py")
+    assert out[1] == "['default', 'quick']"
+    assert out[2] == "['v4b', 'v5', 'v6', 'v7', 'v8', 'slope_v1', 'v11', 'v13'] quick"
