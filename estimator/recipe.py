@@ -195,8 +195,8 @@ def _library_versions() -> dict[str, str]:
 
 def stage_stamp(stage: Stage, model_of: Callable[[str], Path]) -> str:
     """The hash of every input of ``stage``: its config with each referenced stage replaced by the SHA-256 of
-    that stage's model (``model_of(name)``) and the paper dataset config file by the SHA-256 of its content,
-    the window generator, trainer and library versions."""
+    that stage's model (``model_of(name)``), the SHA-256 of the paper dataset config file's content, the window
+    generator, trainer and library versions."""
     from .data_sources import GENERATOR_VERSION
     from .improved import TRAINER_VERSION
 
@@ -205,11 +205,11 @@ def stage_stamp(stage: Stage, model_of: Callable[[str], Path]) -> str:
         cfg["training"]["init"] = sha256_file(model_of(cfg["training"]["init"]))
     if "dagger" in cfg:
         cfg["dagger"]["policy"] = [sha256_file(model_of(p)) for p in _policies(cfg)]
-    # the paper dataset config by its content, not its path (a moved copy is the same input)
-    paper = Path(cfg.setdefault("paper", {}).get("config", "paper.toml"))
+    # the file improved_config_from_raw reads (absolute, from the working directory, else a shipped config)
+    paper = Path(cfg.get("paper", {}).get("config", "paper.toml"))
     paper = paper if paper.is_absolute() or paper.is_file() else CONFIG_DIR / paper
-    cfg["paper"]["config"] = sha256_file(paper) if paper.is_file() else str(paper)
     doc = {"format": STAMP_FORMAT, "config": cfg, "generator": GENERATOR_VERSION, "trainer": TRAINER_VERSION,
+           "paper_config_sha256": sha256_file(paper) if paper.is_file() else None,
            "versions": _library_versions()}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 

@@ -67,9 +67,10 @@ runs = 4
 """
 
 
-def write_recipe(tmp_path, name="tiny.toml", **kw):
-    paper = tmp_path / "tiny_paper.toml"
-    paper.write_text(TINY_PAPER)
+def write_recipe(tmp_path, name="tiny.toml", paper=None, **kw):
+    if paper is None:
+        paper = tmp_path / "tiny_paper.toml"
+        paper.write_text(TINY_PAPER)
     path = tmp_path / name
     path.write_text(tiny_recipe(str(paper), **kw))
     return path
@@ -144,7 +145,7 @@ def test_a_changed_stage_config_retrains_that_stage_and_the_stages_after_it(firs
     d, _, _, _ = first_run
     work = tmp_path / "work"
     shutil.copytree(d / "work", work)
-    changed = write_recipe(tmp_path, "changed.toml", b_epochs=2)
+    changed = write_recipe(tmp_path, "changed.toml", paper=d / "tiny_paper.toml", b_epochs=2)
     lines: list[str] = []
     run_recipe(changed, work_dir=work, log=lines.append)
     assert skipped_stages(lines) == ["a"] and trained_stages(lines) == ["b", "c"]
@@ -155,10 +156,30 @@ def test_a_changed_default_retrains_everything(first_run, tmp_path):
     d, _, _, _ = first_run
     work = tmp_path / "work"
     shutil.copytree(d / "work", work)
-    changed = write_recipe(tmp_path, "changed.toml", a_epochs=3)
+    changed = write_recipe(tmp_path, "changed.toml", paper=d / "tiny_paper.toml", a_epochs=3)
     lines: list[str] = []
     run_recipe(changed, work_dir=work, log=lines.append)
     assert trained_stages(lines) == ["a", "b", "c"]
+
+
+def test_a_changed_paper_dataset_config_retrains_everything(first_run, tmp_path):
+    """The paper dataset config counts by its content: same path, other seed -> every stage again."""
+    d, _, _, _ = first_run
+    work = tmp_path / "work"
+    shutil.copytree(d / "work", work)
+    paper = tmp_path / "tiny_paper.toml"
+    paper.write_text(TINY_PAPER.replace("seed = 3", "seed = 4"))
+    recipe = tmp_path / "tiny.toml"
+    recipe.write_text((d / "tiny.toml").read_text().replace(str(d / "tiny_paper.toml"), str(paper)))
+    lines: list[str] = []
+    run_recipe(recipe, work_dir=work, log=lines.append)
+    assert trained_stages(lines) == ["a", "b", "c"]
+    paper.write_text(TINY_PAPER)   # back to the first run's content: a's inputs match the first run's again
+    recipe.write_text((d / "tiny.toml").read_text())
+    lines = []
+    run_recipe(recipe, work_dir=work, log=lines.append)
+    assert trained_stages(lines) == ["a", "b", "c"]   # retrained: the stamps hold the other run's inputs now
+    assert sha256_file(work / "stages" / "c.onnx") == sha256_file(d / "work" / "stages" / "c.onnx")
 
 
 def test_a_tampered_stage_model_is_retrained(first_run, tmp_path):
