@@ -81,11 +81,12 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
     return improved_config_from_raw(raw, str(path), _path_beside(path))
 
 
-def improved_config_from_raw(raw: dict[str, Any], source: str,
-                             model_path: Callable[[str], str] = str) -> dict[str, Any]:
+def improved_config_from_raw(raw: dict[str, Any], source: str, model_path: Callable[[str], str] = str, *,
+                             check_files: bool = True) -> dict[str, Any]:
     """Validate the tables of an improved-estimator config (``raw``, as read from TOML; ``source`` names it in
     messages); ``model_path`` turns a ``training.init`` / ``dagger.policy`` entry into a file path (a recipe
-    maps stage names to its work dir). One ``ValueError`` lists every problem."""
+    maps stage names to its work dir); ``check_files`` False skips the check that those files exist (a recipe
+    validates its later stages before their models are trained). One ``ValueError`` lists every problem."""
     path = source
     problems = [f"{k}: unknown key (known: {', '.join(sorted(_TOP_KEYS))})" for k in raw if k not in _TOP_KEYS]
     paper = raw.get("paper", {})
@@ -125,7 +126,7 @@ def improved_config_from_raw(raw: dict[str, Any], source: str,
             continue
         want = _TRAIN_KEYS[k]
         if k == "init":   # warm start from a trained model
-            if not isinstance(v, str) or not Path(model_path(v)).is_file():
+            if not isinstance(v, str) or (check_files and not Path(model_path(v)).is_file()):
                 problems.append(f"training.{k} = {v!r}: expected the path of an ONNX model to start from")
             else:
                 training[k] = model_path(v)
@@ -155,7 +156,7 @@ def improved_config_from_raw(raw: dict[str, Any], source: str,
                         f"{pcfg['dataset']['window']}")
     dagger = raw.get("dagger")
     if dagger is not None:
-        dagger = {"policy": "self", "runs": 512, "share": 0.7, "seed": 4242, **dagger}
+        dagger = {"policy": [], "runs": 512, "share": 0.7, "seed": 4242, **dagger}
         for k in dagger:
             if k not in _DAGGER_KEYS:
                 problems.append(f"dagger.{k}: unknown key (known: {', '.join(_DAGGER_KEYS)})")
@@ -166,12 +167,16 @@ def improved_config_from_raw(raw: dict[str, Any], source: str,
         pol = dagger["policy"]
         pols = pol if isinstance(pol, list) else [pol]
         if not pols or not all(isinstance(x, str) for x in pols):
-            problems.append(f"dagger.policy = {pol!r}: expected \"self\", an ONNX path or a list of paths")
+            problems.append(f"dagger.policy = {pol!r}: expected an ONNX path or a list of paths (the models "
+                            "whose on-policy windows to add)")
+        elif "self" in pols:   # the rounds of the first DAgger configs
+            problems.append("dagger.policy = 'self': on-policy rounds are the stages of a recipe now "
+                            "(estimator/configs/recipes, docs/estimator.md); expected an ONNX path")
         else:
-            pols = [x if x == "self" else model_path(x) for x in pols]
-            dagger["policy"] = pols if isinstance(pol, list) else pols[0]
+            pols = [model_path(x) for x in pols]
+            dagger["policy"] = pols
             for x in pols:
-                if x != "self" and not Path(x).is_file():
+                if check_files and not Path(x).is_file():
                     problems.append(f"dagger.policy = {x!r}: no such ONNX file")
             # horizon of the on-policy runs: one number, or one per policy (a drift that builds up over
             # seconds of closed loop is only seen by runs that long); default the closed-loop runs' t_max
@@ -243,17 +248,15 @@ def _warm_start(net, init: tuple | dict, model_cfg: dict[str, Any], slope_featur
 def train_improved(config_path: str | Path | dict[str, Any] | None = None,
                    out_path: str | Path = "models/candidates/improved.onnx",
                    log: Callable[[str], None] = print, data: dict[str, Any] | None = None, *,
-                   dagger: bool = True, policies: list[str] | None = None,
                    cache_dir: str | Path | None = None) -> Path:
     """Train the improved estimator per the config and write ONNX + metadata JSON; returns the ONNX path.
 
-    With a ``[dagger]`` section (and ``dagger`` True) the closed-loop training windows are extended by
-    on-policy windows, one set per entry of ``dagger.policy``: runs whose set-point comes from that policy
-    estimator in the loop. An entry ``"self"`` at position i is the model this config trains with the first i
-    policies only (written to ``<out>_round<i>.onnx``), so ``["self", "self"]`` is two DAgger rounds started
-    from the config without on-policy data. ``policies`` overrides the list (used for those rounds).
-    ``config_path`` may also be a config already loaded (:func:`improved_config_from_raw`); ``cache_dir``: where
-    the closed-loop window sets are cached (None: :func:`window_cache_dir`)."""
+    With a ``[dagger]`` table the closed-loop training windows are extended by on-policy windows, one set per
+    model of ``dagger.policy`` (runs whose set-point comes from that estimator in the loop); successive rounds
+    are successive stages of a recipe (:mod:`estimator.recipe`). ``config_path``: a config file, or a config
+    already loaded (:func:`improved_config_from_raw`); ``data``: the output of
+    :func:`estimator.data_sources.build_training_data` if already built; ``cache_dir``: where the closed-loop
+    window sets are cached (None: :func:`estimator.data_sources.window_cache_dir`)."""
     import torch
 
     cfg = config_path if isinstance(config_path, dict) else load_improved_config(config_path)
@@ -264,19 +267,12 @@ def train_improved(config_path: str | Path | dict[str, Any] | None = None,
     if data is None:
         data = build_training_data(cfg, log, cache_dir=cache_dir)
     paper, cl_train, cl_val = data["paper"], data["cl_train"], data["cl_val"]
-    dg = cfg["dagger"] if dagger else None
-    if dg is not None and policies is None:
-        policies = dg["policy"] if isinstance(dg["policy"], list) else [dg["policy"]]
+    dg = cfg["dagger"]
     policy_path = None
-    if dg is not None and policies:
-        policy_path = []
-        extras = [cl_train]
-        for i, pol in enumerate(policies):
-            if pol == "self":
-                pol = train_improved(cfg, out_path.with_name(out_path.stem + f"_round{i}.onnx"), log,
-                                     data, policies=list(policy_path), cache_dir=cache_dir)
-            policy_path.append(str(pol))
-            extras.append(on_policy_window_set(cfg, i, pol, log, cache_dir=cache_dir))
+    if dg is not None:
+        policy_path = [str(p) for p in dg["policy"]]
+        extras = [cl_train] + [on_policy_window_set(cfg, i, pol, log, cache_dir=cache_dir)
+                               for i, pol in enumerate(policy_path)]
         cl_train = WindowSet.concat(extras, cl_train.x.shape[1])
     torch.set_num_threads(tr["threads"])
     torch.manual_seed(tr["seed"])

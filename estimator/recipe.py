@@ -161,13 +161,9 @@ def load_recipe(recipe: str | Path) -> Recipe:
                                 f"({', '.join(sorted(seen)) or 'there is none'})")
                 bad_refs = True
         if not bad_refs:
-            # Validate the rest now (before hours of training): references stand in as "self" rounds.
-            probe = copy.deepcopy(cfg)
-            probe.get("training", {}).pop("init", None)
-            if "dagger" in probe:
-                probe["dagger"]["policy"] = ["self"] * len(_policies(cfg))
+            # Validate the whole stage now, before hours of training (its input models do not exist yet).
             try:
-                improved_config_from_raw(probe, f"{path} {where}")
+                improved_config_from_raw(cfg, f"{path} {where}", check_files=False)
             except ValueError as exc:
                 problems.append(str(exc))
         seen.add(name)

@@ -258,7 +258,9 @@ def test_dagger_horizon_is_one_time_or_one_per_policy(tmp_path, t_max, ok):
     from optislip.estimator.improved import load_improved_config
 
     cfg = tmp_path / "c.toml"
-    cfg.write_text(f'[dagger]\npolicy = ["self", "self"]\nt_max = {t_max}\n')
+    for name in ("a.onnx", "b.onnx"):
+        (tmp_path / name).write_bytes(b"")   # the check is on the horizon: the files only need to exist
+    cfg.write_text(f'[dagger]\npolicy = ["a.onnx", "b.onnx"]\nt_max = {t_max}\n')
     if ok:
         assert load_improved_config(cfg)["dagger"]["t_max"] is not None
     else:
@@ -289,3 +291,17 @@ def test_numpy_closed_loop_check_runs_the_estimator_in_the_loop(tmp_path):
         for r, o in zip(ours, oracle):
             assert np.isfinite(r["stopping_distance_m"]) and r["rmse_slip_opt"] > 0
             assert o["rmse_slip_opt"] == 0.0
+
+
+def test_self_rounds_are_refused_with_the_recipe_named(tmp_path):
+    """DAgger rounds are recipe stages now: "self" in dagger.policy is refused, naming where rounds went."""
+    from optislip.estimator.improved import load_improved_config
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[dagger]\npolicy = ["self", "self"]\n')
+    with pytest.raises(ValueError, match=r"dagger\.policy = 'self': on-policy rounds are the stages of a recipe "
+                                         r"now \(estimator/configs/recipes, docs/estimator\.md\)"):
+        load_improved_config(cfg)
+    cfg.write_text('[dagger]\nruns = 4\n')
+    with pytest.raises(ValueError, match=r"dagger\.policy = \[\]: expected an ONNX path or a list of paths"):
+        load_improved_config(cfg)
