@@ -24,6 +24,7 @@ import numpy as np
 
 from .config import DEFAULT_CONFIG, load_config
 from .dataset import Dataset, build_dataset
+from .extras import require_torch
 from .fit import fit
 from .mlp import (METADATA_FORMAT, PARITY_TOLERANCE, build_mlp, export_onnx, library_versions, metadata_path,
                   onnx_parity)
@@ -112,8 +113,6 @@ def train_from_config(config_path: str | Path | None = None, out_path: str | Pat
     ``config_path`` None: the paper's configuration (``configs/paper.toml``), written by default to
     ``models.PAPER_MODEL``. (Improved-estimator configs and recipes: :mod:`estimator.train_command`.) Raises
     if the onnxruntime/torch parity exceeds 1e-5."""
-    from .train_command import require_torch
-
     require_torch()
     if out_path is None:
         from optislip.models import PAPER_MODEL

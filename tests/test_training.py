@@ -10,8 +10,9 @@ torch = pytest.importorskip("torch")
 
 from optislip.estimator.config import config_from_dict  # noqa: E402
 from optislip.estimator.dataset import build_dataset  # noqa: E402
+from optislip.estimator.mlp import build_mlp  # noqa: E402
 from optislip.estimator.onnx_model import OnnxSlipModel, sha256_file  # noqa: E402
-from optislip.estimator.train import build_mlp, train_from_config, train_model  # noqa: E402
+from optislip.estimator.train import train_from_config, train_model  # noqa: E402
 
 TINY_TOML = """
 [dataset]
