@@ -88,6 +88,9 @@ def improved_config_from_raw(raw: dict[str, Any], source: str, model_path: Calla
     maps stage names to its work dir); ``check_files`` False skips the check that those files exist (a recipe
     validates its later stages before their models are trained). One ``ValueError`` lists every problem."""
     path = source
+    not_tables = [f"{k} = {v!r}: expected a table" for k, v in raw.items() if k in _TOP_KEYS and not isinstance(v, dict)]
+    if not_tables:
+        raise ValueError(f"invalid improved-estimator configuration {str(path)!r}:\n  - " + "\n  - ".join(not_tables))
     problems = [f"{k}: unknown key (known: {', '.join(sorted(_TOP_KEYS))})" for k in raw if k not in _TOP_KEYS]
     paper = raw.get("paper", {})
     paper_cfg_path = paper.get("config", "paper.toml")

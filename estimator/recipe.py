@@ -150,6 +150,12 @@ def load_recipe(recipe: str | Path) -> Recipe:
             if k != "name" and k not in _STAGE_TABLES:
                 problems.append(f"{where}.{k}: unknown key (known: name, {', '.join(_STAGE_TABLES)})")
         cfg = _merge(defaults, {k: v for k, v in st.items() if k != "name"})
+        not_tables = [k for k in _STAGE_TABLES if k in cfg and not isinstance(cfg[k], dict)]
+        for k in not_tables:
+            problems.append(f"{where}.{k} = {cfg[k]!r}: expected a table")
+        if not_tables:
+            seen.add(name)
+            continue
         stage = Stage(name, cfg)
         init = cfg.get("training", {}).get("init")
         refs = ([("training.init", init)] if init is not None else []) + \
@@ -211,9 +217,13 @@ def stage_stamp(stage: Stage, model_of: Callable[[str], Path]) -> str:
 
 
 def default_work_dir(recipe: Recipe) -> Path:
-    """``<window cache>/../recipes/<recipe name>``: beside the window cache, outside the repository."""
+    """``<window cache>/../recipes/<recipe name>``: beside the window cache, outside the repository (a recipe
+    file whose name is not a stage-like name needs an explicit work dir)."""
     from .data_sources import window_cache_dir
 
+    if not _NAME.fullmatch(recipe.name):
+        raise RecipeError(f"recipe file name {recipe.name!r}: no default work dir for it (expected lower-case "
+                          "letters, digits and '_'); give one (--work DIR)")
     return window_cache_dir().parent / "recipes" / recipe.name
 
 

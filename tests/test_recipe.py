@@ -212,6 +212,9 @@ def test_out_gets_a_copy_of_the_result_and_its_metadata(first_run, tmp_path):
      r"dagger\.policy = '/etc/passwd': expected the name of an earlier stage"),
     ('[[stages]]\nname = "d"\nlr = 1\n', r"stages\[3\] \(d\)\.lr: unknown key"),
     ('[[stages]]\nname = "d"\ntraining = { epochs = 0 }\n', r"training\.epochs = 0: expected an integer >= 1"),
+    ('[[stages]]\nname = "d"\ntraining = 3\n', r"stages\[3\] \(d\)\.training = 3: expected a table"),
+    ('[[stages]]\nname = "d"\ndagger = "v4b"\n', r"stages\[3\] \(d\)\.dagger = 'v4b': expected a table"),
+    ('[[stages]]\nname = "d"\n[stages.dagger]\nruns = 4\n', r"dagger\.policy = \[\]: expected an ONNX path"),
 ])
 def test_bad_recipes_are_refused_before_any_training_with_the_value_named(tmp_path, extra, message):
     recipe = write_recipe(tmp_path, extra=extra)
@@ -230,6 +233,25 @@ def test_too_few_optimiser_steps_are_refused_with_the_numbers(tmp_path):
         run_recipe(recipe, work_dir=tmp_path / "work", log=lambda s: None)
     assert not (tmp_path / "work" / "stages" / "d.onnx").exists()
     assert not (tmp_path / "work" / "stages" / "d.stamp.json").exists()
+
+
+def test_a_result_that_is_no_stage_is_refused(tmp_path):
+    recipe = write_recipe(tmp_path)
+    recipe.write_text(recipe.read_text().replace('result = "c"', 'result = "zz"'))
+    with pytest.raises(RecipeError, match=r"result = 'zz': expected the name of a stage \(a, b, c\)"):
+        load_recipe(recipe)
+
+
+def test_the_stages_after_the_result_are_not_trained(tmp_path):
+    recipe = write_recipe(tmp_path)
+    recipe.write_text(recipe.read_text().replace('result = "c"', 'result = "b"'))
+    assert [s.name for s in load_recipe(recipe).stages] == ["a", "b"]
+
+
+def test_a_recipe_file_name_unfit_for_a_path_needs_an_explicit_work_dir(tmp_path):
+    recipe = write_recipe(tmp_path, name="My Recipe.toml")
+    with pytest.raises(RecipeError, match=r"recipe file name 'My Recipe': no default work dir for it"):
+        run_recipe(recipe, log=lambda s: None)
 
 
 def test_a_stage_referring_to_a_later_stage_is_refused(tmp_path):
