@@ -299,6 +299,8 @@ def test_train_without_torch_ends_in_one_line_naming_the_extra(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["no_torch"]
 
 
+@pytest.mark.slow
+@pytest.mark.train
 @pytest.mark.skipif(os.environ.get("OPTISLIP_TRAIN_SLOW") != "1",
                     reason="the full quick recipe (~2 min); OPTISLIP_TRAIN_SLOW=1 runs it")
 def test_the_quick_recipe_beats_the_papers_table1_test_rmse(tmp_path):
