@@ -331,3 +331,24 @@ def test_the_recipes_ship_as_package_data_and_load_from_an_installed_tree(tmp_pa
     assert out[0] == str(lib / "optislip" / "estimator" / "recipe.py")
     assert out[1] == "['default', 'quick']"
     assert out[2] == "['v4b', 'v5', 'v6', 'v7', 'v8', 'slope_v1', 'v11', 'v13'] quick"
+
+
+def test_the_cli_trains_a_recipe_resumes_it_and_refuses_mixed_options(tmp_path):
+    recipe = write_recipe(tmp_path)
+    cmd = [sys.executable, "-m", "optislip.cosim.cli", "train", "--recipe", str(recipe), "--work",
+           str(tmp_path / "work"), "--out", str(tmp_path / "out" / "m.onnx")]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert [ln.split("] ")[0].split("[stage ")[1] for ln in r.stdout.splitlines() if "] training (after" in ln] == \
+        ["1/3 a", "2/3 b", "3/3 c"]
+    assert (tmp_path / "out" / "m.onnx").read_bytes() == (tmp_path / "work" / "stages" / "c.onnx").read_bytes()
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode == 0 and r.stdout.count(": skipped") == 3
+    for extra, message in ((["--config", str(recipe)], "give either --config or --recipe, not both"),):
+        r = subprocess.run(cmd + extra, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        assert (r.returncode, r.stdout, r.stderr) == (2, "", f"optislip train: error: {message}\n")
+    r = subprocess.run([sys.executable, "-m", "optislip.cosim.cli", "train", "--work", str(tmp_path / "w2")],
+                       capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert (r.returncode, r.stderr) == (2, "optislip train: error: --work is for recipes (their stages and window "
+                                           "sets); a single config has none\n")
+    assert not (tmp_path / "w2").exists()
