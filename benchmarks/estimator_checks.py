@@ -24,7 +24,7 @@ from typing import Any, Callable
 from optislip import cosim
 import optislip.cosim.export as export
 import optislip.cosim.scenarios as scen
-from optislip.estimator.improved import comparison_table, paper_comparison
+from optislip.estimator.closed_loop_check import comparison_table, paper_comparison
 
 #: Samples after the lock before the window (P = 50) holds only locked pairs (lock-check).
 P_SETTLE = 50

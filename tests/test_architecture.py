@@ -28,16 +28,16 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
                    "optislip.estimator.inversion", "optislip.estimator.streaming", "optislip.estimator.rls",
                    "optislip.estimator.paper", "optislip.estimator.config", "optislip.cosim.export")),
     ("training", ("optislip.estimator.dataset", "optislip.estimator.closed_loop_data",
-                  "optislip.estimator.evaluate", "optislip.estimator.train", "optislip.estimator.improved")),
+                  "optislip.estimator.evaluate", "optislip.estimator.train", "optislip.estimator.improved",
+                  "optislip.estimator.mlp", "optislip.estimator.fit", "optislip.estimator.data_sources",
+                  "optislip.estimator.ensemble", "optislip.estimator.closed_loop_check",
+                  "optislip.estimator.extras", "optislip.estimator.recipe", "optislip.estimator.train_command")),
     ("cosim", ("optislip.cosim", "optislip.cosim.*")),
     ("cli", ("optislip.cosim.cli",)),
 )
 
 #: Known cycles being removed on another branch: (module, module) -> why. Empty when none is left.
-KNOWN_CYCLES: dict[frozenset[str], str] = {
-    frozenset({"optislip.estimator.improved", "optislip.estimator.train"}):
-        "the training engineer is merging improved.py and train.py into one module",
-}
+KNOWN_CYCLES: dict[frozenset[str], str] = {}
 
 
 def package_modules() -> dict[str, Path]:
