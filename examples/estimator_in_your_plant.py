@@ -39,10 +39,11 @@ while v > 5.0:
         est.setReal([f.valueReference], [M * G])
     slip_hat = est.getReal([vr["slip_opt_hat"]])[0]
     valid = est.getBoolean([vr["valid"]])[0]
-    # 3. your controller decides the torque (here: raise it while the slip is below the estimate), then tell
-    #    the estimator the torque you apply from t on, and step both
+    # 3. your controller decides the torque (here: an integral slip controller towards the estimate; while
+    #    valid is false slip_opt_hat is the fallback set-point), then tell the estimator the torque you
+    #    apply from t on, and step both
     slip = (v - R * omega) / v
-    torque = torque + 3000.0 * h if slip < slip_hat or not valid else torque
+    torque = max(0.0, torque + 5e4 * (slip_hat - slip) * h)
     est.setReal([vr["brake_torque"]], [torque])
     est.doStep(currentCommunicationPoint=t, communicationStepSize=h)
     for _ in range(10):  # your plant: explicit Euler, 10 substeps per communication step

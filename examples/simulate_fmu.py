@@ -1,5 +1,5 @@
 """fmpy.simulate_fmu on the optislip estimator FMU, fed from an input table (time, v_meas, omega_meas,
-brake_torque): a recorded braking manoeuvre, here made up by a few lines of wheel dynamics.
+brake_torque, normal_force): a recorded braking manoeuvre, here made up by a few lines of wheel dynamics.
 
 Usage: python simulate_fmu.py SLIP_ESTIMATOR.fmu
 Prints the estimated optimal slip at the end of the table beside the true one of the curve.
@@ -19,13 +19,14 @@ ts = start["sample_period"]  # the estimator samples every ts seconds (1 ms)
 M, J, R, G, c1, c2, c3 = 1600.0, 0.45, 0.3, 9.81, 0.857, 33.822, 0.347
 rows, v, omega, torque, t = [], 30.0, 30.0 / R, 0.0, 0.0
 while (v - R * omega) / v < 0.18:  # up to a little past the peak
-    rows.append((t, v, omega, torque))
+    rows.append((t, v, omega, torque, M * G))  # normal_force: the wheel's load on the ground (N)
     for _ in range(10):  # explicit Euler, 10 substeps per sample
         slip = (v - R * omega) / v
         force = (c1 * (1 - math.exp(-c2 * slip)) - c3 * slip) * M * G
         v, omega = v - ts / 10 * force / M, max(0.0, omega + ts / 10 * (R * force - torque) / J)
     t, torque = round(t + ts, 9), torque + 1500.0 * ts
-table = np.array(rows, dtype=[("time", float), ("v_meas", float), ("omega_meas", float), ("brake_torque", float)])
+table = np.array(rows, dtype=[("time", float), ("v_meas", float), ("omega_meas", float), ("brake_torque", float),
+                             ("normal_force", float)])
 
 result = simulate_fmu(
     path,

@@ -97,7 +97,7 @@ def test_window_estimator_fmu_matches_onnxruntime(models, name, version, tmp_pat
     assert validate_fmu(str(fmu_path)) == []
     rng = np.random.default_rng(version)
     n = 1_030
-    lam, mu = rng.uniform(0, 1, n), rng.uniform(0.01, 1.2, n)
+    lam, mu = rng.uniform(0, 0.97, n), rng.uniform(0.01, 1.2, n)  # 0.98 and above: a locked wheel
     t, v, w, tw = signals_for_pairs(lam, mu)
     fmu = FmuDriver(fmu_path, unzip(fmu_path, tmp_path / "u"), {"inertia": 1e-6, **WIDE})
     out = fmu.run(t, v, w, tw)
