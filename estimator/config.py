@@ -164,11 +164,12 @@ SCHEMA: dict[str, dict[str, Any]] = {
 }
 
 
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``over`` laid on top, tables merged key by key (neither argument is modified)."""
     out = copy.deepcopy(base)
     for key, value in over.items():
         if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
+            out[key] = deep_merge(out[key], value)
         else:
             out[key] = copy.deepcopy(value)
     return out
@@ -234,7 +235,7 @@ def load_config(path: str | Path | None = None) -> dict[str, Any]:
     problems: list[str] = []
     # Unknown keys are checked on the user's file itself so the message points at what they wrote.
     _unknown_only(SCHEMA, user, "", problems)
-    merged = _merge(base, user)
+    merged = deep_merge(base, user)
     try:
         validate_config(merged, str(path))
     except ConfigError as exc:
@@ -260,7 +261,7 @@ def config_from_dict(overrides: dict[str, Any]) -> dict[str, Any]:
         base = tomllib.load(fh)
     problems: list[str] = []
     _unknown_only(SCHEMA, overrides, "", problems)
-    merged = _merge(base, overrides)
+    merged = deep_merge(base, overrides)
     try:
         validate_config(merged, "<dict>")
     except ConfigError as exc:

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from .config import CONFIG_DIR
+from .config import CONFIG_DIR, deep_merge
 from .onnx_model import sha256_file
 
 RECIPE_DIR = CONFIG_DIR / "recipes"
@@ -84,16 +84,6 @@ class Recipe:
 def _policies(raw: dict[str, Any]) -> list[str]:
     pol = raw.get("dagger", {}).get("policy", [])
     return pol if isinstance(pol, list) else [pol]
-
-
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    out = copy.deepcopy(base)
-    for key, value in over.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = copy.deepcopy(value)
-    return out
 
 
 def recipe_names() -> list[str]:
@@ -149,7 +139,7 @@ def load_recipe(recipe: str | Path) -> Recipe:
         for k in st:
             if k != "name" and k not in _STAGE_TABLES:
                 problems.append(f"{where}.{k}: unknown key (known: name, {', '.join(_STAGE_TABLES)})")
-        cfg = _merge(defaults, {k: v for k, v in st.items() if k != "name"})
+        cfg = deep_merge(defaults, {k: v for k, v in st.items() if k != "name"})
         not_tables = [k for k in _STAGE_TABLES if k in cfg and not isinstance(cfg[k], dict)]
         for k in not_tables:
             problems.append(f"{where}.{k} = {cfg[k]!r}: expected a table")
