@@ -26,13 +26,14 @@ from optislip.common.friction import Burckhardt, MagicFormula
 from optislip.common.friction_check import negative_friction_problems
 
 __all__ = ["FamilyFit", "FitReport", "fit_burckhardt", "fit_magic_formula", "fit_curve", "main",
-           "POOR_RMSE_FRACTION", "POOR_SLIP_ERROR"]
+           "POOR_RMSE_FRACTION", "PEAK_REGION_RMSES", "peak_region"]
 
 #: A fit is poor when its RMSE exceeds this fraction of the data's peak mu (5 %: twice a typical sensor noise).
 POOR_RMSE_FRACTION = 0.05
-#: ... or when its lambda* is further than this from the data's peak slip (a controller tracking the fit's
-#: lambda* would then sit visibly off the measured peak).
-POOR_SLIP_ERROR = 0.03
+#: ... or when its lambda* lies outside the data's peak region: the slips whose measured mu is within
+#: this many fit RMSEs of the largest measured mu, widened to the neighbouring points. On a flat or noisy
+#: peak the largest point alone says little (noise picks it), so the region, not the point, is the test.
+PEAK_REGION_RMSES = 2.0
 
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 _C2_GRID = np.geomspace(0.5, 2000.0, 241)
@@ -49,6 +50,7 @@ class FamilyFit:
     mu_star: float
     lam_error: float  # fit lambda* - data's peak slip
     mu_error: float  # fit mu* - data's peak mu
+    peak_region: tuple[float, float]  # where the data's peak may be, given this fit's RMSE
     poor: bool
     notes: tuple[str, ...] = ()
 
@@ -80,7 +82,8 @@ class FitReport:
         for f in self.fits:
             params = ", ".join(f"{k} = {v:.6g}" for k, v in vars(f.curve).items())
             lines.append(f"  {f.family:13s} {params}: RMSE {f.rmse:.4g}, lambda* {f.lam_star:.4f} "
-                         f"({f.lam_error:+.4f}), mu* {f.mu_star:.4f} ({f.mu_error:+.4f})"
+                         f"({f.lam_error:+.4f}), mu* {f.mu_star:.4f} ({f.mu_error:+.4f}), peak region "
+                         f"[{f.peak_region[0]:.4f}, {f.peak_region[1]:.4f}]"
                          + ("  POOR FIT" if f.poor else ""))
             lines.extend(f"    note: {n}" for n in f.notes)
         lines.append(f"  best: {self.best.family}")
@@ -190,6 +193,14 @@ def fit_magic_formula(lam: np.ndarray, mu: np.ndarray, starts: int = 6) -> Magic
     return MagicFormula(math.exp(best_p[0]), math.exp(best_p[1]), d, float(best_p[2]))
 
 
+def peak_region(lam: np.ndarray, mu: np.ndarray, tolerance: float) -> tuple[float, float]:
+    """The slips where the peak of ``(lam, mu)`` may lie: the points with ``mu >= max - tolerance``,
+    widened to their outer neighbours (the peak of the underlying curve may lie between two samples)."""
+    near = np.flatnonzero(mu >= mu.max() - tolerance)
+    lo, hi = max(int(near[0]) - 1, 0), min(int(near[-1]) + 1, lam.size - 1)
+    return float(lam[lo]), float(lam[hi])
+
+
 def _family_fit(family: str, curve: Union[Burckhardt, MagicFormula], lam: np.ndarray, mu: np.ndarray,
                 data_peak: tuple[float, float]) -> FamilyFit:
     rmse = float(np.sqrt(np.mean((curve.mu(lam) - mu) ** 2)))
@@ -199,17 +210,18 @@ def _family_fit(family: str, curve: Union[Burckhardt, MagicFormula], lam: np.nda
     if rmse > POOR_RMSE_FRACTION * data_peak[1]:
         poor = True
         notes.append(f"RMSE {rmse:.4g} > {POOR_RMSE_FRACTION:g} x data peak mu {data_peak[1]:.4g}")
-    if abs(lam_star - data_peak[0]) > POOR_SLIP_ERROR:
+    region = peak_region(lam, mu, PEAK_REGION_RMSES * rmse)
+    if not region[0] <= lam_star <= region[1]:
         poor = True
-        notes.append(f"lambda* {lam_star:.4f} is {abs(lam_star - data_peak[0]):.4f} from the data's peak slip "
-                     f"{data_peak[0]:.4f} (more than {POOR_SLIP_ERROR:g})")
+        notes.append(f"lambda* {lam_star:.4f} is outside the data's peak region [{region[0]:.4f}, {region[1]:.4f}] "
+                     f"(points within {PEAK_REGION_RMSES:g} RMSE of the largest mu, and their neighbours)")
     model = "burckhardt" if isinstance(curve, Burckhardt) else "magic_formula"
     negative = negative_friction_problems(model, vars(curve))
     if negative:
         poor = True
         notes.extend(negative)
     return FamilyFit(family, curve, rmse, float(lam_star), float(mu_star), float(lam_star - data_peak[0]),
-                     float(mu_star - data_peak[1]), poor, tuple(notes))
+                     float(mu_star - data_peak[1]), region, poor, tuple(notes))
 
 
 def fit_curve(curve: MeasuredCurve) -> FitReport:
