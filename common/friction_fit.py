@@ -33,7 +33,9 @@ POOR_RMSE_FRACTION = 0.05
 #: ... or when its lambda* lies outside the data's peak region: the slips whose measured mu is within
 #: this many fit RMSEs of the largest measured mu, widened to the neighbouring points. On a flat or noisy
 #: peak the largest point alone says little (noise picks it), so the region, not the point, is the test.
-PEAK_REGION_RMSES = 2.0
+#: 4: the largest of ~50 noisy points sits ~2.5 sigma above the curve, a point at the true peak may sit
+#: 2 sigma below it; with 2 the example's wet_mf fit (lambda* 0.092, true 0.088) was wrongly flagged.
+PEAK_REGION_RMSES = 4.0
 
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 _C2_GRID = np.geomspace(0.5, 2000.0, 241)
