@@ -39,6 +39,10 @@ PEAK_REGION_RMSES = 4.0
 
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 _C2_GRID = np.geomspace(0.5, 2000.0, 241)
+#: The Magic-Formula search box over (log B, log C, E): B 0.01..1e4, C 0.05..3 (above 3 the curve
+#: oscillates on [0, 1]), E -100..100; keeps exp() finite on hostile data.
+_MF_LOW = np.array([math.log(0.01), math.log(0.05), -100.0])
+_MF_HIGH = np.array([math.log(1e4), math.log(3.0), 100.0])
 
 
 @dataclass(frozen=True)
@@ -150,6 +154,8 @@ def _levenberg_marquardt(p: np.ndarray, lam: np.ndarray, mu: np.ndarray, iterati
         jac = np.empty((r.size, 3))
         for k in range(3):
             h = 1e-7 * max(1.0, abs(p[k]))
+            if p[k] + h > _MF_HIGH[k]:
+                h = -h  # a backward difference at the upper bound
             q = p.copy()
             q[k] += h
             jac[:, k] = (_mf_residual(q, lam, mu)[0] - r) / h
@@ -157,9 +163,11 @@ def _levenberg_marquardt(p: np.ndarray, lam: np.ndarray, mu: np.ndarray, iterati
         grad = jac.T @ r
         improved = False
         while damping < 1e10:
-            step = np.linalg.solve(jtj + damping * np.diag(np.diag(jtj) + 1e-12), -grad)
-            q = p + step
-            q[1] = min(q[1], math.log(3.0))  # C above 3 makes the curve oscillate on [0, 1]
+            try:
+                step = np.linalg.solve(jtj + damping * np.diag(np.diag(jtj) + 1e-12), -grad)
+            except np.linalg.LinAlgError:
+                break
+            q = np.clip(p + step, _MF_LOW, _MF_HIGH)
             rq, _ = _mf_residual(q, lam, mu)
             cq = float(rq @ rq)
             if math.isfinite(cq) and cq < cost:
@@ -184,13 +192,13 @@ def fit_magic_formula(lam: np.ndarray, mu: np.ndarray, starts: int = 6) -> Magic
     for p in grid:
         r, d = _mf_residual(p, lam, mu)
         costs.append(float(r @ r) if d > 0 else math.inf)
-    best_p, best_cost = None, math.inf
-    for i in np.argsort(costs)[:starts]:
+    order = np.argsort(costs)
+    best_p, best_cost = grid[int(order[0])], math.inf
+    for i in order[:starts]:
         p = _levenberg_marquardt(grid[int(i)].copy(), lam, mu)
         r, _ = _mf_residual(p, lam, mu)
         if float(r @ r) < best_cost:
             best_p, best_cost = p, float(r @ r)
-    assert best_p is not None
     _, d = _mf_residual(best_p, lam, mu)
     return MagicFormula(math.exp(best_p[0]), math.exp(best_p[1]), d, float(best_p[2]))
 

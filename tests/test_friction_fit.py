@@ -122,6 +122,29 @@ def test_csv_round_trip_and_module_entry_point(tmp_path):
     assert "line 3: mu = -0.1: expected mu >= 0" in proc.stderr and "2 point(s)" in proc.stderr
 
 
+def test_odd_but_valid_curves_are_fitted_without_error():
+    """Curves that pass the reader but follow no tyre model (noise, a spike, 1e-12 values, ripples) get a
+    finite report flagged poor where the fit misses, never an exception (overflow, singular matrix)."""
+    rng = np.random.default_rng(11)
+    done = 0
+    for k in range(200):
+        lam = np.unique(np.sort(rng.uniform(0, 1, int(rng.integers(8, 60)))))
+        mu = [rng.uniform(0, 3, lam.size), np.where(np.arange(lam.size) == lam.size // 2, 2.9, 1e-300),
+              rng.uniform(0, 1e-12, lam.size), np.abs(np.sin(rng.uniform(1, 60) * lam)) * 2.0][k % 4]
+        try:
+            report = fit_curve(MeasuredCurve(lam, mu))
+        except CurveCsvError as exc:
+            assert "no peak" in str(exc) or "expected" in str(exc)
+            continue
+        for fit in report.fits:
+            assert all(math.isfinite(x) for x in (fit.rmse, fit.lam_star, fit.mu_star, fit.lam_error, fit.mu_error))
+            assert fit.poor or fit.rmse <= POOR_RMSE_FRACTION * report.data_mu_star
+        done += 1
+        if done == 24:
+            break
+    assert done == 24
+
+
 GOOD = np.linspace(0.0, 0.6, 20), SURFACES["dry_asphalt"].mu(np.linspace(0.0, 0.6, 20))
 
 
