@@ -115,6 +115,12 @@ class Domain:
                         radius=float(rng.uniform(*self.radius))) for _ in range(count)]
 
 
+def _show(value: Any) -> str:
+    """``repr(value)`` capped at 60 characters: a problem names the value, not a megabyte of it."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 def _number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
@@ -124,45 +130,45 @@ def _range(data: dict, key: str, path: str, problems: list[str]) -> tuple[float,
     unit, limit = LIMITS[path]
     value = data.get(key)
     if not (isinstance(value, list) and len(value) == 2 and all(_number(v) for v in value)):
-        problems.append(f"{path} = {value!r}: expected [min, max], two finite numbers in {unit}")
+        problems.append(f"{path} = {_show(value)}: expected [min, max], two finite numbers in {unit}")
         return (1.0, 1.0)
     lo, hi = float(value[0]), float(value[1])
     if not 0 < lo <= hi <= limit:
-        problems.append(f"{path} = {value!r}: expected 0 < min <= max <= {limit:g} ({unit})")
+        problems.append(f"{path} = {_show(value)}: expected 0 < min <= max <= {limit:g} ({unit})")
     return (lo, hi)
 
 
 def _table(data: dict, key: str, allowed: set[str], problems: list[str]) -> dict:
     value = data.get(key)
     if not isinstance(value, dict):
-        problems.append(f"[{key}] = {value!r}: expected a table with keys {sorted(allowed)}")
+        problems.append(f"[{key}] = {_show(value)}: expected a table with keys {sorted(allowed)}")
         return {}
     for extra in sorted(set(value) - allowed):
-        problems.append(f"{key}.{extra}: unknown key; expected one of {sorted(allowed)}")
+        problems.append(f"{key}.{extra[:40]}: unknown key; expected one of {sorted(allowed)}")
     return value
 
 
 def _csv_path(text: Any, base: Path, path: str, problems: list[str]) -> Optional[Path]:
     """The CSV file ``text`` names, resolved inside ``base``; None (and a problem) if it leaves it."""
     if not isinstance(text, str) or not text or len(text) > MAX_PATH_CHARS or "\0" in text:
-        problems.append(f"{path} = {str(text)[:60]!r}: expected a relative path of 1..{MAX_PATH_CHARS} characters")
+        problems.append(f"{path} = {_show(str(text)[:60])}: expected a relative path of 1..{MAX_PATH_CHARS} characters")
         return None
     if PurePosixPath(text).is_absolute() or PureWindowsPath(text).is_absolute() or PureWindowsPath(text).drive \
             or "\\" in text:
-        problems.append(f"{path} = {text!r}: expected a path relative to the domain file's folder "
+        problems.append(f"{path} = {_show(text)}: expected a path relative to the domain file's folder "
                         "(no absolute path, no drive, '/' as separator)")
         return None
     if ".." in PurePosixPath(text).parts:
-        problems.append(f"{path} = {text!r}: expected a path inside the domain file's folder (no '..')")
+        problems.append(f"{path} = {_show(text)}: expected a path inside the domain file's folder (no '..')")
         return None
     root = base.resolve()
     target = (root / text).resolve()
     if not target.is_relative_to(root):
-        problems.append(f"{path} = {text!r}: leads out of the domain file's folder (through a symlink) to "
-                        f"{str(target)!r}: expected a file inside {str(root)!r}")
+        problems.append(f"{path} = {_show(text)}: leads out of the domain file's folder (through a symlink) to "
+                        f"{_show(str(target))}: expected a file inside {_show(str(root))}")
         return None
     if target.suffix.lower() != ".csv":
-        problems.append(f"{path} = {text!r}: expected a .csv file")
+        problems.append(f"{path} = {_show(text)}: expected a .csv file")
         return None
     return target
 
@@ -170,39 +176,39 @@ def _csv_path(text: Any, base: Path, path: str, problems: list[str]) -> Optional
 def _surface(item: Any, i: int, base: Path, problems: list[str]) -> Optional[DomainSurface]:
     where = f"surfaces[{i}]"
     if not isinstance(item, dict):
-        problems.append(f"{where} = {item!r}: expected a table ([[surfaces]])")
+        problems.append(f"{where} = {_show(item)}: expected a table ([[surfaces]])")
         return None
     n0 = len(problems)
     name = item.get("name")
     if not isinstance(name, str) or not _NAME.match(name):
-        problems.append(f"{where}.name = {name!r}: expected a name of 1..40 letters, digits, '_' or '-' "
+        problems.append(f"{where}.name = {_show(name)}: expected a name of 1..40 letters, digits, '_' or '-' "
                         "starting with a letter")
     kinds = [k for k in ("burckhardt", "magic_formula", "csv") if k in item]
     allowed = {"name", "burckhardt", "magic_formula", "csv", "fit"}
     for extra in sorted(set(item) - allowed):
-        problems.append(f"{where}.{extra}: unknown key; expected one of {sorted(allowed)}")
+        problems.append(f"{where}.{extra[:40]}: unknown key; expected one of {sorted(allowed)}")
     if len(kinds) != 1:
         problems.append(f"{where}: has {kinds or 'none'} of burckhardt, magic_formula, csv: expected exactly one")
         return None
     kind = kinds[0]
     if "fit" in item and (kind != "csv" or item["fit"] not in _FITS):
-        problems.append(f"{where}.fit = {item['fit']!r}: expected one of {list(_FITS)}, and only with csv")
+        problems.append(f"{where}.fit = {_show(item['fit'])}: expected one of {list(_FITS)}, and only with csv")
     if kind in _FAMILY_KEYS:
         params = item[kind]
         names = _FAMILY_KEYS[kind]
         if not isinstance(params, dict) or set(params) != set(names):
-            problems.append(f"{where}.{kind} = {params!r}: expected a table with exactly the keys {list(names)}")
+            problems.append(f"{where}.{kind} = {_show(params)}: expected a table with exactly the keys {list(names)}")
             return None
         bad = [n for n in names if not _number(params[n])]
         for n in bad:
-            problems.append(f"{where}.{kind}.{n} = {params[n]!r}: expected a finite number")
+            problems.append(f"{where}.{kind}.{n} = {_show(params[n])}: expected a finite number")
         if bad:
             return None
         values = [float(params[n]) for n in names]
         positive = ("c2",) if kind == "burckhardt" else ("B", "C", "D")
         for n, v in zip(names, values):
             if n in positive and not v > 0:
-                problems.append(f"{where}.{kind}.{n} = {v!r}: expected a number > 0")
+                problems.append(f"{where}.{kind}.{n} = {_show(v)}: expected a number > 0")
         if len(problems) > n0:
             return None
         for reason in negative_friction_problems(kind, values):
@@ -217,7 +223,7 @@ def _surface(item: Any, i: int, base: Path, problems: list[str]) -> Optional[Dom
     try:
         measured = read_curve_csv(target)
     except CurveCsvError as exc:
-        problems.extend(f"{where}.csv = {item['csv']!r}: {p}" for p in exc.problems[:20])
+        problems.extend(f"{where}.csv = {_show(item['csv'])}: {p}" for p in exc.problems[:20])
         return None
     report = fit_curve(MeasuredCurve(measured.slip, measured.mu, item["csv"]))
     choice = item.get("fit", "best")
@@ -229,10 +235,10 @@ def domain_from_data(data: dict, base: Path, source: str = "<data>") -> Domain:
     """A :class:`Domain` from parsed TOML ``data`` (CSV paths relative to ``base``); ``DomainError`` otherwise."""
     problems: list[str] = []
     for extra in sorted(set(data) - _TOP_KEYS):
-        problems.append(f"{extra}: unknown key; expected one of {sorted(_TOP_KEYS)}")
+        problems.append(f"{extra[:40]}: unknown key; expected one of {sorted(_TOP_KEYS)}")
     name = data.get("name", "domain")
     if not isinstance(name, str) or not _NAME.match(name):
-        problems.append(f"name = {name!r}: expected 1..40 letters, digits, '_' or '-' starting with a letter")
+        problems.append(f"name = {_show(name)}: expected 1..40 letters, digits, '_' or '-' starting with a letter")
     items = data.get("surfaces")
     surfaces: list[DomainSurface] = []
     if not isinstance(items, list) or not 1 <= len(items) <= MAX_SURFACES:
@@ -247,16 +253,16 @@ def domain_from_data(data: dict, base: Path, source: str = "<data>") -> Domain:
         for i, item in enumerate(items):
             n = item.get("name") if isinstance(item, dict) else None
             if isinstance(n, str) and n in seen:
-                problems.append(f"surfaces[{i}].name = {n!r}: expected a name not used by an earlier surface")
+                problems.append(f"surfaces[{i}].name = {_show(n)}: expected a name not used by an earlier surface")
             seen.add(n)  # type: ignore[arg-type]
     sampling = _table(data, "sampling", {"samples_per_surface", "relative_spread"}, problems)
     count = sampling.get("samples_per_surface")
     if sampling and not (isinstance(count, int) and not isinstance(count, bool)
                          and 1 <= count <= MAX_SAMPLES_PER_SURFACE):
-        problems.append(f"sampling.samples_per_surface = {count!r}: expected an integer 1..{MAX_SAMPLES_PER_SURFACE}")
+        problems.append(f"sampling.samples_per_surface = {_show(count)}: expected an integer 1..{MAX_SAMPLES_PER_SURFACE}")
     spread = sampling.get("relative_spread")
     if sampling and not (_number(spread) and 0 <= spread <= MAX_RELATIVE_SPREAD):
-        problems.append(f"sampling.relative_spread = {spread!r}: expected a number 0..{MAX_RELATIVE_SPREAD}")
+        problems.append(f"sampling.relative_spread = {_show(spread)}: expected a number 0..{MAX_RELATIVE_SPREAD}")
     vehicle = _table(data, "vehicle", {"mass", "inertia", "radius"}, problems)
     ranges = {k: _range(vehicle, k, f"vehicle.{k}", problems) for k in ("mass", "inertia", "radius")} \
         if vehicle else {}
@@ -267,17 +273,17 @@ def domain_from_data(data: dict, base: Path, source: str = "<data>") -> Domain:
         unit, limit = LIMITS[f"sensor.{key}"]
         value = sensor.get(key)
         if not (_number(value) and 0 <= value <= limit):
-            problems.append(f"sensor.{key} = {value!r}: expected a standard deviation 0..{limit:g} {unit}")
+            problems.append(f"sensor.{key} = {_show(value)}: expected a standard deviation 0..{limit:g} {unit}")
         noise[key] = float(value) if _number(value) else 0.0
     controllers = data.get("controllers")
     if not (isinstance(controllers, list) and controllers and all(isinstance(c, str) for c in controllers)):
-        problems.append(f"controllers = {controllers!r}: expected a non-empty list of names out of {list(CONTROLLERS)}")
+        problems.append(f"controllers = {_show(controllers)}: expected a non-empty list of names out of {list(CONTROLLERS)}")
         controllers = []
     for c in controllers:
         if c not in CONTROLLERS:
-            problems.append(f"controllers: {c!r} is not a controller: expected one of {list(CONTROLLERS)}")
+            problems.append(f"controllers: {_show(c)} is not a controller: expected one of {list(CONTROLLERS)}")
     if len(set(controllers)) != len(controllers):
-        problems.append(f"controllers = {controllers!r}: expected each controller once")
+        problems.append(f"controllers = {_show(controllers)}: expected each controller once")
     if problems:
         raise DomainError(source, problems)
     return Domain(name, tuple(surfaces), int(count), float(spread), ranges["mass"], ranges["inertia"],

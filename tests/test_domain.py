@@ -209,3 +209,12 @@ def test_a_symlink_inside_the_folder_is_allowed_and_bad_curves_name_their_key(tm
     assert "surfaces[0].csv = 'curves/bad.csv': 2 point(s): expected at least 8 (slip,mu) points" in problems
     assert "surfaces[0].csv = 'curves/bad.csv': line 3: mu = -0.3: expected mu >= 0 (negative friction)" in problems
     assert any("line 3: slip = 0.05 after 0.1: expected strictly increasing slip" in p for p in problems)
+
+
+def test_huge_values_are_named_but_not_repeated_in_full(tmp_path):
+    long = "x" * 100_000
+    top = f'name = "{long}"\n{long} = 1\n' + TOP
+    problems = problems_of(domain_file(tmp_path, '[[surfaces]]\nname = "s"\nburckhardt = { c1 = 1.0, c2 = 20.0, '
+                                                 'c3 = 0.3 }\n', top))
+    assert len(problems) == 2 and all(len(p) < 200 for p in problems), problems
+    assert problems[0].startswith(f"{'x' * 40}: unknown key") and "name = 'xxxxx" in problems[1]
