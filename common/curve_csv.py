@@ -100,8 +100,9 @@ def curve_problems(slip: np.ndarray, mu: np.ndarray, lines: list[int] | None = N
     peak = float(mu[i])
     for end, label in ((0, "first"), (slip.size - 1, "last")):
         if peak - mu[end] <= MIN_PEAK_DROP * peak:
-            problems.append(f"no peak: mu at the {label} point (slip = {float(slip[end])!r}, mu = {float(mu[end])!r}) is within "
-                            f"{MIN_PEAK_DROP:g} x of the largest mu {peak!r} (slip = {float(slip[i])!r}): expected a curve "
+            problems.append(f"no peak: mu at the {label} point (slip = {float(slip[end])!r}, "
+                            f"mu = {float(mu[end])!r}) is within {MIN_PEAK_DROP:g} x of the largest mu {peak!r} "
+                            f"(slip = {float(slip[i])!r}): expected a curve "
                             "that rises to a peak and falls after it")
     return problems
 

@@ -27,8 +27,8 @@ from optislip.common.friction_fit import FitReport, fit_curve
 from optislip.common.toml_input import TomlInputError, read_toml
 from optislip.common.vehicle import Vehicle
 
-__all__ = ["Domain", "DomainSurface", "DomainError", "load_domain", "MAX_SURFACES", "MAX_SAMPLES_PER_SURFACE",
-           "MAX_RELATIVE_SPREAD", "LIMITS"]
+__all__ = ["Domain", "DomainSurface", "DomainError", "load_domain", "domain_from_data", "MAX_SURFACES",
+           "MAX_SAMPLES_PER_SURFACE", "MAX_RELATIVE_SPREAD", "LIMITS"]
 
 #: Most surfaces in one domain (each measured one is read and fitted at load time, ~0.1 s each).
 MAX_SURFACES = 64
@@ -259,7 +259,8 @@ def domain_from_data(data: dict, base: Path, source: str = "<data>") -> Domain:
     count = sampling.get("samples_per_surface")
     if sampling and not (isinstance(count, int) and not isinstance(count, bool)
                          and 1 <= count <= MAX_SAMPLES_PER_SURFACE):
-        problems.append(f"sampling.samples_per_surface = {_show(count)}: expected an integer 1..{MAX_SAMPLES_PER_SURFACE}")
+        problems.append(f"sampling.samples_per_surface = {_show(count)}: "
+                        f"expected an integer 1..{MAX_SAMPLES_PER_SURFACE}")
     spread = sampling.get("relative_spread")
     if sampling and not (_number(spread) and 0 <= spread <= MAX_RELATIVE_SPREAD):
         problems.append(f"sampling.relative_spread = {_show(spread)}: expected a number 0..{MAX_RELATIVE_SPREAD}")
@@ -277,7 +278,8 @@ def domain_from_data(data: dict, base: Path, source: str = "<data>") -> Domain:
         noise[key] = float(value) if _number(value) else 0.0
     controllers = data.get("controllers")
     if not (isinstance(controllers, list) and controllers and all(isinstance(c, str) for c in controllers)):
-        problems.append(f"controllers = {_show(controllers)}: expected a non-empty list of names out of {list(CONTROLLERS)}")
+        problems.append(f"controllers = {_show(controllers)}: "
+                        f"expected a non-empty list of names out of {list(CONTROLLERS)}")
         controllers = []
     for c in controllers:
         if c not in CONTROLLERS:

@@ -187,7 +187,8 @@ def fit_magic_formula(lam: np.ndarray, mu: np.ndarray, starts: int = 6) -> Magic
     lam = np.asarray(lam, dtype=float)
     mu = np.asarray(mu, dtype=float)
     grid = [np.array([math.log(b), math.log(c), e])
-            for b in np.geomspace(1.0, 300.0, 24) for c in (1.1, 1.4, 1.7, 2.0, 2.4) for e in (-2.0, -0.5, 0.0, 0.5, 0.9)]
+            for b in np.geomspace(1.0, 300.0, 24) for c in (1.1, 1.4, 1.7, 2.0, 2.4)
+            for e in (-2.0, -0.5, 0.0, 0.5, 0.9)]
     costs = []
     for p in grid:
         r, d = _mf_residual(p, lam, mu)
