@@ -133,7 +133,7 @@ def test_the_wheel_alone_runs_the_main_job(tmp_path):
             if path.suffix in (".c", ".h", ".toml", ".onnx", ".json", ".py") and "__pycache__" not in path.parts:
                 rel = path.relative_to(ROOT / folder).as_posix()
                 if path.suffix in (".onnx", ".json") and "/" in rel:
-                    continue  # models/dagger/: training intermediates, not shipped
+                    continue  # a sub-folder of models/ (training intermediates) would not be shipped
                 inside = pkg.replace(".", "/") + "/" + rel
                 if path.suffix == ".py" and "/" in rel:
                     continue  # sub-packages are their own mapping entries
