@@ -111,6 +111,24 @@ class ClosedLoopConfig:
     noise_share: float = 0.5
     speed_noise_std: tuple[float, float] = (0.0, 0.05)       # m/s
     wheel_speed_noise_std: tuple[float, float] = (0.0, 0.02)  # rad/s
+    # Foreign loops (issue 14; every share 0 by default, which leaves the windows of earlier stages as they were):
+    # aircraft main-gear wheels, a one-step-late controller (Jacobi masters), a brake actuator lag, a varying
+    # normal load (the estimator then gets the normal force), other controller gains, a quantised wheel speed.
+    aircraft_vehicle_share: float = 0.0     # batches with an aircraft wheel instead of a car one
+    aircraft_mass: tuple[float, float] = (2000.0, 25000.0)       # kg per braked wheel (log-uniform)
+    aircraft_inertia_ratio: tuple[float, float] = (0.004, 0.02)  # J / (r^2 M) (log-uniform)
+    aircraft_radius: tuple[float, float] = (0.3, 0.6)            # m
+    delay_share: float = 0.0                # runs whose torque reaches the plant one communication step late
+    actuator_share: float = 0.0             # runs with a first-order brake actuator
+    actuator_tau: tuple[float, float] = (0.01, 0.05)             # s
+    load_share: float = 0.0                 # runs with a varying normal load N = M g clip(a + b cos(2 pi f t + p))
+    load_mean: tuple[float, float] = (0.6, 0.85)
+    load_amplitude: tuple[float, float] = (0.0, 0.2)
+    load_frequency: tuple[float, float] = (0.2, 1.0)             # Hz
+    gain_share: float = 0.0                 # batches with the controller's gains scaled (PI kp, ki; SMC beta)
+    gain_scale: tuple[float, float] = (0.5, 2.0)                 # log-uniform factor
+    quantum_share: float = 0.0              # runs with a quantised wheel speed
+    wheel_speed_quantum: tuple[float, float] = (0.0, 0.05)       # rad/s
 
     @staticmethod
     def from_dict(d: dict[str, Any], source: str = "<dict>") -> "ClosedLoopConfig":  # noqa: C901
@@ -161,7 +179,9 @@ class ClosedLoopConfig:
             out.append(f"controller_shares = {list(self.controller_shares)}: expected 3 shares >= 0 summing to 1")
         for name in ("mf_share", "diagonal_share", "jitter_share", "distance_share", "nominal_vehicle_share",
                      "open_loop_exact_share", "exact_share",
-                     "random_ref_share", "dither_share", "fallback_share", "noise_share"):
+                     "random_ref_share", "dither_share", "fallback_share", "noise_share",
+                     "aircraft_vehicle_share", "delay_share", "actuator_share", "load_share", "gain_share",
+                     "quantum_share"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 out.append(f"{name} = {getattr(self, name)!r}: expected a share in [0, 1]")
         if not 0.0 < self.lambda_star_range[0] < self.lambda_star_range[1] < 1.0:
@@ -170,6 +190,12 @@ class ClosedLoopConfig:
             out.append("c2, mass, inertia, radius and v0 ranges must be > 0")
         if self.step <= 0 or self.t_max <= 0:
             out.append("step and t_max must be > 0")
+        if not (0 < self.aircraft_mass[0] <= self.aircraft_mass[1] and 0 < self.aircraft_inertia_ratio[0]
+                <= self.aircraft_inertia_ratio[1] and 0 < self.aircraft_radius[0] <= self.aircraft_radius[1]
+                and 0 < self.actuator_tau[0] <= self.actuator_tau[1] and 0 < self.gain_scale[0] <= self.gain_scale[1]
+                and 0.5 <= self.load_mean[0] <= self.load_mean[1] <= 1.0):
+            out.append("aircraft_mass, aircraft_inertia_ratio, aircraft_radius, actuator_tau and gain_scale ranges must "
+                       "be 0 < low <= high, load_mean within [0.5, 1]")
         if self.min_window_pairs > self.window:
             out.append(f"min_window_pairs = {self.min_window_pairs} exceeds window = {self.window}")
         return out
@@ -266,7 +292,8 @@ def steady_peak_torque(curve, vehicle: Vehicle) -> float:
 
 
 def invert_batch(v_meas: np.ndarray, omega_meas: np.ndarray, brake_torque: np.ndarray, n_rows: np.ndarray, *,
-                 vehicle: Vehicle, step: float, min_speed: float = 3.0) -> dict[str, np.ndarray]:
+                 vehicle: Vehicle, step: float, min_speed: float = 3.0,
+                 normal_force: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The estimator FMU's inversion (:mod:`estimator.inversion`, ``derivative_tau = 0``, sample period =
     the communication step) over (T, B) signals of :func:`simulate_batch`.
 
@@ -291,7 +318,8 @@ def invert_batch(v_meas: np.ndarray, omega_meas: np.ndarray, brake_torque: np.nd
         pair = np.zeros((T, B), dtype=bool)
         pair[1:] = usable[1:] & usable[:-1]
         mu = np.full((T, B), np.nan)
-        mu[1:] = (J * ((omega_meas[1:] - omega_meas[:-1]) / step) + brake_torque[:-1]) / (r * M * g)
+        load = r * M * g if normal_force is None else r * normal_force[1:]   # the FMU's normal_force input
+        mu[1:] = (J * ((omega_meas[1:] - omega_meas[:-1]) / step) + brake_torque[:-1]) / load
     mu = np.where(pair, mu, np.nan)
     lam = np.where(pair, lam, np.nan)
     return {"lam": lam, "mu": mu, "pair": pair}
@@ -329,8 +357,10 @@ class BatchEstimator:
         self.w_prev = np.zeros(B)
         self.hat = np.full(B, fallback)
 
-    def sample(self, v: np.ndarray, w: np.ndarray, tw_prev: np.ndarray, active: np.ndarray) -> np.ndarray:
+    def sample(self, v: np.ndarray, w: np.ndarray, tw_prev: np.ndarray, active: np.ndarray,
+               normal_force: np.ndarray | None = None) -> np.ndarray:
         veh = self.veh
+        load = veh.radius * veh.mass * veh.g if normal_force is None else veh.radius * normal_force
         ok = np.isfinite(v) & np.isfinite(w) & (v >= 0) & (w >= 0) & active
         invalid = active & ~ok
         slow = ok & (v < self.min_speed)
@@ -338,7 +368,7 @@ class BatchEstimator:
         pair = use & self.prev_ok
         with np.errstate(invalid="ignore", divide="ignore"):
             lam = (v - veh.radius * w) / v
-            mu = (veh.inertia * (w - self.w_prev) / self.h + tw_prev) / (veh.radius * veh.mass * veh.g)
+            mu = (veh.inertia * (w - self.w_prev) / self.h + tw_prev) / load
         if np.any(pair):
             idx = np.flatnonzero(pair)
             self.win[idx, :-1] = self.win[idx, 1:]
@@ -492,6 +522,7 @@ def simulate_runs(rng: np.random.Generator, cfg: ClosedLoopConfig, controller: s
     else:
         tb = 2.0 * steady_peak_torque(get_surface("dry_asphalt"), vehicle)
         ref_arg = slip_ref
+    fl = _foreign_loop(rng, cfg, n, controller)
     mirror = est = None
     if policy is not None and controller != "none" and policy_share > 0:
         prng = policy_rng if policy_rng is not None else np.random.default_rng(0)
@@ -504,40 +535,95 @@ def simulate_runs(rng: np.random.Generator, cfg: ClosedLoopConfig, controller: s
         est = BatchEstimator(policy, n, vehicle, cfg.step, default_min_speed=cfg.min_speed,
                              fallback=cfg.fallback_slip_opt)
         mirror = ControllerMirror(controller, np.broadcast_to(tb, (n,)), cfg.step)
-        pst = {"k": 0, "tw": np.zeros(n), "log": []}
+        pst = {"k": 0, "tw": np.zeros(n), "log": [], "hat_prev": np.full(n, cfg.fallback_slip_opt)}
         synthetic = slip_ref
+        observer = fl["observer"]
 
         def in_loop_ref(t: float, v: np.ndarray, slip: np.ndarray) -> np.ndarray:
             k = pst["k"]
             w = v * (1.0 - slip) / vehicle.radius
-            hat = est.sample(v + psv * pv[k], w + psw * pw[k], pst["tw"], v >= 1.0)
+            w_meas = _quantised(w + psw * pw[k], fl["quantum"])
+            if observer is None:
+                hat = est.sample(v + psv * pv[k], w_meas, pst["tw"], v >= 1.0)
+            else:   # foreign loop: the estimator gets the torque the actuator applied and the normal force
+                hat = est.sample(v + psv * pv[k], w_meas, observer["applied_prev"], v >= 1.0,
+                                 normal_force=observer["normal_force"] if fl["load_ratio"] is not None else None)
+                # a one-step-late loop sees the estimate of the previous point (Jacobi)
+                hat, pst["hat_prev"] = np.where(fl["delay"], pst["hat_prev"], hat), hat
             ref = np.where(on, hat, synthetic(t, v, slip))
-            pst["tw"] = mirror.torque(ref, slip, v)
-            pst["log"].append(pst["tw"])
+            if observer is None:
+                pst["tw"] = mirror.torque(ref, slip, v)
+                pst["log"].append(pst["tw"])
             pst["k"] = k + 1
             return ref
         ref_arg = in_loop_ref
     out = simulate_batch(friction, controller=controller, brake_request=tb, slip_ref=ref_arg, v0=v0,
-                         step=cfg.step, vehicle=vehicle, t_max=cfg.t_max, batch=n)
+                         step=cfg.step, vehicle=vehicle, t_max=cfg.t_max, batch=n, **fl["batch_kw"])
     T = out["v"].shape[0]
     noisy = rng.random(n) < cfg.noise_share
     sv = np.where(noisy, rng.uniform(*cfg.speed_noise_std, n), 0.0)
     sw = np.where(noisy, rng.uniform(*cfg.wheel_speed_noise_std, n), 0.0)
     out["v_meas"] = out["v"] + sv[None, :] * rng.standard_normal((T, n))
-    out["omega_meas"] = out["omega"] + sw[None, :] * rng.standard_normal((T, n))
+    out["omega_meas"] = _quantised(out["omega"] + sw[None, :] * rng.standard_normal((T, n)), fl["quantum"])
     if est is not None:
         # The on-policy runs' measurements are the ones their estimator saw.
         out["v_meas"] = np.where(on, out["v"] + psv * pv[:T], out["v_meas"])
-        out["omega_meas"] = np.where(on, out["omega"] + psw * pw[:T], out["omega_meas"])
+        out["omega_meas"] = np.where(on, _quantised(out["omega"] + psw * pw[:T], fl["quantum"]), out["omega_meas"])
+    if est is not None and fl["observer"] is None:
         tw = np.stack(pst["log"])[:T]
         for b in range(n):
             m = int(out["n_rows"][b])
             if not np.allclose(tw[:m, b], out["brake_torque"][:m, b], rtol=1e-9, atol=1e-6):
                 raise RuntimeError("the mirrored controller torque differs from the simulator's")
+    if est is not None:
         out["on_policy"] = on
     out["segment"] = np.stack(seg_log[:T])
     out["runways"] = runways
     return out
+
+
+def _foreign_loop(rng: np.random.Generator, cfg: ClosedLoopConfig, n: int, controller: str) -> dict[str, Any]:
+    """The per-run foreign-loop conditions of :class:`ClosedLoopConfig` (delay, actuator, load, gains,
+    quantisation) as :func:`simulate_batch` keywords; draws nothing when every share is 0 (earlier configs)."""
+    off = {"batch_kw": {}, "observer": None, "quantum": None, "delay": np.zeros(n, bool), "load_ratio": None}
+    shares = (cfg.delay_share, cfg.actuator_share, cfg.load_share, cfg.gain_share, cfg.quantum_share)
+    if not any(shares):
+        return off
+    delay = rng.random(n) < cfg.delay_share
+    tau = np.where(rng.random(n) < cfg.actuator_share, rng.uniform(*cfg.actuator_tau, n), 0.0)
+    loaded = rng.random(n) < cfg.load_share
+    a = np.where(loaded, rng.uniform(*cfg.load_mean, n), 1.0)
+    b = np.where(loaded, rng.uniform(*cfg.load_amplitude, n), 0.0)
+    f = rng.uniform(*cfg.load_frequency, n)
+    phase = rng.uniform(0.0, 2.0 * math.pi, n)
+    quantum = np.where(rng.random(n) < cfg.quantum_share, rng.uniform(*cfg.wheel_speed_quantum, n), 0.0)
+    params = None
+    if controller != "none" and rng.random() < cfg.gain_share:
+        from .reference import controller_defaults
+
+        d = controller_defaults()
+        lo, hi = math.log(cfg.gain_scale[0]), math.log(cfg.gain_scale[1])
+        k1, k2 = math.exp(rng.uniform(lo, hi)), math.exp(rng.uniform(lo, hi))
+        params = ({"kp": d["kp"] * k1, "ki": d["ki"] * k2} if controller == "pi"
+                  else {"smc_eps": d["smc_eps"] * k1})
+
+    def load_ratio(t: float) -> np.ndarray:
+        return np.clip(a + b * np.cos(2.0 * math.pi * f * t + phase), 0.5, 1.0)
+
+    load = load_ratio if loaded.any() else None
+    observer: dict[str, np.ndarray] = {}
+    kw = {"torque_delay": delay, "actuator_tau": tau, "load_ratio": load, "observer": observer,
+          "controller_params": params}
+    return {"batch_kw": kw, "observer": observer, "quantum": quantum if quantum.any() else None, "delay": delay,
+            "load_ratio": load}
+
+
+def _quantised(w: np.ndarray, quantum: np.ndarray | None) -> np.ndarray:
+    """A wheel-speed encoder's output: ``w`` rounded to ``quantum`` (per run; 0 = not quantised)."""
+    if quantum is None:
+        return w
+    q = np.where(quantum > 0, quantum, 1.0)
+    return np.where(quantum > 0, np.round(w / q) * q, w)
 
 
 def windows_from_runs(out: dict[str, Any], cfg: ClosedLoopConfig, vehicle: Vehicle, rng: np.random.Generator,
@@ -548,7 +634,7 @@ def windows_from_runs(out: dict[str, Any], cfg: ClosedLoopConfig, vehicle: Vehic
     partial windows of the first k = min_window_pairs .. P-1 pairs, padded with the oldest pair."""
     P = cfg.window
     inv = invert_batch(out["v_meas"], out["omega_meas"], out["brake_torque"], out["n_rows"], vehicle=vehicle,
-                       step=cfg.step, min_speed=cfg.min_speed)
+                       step=cfg.step, min_speed=cfg.min_speed, normal_force=out.get("normal_force"))
     parts = []
     for b in range(out["v"].shape[1]):
         rows = np.flatnonzero(inv["pair"][:, b])
@@ -580,6 +666,9 @@ def random_vehicle(rng: np.random.Generator, cfg: ClosedLoopConfig) -> Vehicle:
     if rng.random() < cfg.nominal_vehicle_share:
         return Vehicle()
     lu = lambda lo_hi: float(math.exp(rng.uniform(math.log(lo_hi[0]), math.log(lo_hi[1]))))  # noqa: E731
+    if cfg.aircraft_vehicle_share > 0 and rng.random() < cfg.aircraft_vehicle_share:
+        mass, radius = lu(cfg.aircraft_mass), float(rng.uniform(*cfg.aircraft_radius))
+        return Vehicle(mass=mass, inertia=lu(cfg.aircraft_inertia_ratio) * radius ** 2 * mass, radius=radius)
     return Vehicle(mass=lu(cfg.mass), inertia=lu(cfg.inertia), radius=float(rng.uniform(*cfg.radius)))
 
 

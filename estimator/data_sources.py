@@ -21,6 +21,11 @@ from .dataset import WindowSet, build_dataset
 from .onnx_model import sha256_file
 
 GENERATOR_VERSION = "closed-loop-windows/2"   # bump when estimator/closed_loop_data.py changes its output
+# ClosedLoopConfig fields added after GENERATOR_VERSION 2: left out of the cache key at their defaults
+LATER_FIELDS = ("min_window_pairs", "aircraft_vehicle_share", "aircraft_mass", "aircraft_inertia_ratio",
+                "aircraft_radius", "delay_share", "actuator_share", "actuator_tau", "load_share", "load_mean",
+                "load_amplitude", "load_frequency", "gain_share", "gain_scale", "quantum_share",
+                "wheel_speed_quantum")
 
 
 def build_training_data(cfg: dict[str, Any], log: Callable[[str], None] = print,
@@ -53,8 +58,10 @@ def cached_closed_loop_windows(cfg: ClosedLoopConfig, log: Callable[[str], None]
     changes)."""
     pol = "" if policy is None else sha256_file(policy) + f"/{policy_share}"
     fields_ = asdict(cfg)
-    if not fields_["min_window_pairs"]:  # added later: its default keeps the keys of earlier caches
-        del fields_["min_window_pairs"]
+    defaults = asdict(ClosedLoopConfig())
+    for name in LATER_FIELDS:   # added later: at their defaults they keep the keys of earlier caches
+        if fields_[name] == defaults[name]:
+            del fields_[name]
     key = hashlib.sha256((json.dumps(fields_, sort_keys=True, default=list) + GENERATOR_VERSION + pol)
                          .encode()).hexdigest()[:20]
     root = Path(cache_dir) if cache_dir is not None else window_cache_dir()

@@ -14,7 +14,9 @@ A recipe is a TOML file (the shipped ones are package data in ``estimator/config
 
 Each stage is an improved-estimator config (:func:`estimator.improved.improved_config_from_raw`): the
 ``[defaults]`` tables with the stage's own tables merged over them. ``training.init`` and ``dagger.policy``
-name earlier stages, never files, so a recipe runs the same from a clone or an installed package.
+name earlier stages, never files, so a recipe runs the same from a clone or an installed package; the one
+other name they may give is ``shipped``, the package's shipped model (``optislip.models.DEFAULT_MODEL``), for
+recipes that fine-tune it (a stage cannot be called that).
 
 :func:`run_recipe` trains the stages in order into a work dir: ``<work>/stages/<name>.onnx`` (+ ``.json``) and
 ``<name>.stamp.json``, a hash of everything the stage's result depends on (its resolved config, the SHA-256
@@ -47,6 +49,7 @@ STAMP_FORMAT = "optislip-recipe-stage/1"   # bump when the stamp's meaning chang
 _NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")
 _STAGE_TABLES = ("paper", "closed_loop", "model", "training", "dagger", "fmu")
 _TOP_KEYS = ("description", "result", "defaults", "stages")
+SHIPPED = "shipped"   # the reference to the package's shipped model (models/slip_mlp.onnx)
 
 
 class RecipeError(ValueError):
@@ -136,6 +139,9 @@ def load_recipe(recipe: str | Path) -> Recipe:
         if name in seen:
             problems.append(f"{where}.name = {name!r}: a stage of that name comes earlier")
             continue
+        if name == SHIPPED:
+            problems.append(f"{where}.name = {name!r}: reserved for the shipped model; choose another name")
+            continue
         for k in st:
             if k != "name" and k not in _STAGE_TABLES:
                 problems.append(f"{where}.{k}: unknown key (known: name, {', '.join(_STAGE_TABLES)})")
@@ -152,9 +158,9 @@ def load_recipe(recipe: str | Path) -> Recipe:
             [("dagger.policy", p) for p in _policies(cfg)]
         bad_refs = False
         for key, ref in refs:
-            if not (isinstance(ref, str) and ref in seen):
+            if not (isinstance(ref, str) and (ref in seen or ref == SHIPPED)):
                 problems.append(f"{where}.{key} = {ref!r}: expected the name of an earlier stage "
-                                f"({', '.join(sorted(seen)) or 'there is none'})")
+                                f"({', '.join(sorted(seen)) or 'there is none'}) or {SHIPPED!r}")
                 bad_refs = True
         if not bad_refs:
             # Validate the whole stage now, before hours of training (its input models do not exist yet).
@@ -248,7 +254,7 @@ def run_recipe(recipe: str | Path | Recipe, work_dir: str | Path | None = None, 
     windows = Path(cache_dir) if cache_dir is not None else work / "windows"
 
     def model_of(name: str) -> Path:
-        return stages_dir / f"{name}.onnx"
+        return shipped_model() if name == SHIPPED else stages_dir / f"{name}.onnx"
 
     n = len(rec.stages)
     t_recipe = time.perf_counter()
@@ -284,6 +290,13 @@ def run_recipe(recipe: str | Path | Recipe, work_dir: str | Path | None = None, 
         log(f"wrote {out} and {out.with_suffix('.json')}")
         return out
     return result
+
+
+def shipped_model() -> Path:
+    """The shipped model a recipe's ``shipped`` stands for."""
+    from optislip.models import DEFAULT_MODEL
+
+    return Path(DEFAULT_MODEL)
 
 
 def _write_json(path: Path, doc: dict[str, Any]) -> None:

@@ -309,7 +309,10 @@ def simulate_batch(friction: Union[Sequence[Union[Burckhardt, MagicFormula]],
                    slip_ref: Union[None, float, np.ndarray, Callable[[float, np.ndarray, np.ndarray], np.ndarray]] = None,
                    v0: Union[float, np.ndarray] = 80.0, slip0: Union[float, np.ndarray] = 0.0, step: float = 1e-3,
                    stop_speed: float = 1.0, vehicle: Vehicle = Vehicle(), t_max: float = 200.0,
-                   controller_params: dict[str, Any] | None = None, batch: int | None = None) -> dict[str, np.ndarray]:
+                   controller_params: dict[str, Any] | None = None, batch: int | None = None,
+                   torque_delay: Union[bool, np.ndarray] = False, actuator_tau: Union[float, np.ndarray] = 0.0,
+                   load_ratio: Callable[[float], np.ndarray] | None = None,
+                   observer: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """B independent braking runs at once (same equations and order as :func:`simulate_reference`).
 
     ``friction``: a sequence of B curves (families may be mixed), or a callable ``(t, x) -> (model, params)``
@@ -317,6 +320,16 @@ def simulate_batch(friction: Union[Sequence[Union[Burckhardt, MagicFormula]],
     runway's p1..p4 slots), evaluated at each communication point (then pass ``batch=B``).
     ``brake_request``, ``v0``, ``slip0`` and a constant ``slip_ref`` may be scalars or (B,) arrays;
     a callable ``slip_ref(t, v, slip)`` takes and returns (B,) arrays.
+
+    Foreign-loop conditions (per run; all off by default, and then nothing changes):
+    ``torque_delay`` (B,) bool: the torque computed at t_k is applied one step later (a Jacobi master: the
+    controller's output reaches the plant one communication step late); ``actuator_tau`` (B,) s > 0: a
+    first-order brake actuator between the commanded and the applied torque (exact exponential per substep);
+    ``load_ratio(t) -> (B,)``: the wheel's normal force as a fraction of M g over [t, t + step] (lift, load
+    transfer), in the tyre force of both equations. ``brake_torque`` is then the applied torque at t_k (the
+    value an importer hands the estimator for [t_k, t_k+1]) and ``normal_force`` (T, B) is recorded.
+    ``observer``: a dict that gets ``applied_prev`` (the torque held over the previous step) and
+    ``normal_force`` (at t_k) before ``slip_ref`` is called at t_k (an estimator in the loop needs them).
 
     Returns (T, B) arrays for t (T,), v, omega, x, slip, mu, brake_torque, u, slip_opt_true, slip_ref, stopped;
     after a run stops its rows repeat the frozen state, and ``n_rows`` (B,) gives each run's row count (the
@@ -363,8 +376,17 @@ def simulate_batch(friction: Union[Sequence[Union[Burckhardt, MagicFormula]],
     n_rows = np.zeros(B, dtype=np.int64)
     was_stopped = np.zeros(B, dtype=bool)
     cache: dict = {}
-    cols: dict[str, list[np.ndarray]] = {n: [] for n in ("v", "omega", "x", "slip", "mu", "brake_torque", "u",
-                                                           "slip_opt_true", "slip_ref", "stopped")}
+    delay = np.broadcast_to(np.asarray(torque_delay, dtype=bool), (B,))
+    tau = np.broadcast_to(np.asarray(actuator_tau, dtype=float), (B,))
+    if np.any(tau < 0) or not np.all(np.isfinite(tau)):
+        raise ValueError("actuator_tau must be finite and >= 0 for every run")
+    foreign = bool(delay.any() or tau.any() or load_ratio is not None)
+    lagged = tau > 0
+    decay = np.exp(-dt / np.where(lagged, tau, 1.0))
+    applied = None          # the torque at the actuator's output (foreign loop only)
+    cmd_prev = None         # the previous step's computed torque (delayed runs)
+    names = ("v", "omega", "x", "slip", "mu", "brake_torque", "u", "slip_opt_true", "slip_ref", "stopped")
+    cols: dict[str, list[np.ndarray]] = {n: [] for n in names + (("normal_force",) if foreign else ())}
     ts: list[float] = []
     k = 0
     while True:
@@ -380,6 +402,12 @@ def simulate_batch(friction: Union[Sequence[Union[Burckhardt, MagicFormula]],
             lam = np.where(v > 0, (v - r * w) / v, 0.0)
         mu_now, _ = _mu_dmu_vec(lam, model, params, any_mf)
         lam_star = _peaks(model, params, cache)
+        if foreign:
+            load = (np.ones(B) if load_ratio is None
+                    else np.broadcast_to(np.asarray(load_ratio(t), dtype=float), (B,)).copy())
+            if observer is not None:
+                observer["applied_prev"] = np.zeros(B) if applied is None else applied.copy()
+                observer["normal_force"] = load * M * g
         if slip_ref is None:
             ref = lam_star
         elif callable(slip_ref):
@@ -400,6 +428,14 @@ def simulate_batch(friction: Union[Sequence[Union[Burckhardt, MagicFormula]],
                 u_raw = 0.5 + cp["smc_beta"] * sat
         u = np.clip(u_raw, 0.0, 1.0)
         Tw = Tb * u
+        if foreign:
+            cmd = np.where(delay, Tw if cmd_prev is None else cmd_prev, Tw)
+            cmd_prev = Tw
+            if applied is None:         # a lagged actuator starts released (brake onset), the others at once
+                applied = np.where(lagged, 0.0, cmd)
+            applied = np.where(lagged, applied, cmd)
+            Tw = applied                # held over the step where there is no lag; the lag runs in the substeps
+            cols["normal_force"].append(load * M * g)
         ts.append(t)
         for name, val in (("v", v), ("omega", w), ("x", x), ("slip", lam), ("mu", mu_now), ("brake_torque", Tw),
                           ("u", u), ("slip_opt_true", lam_star), ("slip_ref", ref), ("stopped", stopped)):
@@ -415,10 +451,15 @@ def simulate_batch(friction: Union[Sequence[Union[Burckhardt, MagicFormula]],
             integ = np.where(active & cond, integ + e * step, integ)
         elif mode == 2:
             sigma = np.where(active, sigma + step * (-cp["smc_k0"] * sigma + eps_s * sat), sigma)
+        rMg_k = rMg * load if foreign else rMg
+        g_k = g * load if foreign else g
         for _ in range(n_sub):
             run = ~stopped
             if not np.any(run):
                 break
+            if foreign and lagged.any():   # applied -> cmd, exact over the substep; held within it
+                applied = np.where(lagged, cmd + (applied - cmd) * decay, applied)
+                Tw = applied
             all_run = bool(run.all())
             vs = v if all_run else np.where(run, v, 1.0)   # stopped runs: dummy values, results discarded
             top = vs / r
@@ -427,7 +468,7 @@ def simulate_batch(friction: Union[Sequence[Union[Burckhardt, MagicFormula]],
             def res(wp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
                 lam_ = (vs - r * wp) / vs
                 mu_, dmu_ = _mu_dmu_vec(lam_, model, params, any_mf)
-                return a * (wp - w) - rMg * mu_ + Tw, a + rMg * dmu_ * r / vs
+                return a * (wp - w) - rMg_k * mu_ + Tw, a + rMg_k * dmu_ * r / vs
 
             # One evaluation on the stacked points (locked end, free end, Newton start) instead of three.
             pts = np.stack([np.zeros(B), top, np.clip(w, 0.0, top)])
@@ -454,7 +495,7 @@ def simulate_batch(friction: Union[Sequence[Union[Burckhardt, MagicFormula]],
             wp = np.where(locked, 0.0, np.where(free, top, wp))
             lam_p = (vs - r * wp) / vs
             mu_p, _ = _mu_dmu_vec(lam_p, model, params, any_mf)
-            v_new = vs - dt * mu_p * g
+            v_new = vs - dt * mu_p * g_k
             if all_run:
                 x = x + dt * (vs + v_new) / 2.0
                 w, v = wp, v_new

@@ -352,3 +352,25 @@ def test_the_cli_trains_a_recipe_resumes_it_and_refuses_mixed_options(tmp_path):
     assert (r.returncode, r.stderr) == (2, "optislip train: error: --work is for recipes (their stages and window "
                                            "sets); a single config has none\n")
     assert not (tmp_path / "w2").exists()
+
+
+def test_shipped_names_the_shipped_model_and_stamps_like_a_stage_with_its_bytes(tmp_path):
+    """``shipped`` (a fine-tune of the package's model) is a valid reference, not a stage name; its stamp is
+    that of the same stage referring to an earlier stage whose model has the shipped bytes (so a stage of the
+    default recipe started from v13 and the same stage started from the shipped v13 are one stage)."""
+    from optislip.estimator.recipe import SHIPPED, Stage, shipped_model, stage_stamp
+
+    recipe = write_recipe(tmp_path, extra='[[stages]]\nname = "d"\ntraining = { init = "shipped" }\n'
+                                          '[stages.dagger]\npolicy = ["shipped"]\nruns = 4\n')
+    recipe.write_text(recipe.read_text().replace('result = "c"', 'result = "d"'))
+    stage = load_recipe(recipe).stages[-1]
+    assert stage.inputs() == [SHIPPED]
+    same = Stage("d", {**stage.raw, "training": {**stage.raw["training"], "init": "c"},
+                       "dagger": {**stage.raw["dagger"], "policy": ["c"]}})
+    copy = tmp_path / "c.onnx"
+    shutil.copyfile(shipped_model(), copy)
+    assert stage_stamp(stage, lambda n: shipped_model() if n == SHIPPED else copy) == stage_stamp(
+        same, lambda n: copy)
+    bad = write_recipe(tmp_path, name="bad.toml", extra='[[stages]]\nname = "shipped"\n')
+    with pytest.raises(RecipeError, match=r"name = 'shipped': reserved for the shipped model"):
+        load_recipe(bad)
