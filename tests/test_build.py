@@ -345,6 +345,27 @@ def test_package_data_ships_every_c_source():
             assert any(fnmatch.fnmatch(rel, g) for g in globs), rel
 
 
+def test_shared_source_folders_are_part_of_the_cache_key(tmp_path, monkeypatch):
+    """An edit of a header in an ``include`` folder (friction_common, wheel_common) must rebuild its users."""
+    copy = tmp_path / "fmu_sources"
+    shutil.copytree(fmu_sources.SOURCES_DIR, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(build, "SOURCES_ROOT", copy)
+    monkeypatch.setattr(build, "FRAMEWORK_DIR", copy / "framework")
+    checked = set()
+    for name in fmu_sources.model_names():
+        model = build.load_model(copy / name)
+        for folder in model.include:
+            before = build.source_hash(name, 2)
+            header = sorted(folder.glob("*.h"))[0]
+            original = header.read_bytes()
+            header.write_bytes(original + b"/* edited */\n")
+            assert build.source_hash(name, 2) != before, (name, header.name)
+            header.write_bytes(original)
+            assert build.source_hash(name, 2) == before, (name, header.name)
+            checked.add((name, folder.name))
+    assert {("quarter_car", "friction_common"), ("quarter_car", "wheel_common")} <= checked
+
+
 @pytest.mark.parametrize("name", PLAIN)
 @pytest.mark.parametrize("v", (2, 3))
 def test_generic_importer_runs_the_default_experiment(built_fmus, name, v):

@@ -3,187 +3,18 @@
  *   J dw/dt = r Fx - Tw,  M dv/dt = -Fx,  Fx = mu(slip) M g,  slip = (v - r w) / v,  dx/dt = v.
  * Integration scheme: docs/contracts.md "The plant integration scheme" (estimator/reference.py
  * implements the same scheme independently in NumPy). The wheel mode is stiff (r^2 M / J = 320),
- * so omega is implicit (safeguarded Newton on the bracket [0, v/r]); v and x are explicit.
+ * so omega is implicit (wheel_common/wheel_physics.h, shared with the wheel FMU); v and x are explicit.
  */
 #include <math.h>
 
 #include "model.h"
 #include "friction_check.h"
-
-#define SUBSTEP_MAX 1e-4       /* longest internal substep, s */
-/* h / SUBSTEP_MAX within this relative distance of an integer n takes n substeps: a time built by
- * repeated addition (h = 1e-3 + 2e-10) must not add a substep and make the results jump */
-#define SUBSTEP_REL_TOL 1e-6
-#define NEWTON_MAX_ITER 50
-#define NEWTON_REL_TOL 1e-10
-#define PEAK_GRID 200          /* Magic Formula peak: grid intervals on [0, 1] before golden section */
-#define TWO_PI 6.283185307179586476925286766559
-
-/* ---- friction curves ---- */
-
-typedef struct {
-    int model; /* 0 Burckhardt, 1 Magic Formula */
-    double p[4];
-} Friction;
+#include "friction_curves.h"
+#include "sensor_noise.h"
+#include "wheel_physics.h"
 
 static Friction current_friction(const Variables *v) {
-    Friction f;
-    f.model = v->friction_model;
-    if (f.model == 0) {
-        f.p[0] = v->c1;
-        f.p[1] = v->c2;
-        f.p[2] = v->c3;
-        f.p[3] = 0.0;
-    } else {
-        f.p[0] = v->mf_B;
-        f.p[1] = v->mf_C;
-        f.p[2] = v->mf_D;
-        f.p[3] = v->mf_E;
-    }
-    return f;
-}
-
-/* mu(lam) and, if dmu != NULL, d mu / d lam. */
-static double friction_mu(const Friction *f, double lam, double *dmu) {
-    if (f->model == 0) {
-        const double c1 = f->p[0], c2 = f->p[1], c3 = f->p[2];
-        const double e = exp(-c2 * lam);
-        if (dmu) *dmu = c1 * c2 * e - c3;
-        return c1 * (1.0 - e) - c3 * lam;
-    } else {
-        const double B = f->p[0], C = f->p[1], D = f->p[2], E = f->p[3];
-        const double bl = B * lam;
-        const double phi = bl - E * (bl - atan(bl));
-        const double a = atan(phi);
-        if (dmu) {
-            const double dphi = B - E * (B - B / (1.0 + bl * bl));
-            *dmu = D * cos(C * a) * C / (1.0 + phi * phi) * dphi;
-        }
-        return D * sin(C * a);
-    }
-}
-
-/* Peak of the curve on [0, 1]: closed form for Burckhardt (clamped), grid + golden section for
- * the Magic Formula. */
-static void friction_peak(const Friction *f, double *lam_star, double *mu_star) {
-    double lam;
-    if (f->model == 0) {
-        const double c1 = f->p[0], c2 = f->p[1], c3 = f->p[2];
-        if (c3 <= 0.0) {
-            lam = 1.0; /* monotone curve (ice): the peak is at full slip */
-        } else if (c1 * c2 <= c3) {
-            lam = 0.0;
-        } else {
-            lam = log(c1 * c2 / c3) / c2;
-            if (lam > 1.0) lam = 1.0;
-            if (lam < 0.0) lam = 0.0;
-        }
-    } else {
-        int i, best = 0;
-        double best_mu = friction_mu(f, 0.0, NULL);
-        double a, b, x1, x2, f1, f2;
-        const double gr = 0.6180339887498948482;
-        for (i = 1; i <= PEAK_GRID; i++) {
-            const double m = friction_mu(f, (double)i / PEAK_GRID, NULL);
-            if (m > best_mu) {
-                best_mu = m;
-                best = i;
-            }
-        }
-        a = best > 0 ? (double)(best - 1) / PEAK_GRID : 0.0;
-        b = best < PEAK_GRID ? (double)(best + 1) / PEAK_GRID : 1.0;
-        x1 = b - gr * (b - a);
-        x2 = a + gr * (b - a);
-        f1 = friction_mu(f, x1, NULL);
-        f2 = friction_mu(f, x2, NULL);
-        for (i = 0; i < 100 && b - a > 1e-12; i++) {
-            if (f1 < f2) {
-                a = x1;
-                x1 = x2;
-                f1 = f2;
-                x2 = a + gr * (b - a);
-                f2 = friction_mu(f, x2, NULL);
-            } else {
-                b = x2;
-                x2 = x1;
-                f2 = f1;
-                x1 = b - gr * (b - a);
-                f1 = friction_mu(f, x1, NULL);
-            }
-        }
-        lam = 0.5 * (a + b);
-        /* the grid end points can beat an interior point of a monotone curve */
-        if (friction_mu(f, (double)best / PEAK_GRID, NULL) > friction_mu(f, lam, NULL)) lam = (double)best / PEAK_GRID;
-    }
-    *lam_star = lam;
-    *mu_star = friction_mu(f, lam, NULL);
-}
-
-/* ---- sensor noise: splitmix64 + Box-Muller, the generator state lives in ModelState ---- */
-
-static uint64_t splitmix64(uint64_t *s) {
-    uint64_t z = (*s += UINT64_C(0x9E3779B97F4A7C15));
-    z = (z ^ (z >> 30)) * UINT64_C(0xBF58476D1CE4E5B9);
-    z = (z ^ (z >> 27)) * UINT64_C(0x94D049BB133111EB);
-    return z ^ (z >> 31);
-}
-
-static void draw_noise(ModelState *s) {
-    /* uniform in (0, 1]: never log(0) */
-    const double u1 = ((double)(splitmix64(&s->rng) >> 11) + 1.0) * (1.0 / 9007199254740992.0);
-    const double u2 = ((double)(splitmix64(&s->rng) >> 11) + 1.0) * (1.0 / 9007199254740992.0);
-    const double r = sqrt(-2.0 * log(u1));
-    s->noise[0] = r * cos(TWO_PI * u2);
-    s->noise[1] = r * sin(TWO_PI * u2);
-}
-
-/* ---- implicit wheel update ---- */
-
-typedef struct {
-    const Friction *f;
-    double K, A, r, v, w, Tw;
-} Residual;
-
-/* R(w1) = J (w1 - w)/dt - r mu(lam(w1)) M g + Tw and its derivative, lam(w1) = (v - r w1)/v. */
-static double residual(const Residual *q, double w1, double *dR) {
-    double dmu;
-    const double mu = friction_mu(q->f, (q->v - q->r * w1) / q->v, &dmu);
-    if (dR) *dR = q->K + q->A * dmu * q->r / q->v;
-    return q->K * (w1 - q->w) - q->A * mu + q->Tw;
-}
-
-/* Solve R(w1) = 0 on w1 in [0, v/r]: safeguarded Newton (bisection when a step leaves the bracket). */
-static double solve_omega(const Friction *f, const Variables *p, double v, double w, double dt, double Tw) {
-    Residual q;
-    double a, b, Ra, Rb, x, tol;
-    int it;
-    q.f = f;
-    q.K = p->inertia / dt;
-    q.A = p->radius * p->mass * p->g;
-    q.r = p->radius;
-    q.v = v;
-    q.w = w;
-    q.Tw = Tw;
-    a = 0.0;
-    b = v / p->radius;
-    tol = NEWTON_REL_TOL * q.K * fmax(1.0, w);
-    Ra = residual(&q, a, NULL);
-    /* the residual keeps its sign over the bracket: the solution is a bracket end */
-    if (Ra >= 0.0) return a; /* locked wheel: even w+ = 0 has too little friction torque */
-    Rb = residual(&q, b, NULL);
-    if (Rb <= 0.0) return b; /* free rolling: slip 0 */
-    x = w < a ? a : (w > b ? b : w);
-    for (it = 0; it < NEWTON_MAX_ITER; it++) {
-        double dR, xn;
-        const double R = residual(&q, x, &dR);
-        if (fabs(R) <= tol) break;
-        if (R < 0.0) a = x; /* R(a) < 0 < R(b) is kept */
-        else b = x;
-        xn = dR > 0.0 ? x - R / dR : -1.0;
-        if (!(xn > a && xn < b)) xn = 0.5 * (a + b); /* bisection when Newton leaves the bracket */
-        x = xn;
-    }
-    return x;
+    return friction_make(v->friction_model, v->c1, v->c2, v->c3, v->mf_B, v->mf_C, v->mf_D, v->mf_E);
 }
 
 /* ---- model interface ---- */
@@ -241,7 +72,7 @@ ModelStatus model_initialize(ModelInstance *inst) {
     s->stopped = v->v0 < v->stop_speed;
     s->rng = (uint64_t)(uint32_t)v->noise_seed;
     s->peak_valid = false;
-    draw_noise(s);
+    sensor_noise_normal_pair(&s->rng, s->noise);
     return MODEL_OK;
 }
 
@@ -249,9 +80,6 @@ ModelStatus model_calculate_outputs(ModelInstance *inst) {
     Variables *v = model_variables(inst);
     ModelState *s = model_state(inst);
     const Friction f = current_friction(v);
-    const double key[5] = {(double)f.model, f.p[0], f.p[1], f.p[2], f.p[3]};
-    int i;
-    bool same = s->peak_valid;
     v->v = s->v;
     v->omega = s->omega;
     v->x = s->x;
@@ -261,8 +89,7 @@ ModelStatus model_calculate_outputs(ModelInstance *inst) {
     v->omega_meas = s->omega + v->wheel_speed_noise_std * s->noise[1];
     v->stopped = s->stopped;
     /* the peak is recomputed only when the friction inputs change (the numeric one costs ~300 evaluations) */
-    for (i = 0; i < 5 && same; i++) same = key[i] == s->peak_key[i];
-    if (!same) {
+    if (!friction_key_matches(&f, s->peak_key, s->peak_valid)) {
         char problem[512];
         /* checked once per new curve, like the peak: mu < 0 would accelerate the car while braking */
         if (friction_negative_problem(f.model, f.p, problem, sizeof problem)) {
@@ -272,7 +99,7 @@ ModelStatus model_calculate_outputs(ModelInstance *inst) {
             return MODEL_ERROR;
         }
         friction_peak(&f, &s->peak_slip, &s->peak_mu);
-        for (i = 0; i < 5; i++) s->peak_key[i] = key[i];
+        friction_key_store(&f, s->peak_key);
         s->peak_valid = true;
     }
     v->slip_opt_true = s->peak_slip;
@@ -285,14 +112,11 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
     ModelState *s = model_state(inst);
     const Friction f = current_friction(p);
     const double Tw = p->brake_torque; /* finite and >= 0: checked by the framework on set */
-    const double ratio = h / SUBSTEP_MAX;
-    const double nearest = floor(ratio + 0.5);
-    /* ceil(ratio), except that a ratio within SUBSTEP_REL_TOL of an integer is that integer */
-    const double nd = fmax(1.0, fabs(ratio - nearest) <= SUBSTEP_REL_TOL * ratio ? nearest : ceil(ratio));
+    const double nd = wheel_substeps(h);
     int n, k;
     double dt;
     if (s->stopped) return MODEL_OK;
-    if (nd > 1e8) { /* also keeps the int conversion defined */
+    if (nd > WHEEL_SUBSTEPS_LIMIT) {
         model_log_error(inst, "quarter_car: communication step %g s needs %g substeps of 1e-4 s: expected h <= 1e4 s",
                         h, nd);
         return MODEL_ERROR;
@@ -301,7 +125,8 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
     dt = h / n;
     for (k = 0; k < n; k++) {
         const double v = s->v;
-        const double w1 = solve_omega(&f, p, v, s->omega, dt, Tw);
+        const double w1 = wheel_solve_omega(&f, p->inertia, p->radius, p->radius * p->mass * p->g, v,
+                                            s->omega, dt, Tw);
         const double lam = (v - p->radius * w1) / v;
         /* Fx / M = mu g */
         double v1 = v - dt * friction_mu(&f, lam, NULL) * p->g;
@@ -316,7 +141,7 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
             break;
         }
     }
-    draw_noise(s);
+    sensor_noise_normal_pair(&s->rng, s->noise);
     return MODEL_OK;
 }
 
