@@ -7,7 +7,7 @@ the slip_controller C model (``fmu_sources/slip_controller/model.c``), an entry 
 its law in the NumPy reference (``optislip.estimator.reference``, which dispatches on the mode); everything
 that lists controllers (system, scenarios, CLI, closed-loop mirror) reads this table. A new estimator FMU is
 an ``fmu_sources`` model plus an entry of :data:`ESTIMATORS`; a new plant an ``fmu_sources`` model plus an
-entry of :data:`PLANTS`.
+entry of :data:`PLANTS` (a per-gear wheel of an airframe: :data:`WHEELS`).
 
 This module is data only (the lowest layer): it names FMU models by their ``fmu_sources`` folder and never
 imports the code that implements them.
@@ -19,9 +19,9 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Mapping
 
-__all__ = ["ComponentSpec", "ControllerSpec", "EstimatorSpec", "PLANTS", "RUNWAYS", "CONTROLLERS", "ESTIMATORS",
-           "DEFAULT_PLANT", "DEFAULT_RUNWAY", "DEFAULT_CONTROLLER", "DEFAULT_ESTIMATOR", "controller",
-           "estimator", "closed_loop_controllers", "estimator_fmus", "core_models", "default_record"]
+__all__ = ["ComponentSpec", "ControllerSpec", "EstimatorSpec", "PLANTS", "WHEELS", "RUNWAYS", "CONTROLLERS",
+           "ESTIMATORS", "DEFAULT_PLANT", "DEFAULT_WHEEL", "DEFAULT_RUNWAY", "DEFAULT_CONTROLLER", "DEFAULT_ESTIMATOR",
+           "controller", "estimator", "closed_loop_controllers", "estimator_fmus", "core_models", "default_record"]
 
 
 @dataclass(frozen=True)
@@ -71,6 +71,12 @@ PLANTS: Mapping[str, ComponentSpec] = _frozen(
                   ("v", "omega", "x", "slip", "mu", "slip_opt_true", "v_meas", "omega_meas"),
                   "quarter-car wheel and vehicle, Burckhardt or Magic Formula friction"),
 )
+#: Per-gear wheels of an airframe coupling (issue 15): the spin of one braked wheel with v and Fz as inputs.
+WHEELS: Mapping[str, ComponentSpec] = _frozen(
+    ComponentSpec("wheel", "wheel", "wheel",
+                  ("omega", "slip", "mu", "fx", "fx_mean", "brake_torque", "omega_meas", "slip_opt_true"),
+                  "one braked wheel: spin, tyre force mu(slip) Fz, brake actuator, sensors"),
+)
 RUNWAYS: Mapping[str, ComponentSpec] = _frozen(
     ComponentSpec("runway", "runway", "runway", (), "the surface schedule: friction parameters from x and t"),
 )
@@ -86,6 +92,7 @@ ESTIMATORS: Mapping[str, EstimatorSpec] = _frozen(
 )
 
 DEFAULT_PLANT = "quarter_car"
+DEFAULT_WHEEL = "wheel"
 DEFAULT_RUNWAY = "runway"
 DEFAULT_CONTROLLER = "smc"
 DEFAULT_ESTIMATOR = "mlp"

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from optislip.common import components
-from optislip.common.components import CONTROLLERS, ESTIMATORS, PLANTS, RUNWAYS
+from optislip.common.components import CONTROLLERS, ESTIMATORS, PLANTS, RUNWAYS, WHEELS
 from optislip.fmu_sources import model_names, variable_table
 
 
@@ -20,7 +20,7 @@ def _outputs(model: str) -> set[str]:
 
 def test_every_registered_fmu_model_exists_and_has_the_recorded_outputs():
     known = set(model_names())
-    for spec in (*PLANTS.values(), *RUNWAYS.values(), *CONTROLLERS.values()):
+    for spec in (*PLANTS.values(), *WHEELS.values(), *RUNWAYS.values(), *CONTROLLERS.values()):
         assert spec.fmu_model in known, spec
         assert set(spec.record) <= _outputs(spec.fmu_model), spec
     for spec in ESTIMATORS.values():
