@@ -22,7 +22,7 @@ from harness.slave import Slave
 from optislip.cosim import build, fmus
 
 ROOT = Path(__file__).resolve().parents[1]
-PLAIN = ("quarter_car", "slip_controller", "runway")
+PLAIN = ("quarter_car", "slip_controller", "runway", "wheel")
 
 
 def test_every_fmu_validates_with_zero_problems(built_fmus):
