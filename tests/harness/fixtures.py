@@ -8,7 +8,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-MODELS = ("quarter_car", "runway", "slip_controller", "rls_estimator", "slip_estimator")
+MODELS = ("quarter_car", "runway", "slip_controller", "rls_estimator", "slip_estimator", "wheel")
 
 
 @functools.lru_cache(maxsize=None)
