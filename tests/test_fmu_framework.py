@@ -19,7 +19,7 @@ from harness.child import child_env
 from harness.slave import FMICallException, Slave
 
 VERSIONS = (2, 3)
-MODELS = ("quarter_car", "slip_controller", "runway")
+MODELS = ("quarter_car", "slip_controller", "runway", "wheel")
 H = 1e-3
 
 
