@@ -346,6 +346,8 @@ def test_interface_units_and_validation(built_fmus):
     qc = {r["name"]: r for r in variable_table("quarter_car")}
     for name in ("friction_model", *FRICTION):
         assert {k: x for k, x in rows[name].items() if k != "vr"} == {k: x for k, x in qc[name].items() if k != "vr"}
+    runway_outputs = {r["name"] for r in variable_table("runway") if r["causality"] == "output"}
+    assert set(FRICTION) <= runway_outputs
     # the default wheel is the paper's (one definition: quarter_car's start values)
     assert (start_values("wheel")["inertia"], start_values("wheel")["radius"]) == (
         start_values("quarter_car")["inertia"], start_values("quarter_car")["radius"])
