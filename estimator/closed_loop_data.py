@@ -346,6 +346,9 @@ class BatchEstimator:
         self.min_pairs = self.model.min_window_pairs
         self.B, self.veh, self.h = B, vehicle, step
         self.min_speed, self.fallback, self.lo, self.hi = min_speed, fallback, lo, hi
+        self.hold = float(self.model.start_values.get("hold_slip_spread", 0.0))   # as the FMU: the model's own
+        self.lam64 = np.zeros((B, self.P))     # the window's slips in double precision (the FMU's spread test)
+        self.have_hat = np.zeros(B, bool)
         meta = Path(model_path).with_suffix(".json")
         rng = json.loads(meta.read_text()).get("training_input_ranges") if meta.is_file() else None
         self.env = ((rng["lambda"][0], rng["lambda"][1], rng["mu"][0], rng["mu"][1]) if rng
@@ -374,6 +377,8 @@ class BatchEstimator:
             self.win[idx, :-1] = self.win[idx, 1:]
             self.win[idx, -1, 0] = lam[idx]
             self.win[idx, -1, 1] = mu[idx]
+            self.lam64[idx, :-1] = self.lam64[idx, 1:]
+            self.lam64[idx, -1] = lam[idx]
             self.inside[idx, :-1] = self.inside[idx, 1:]
             l0, l1, m0, m1 = self.env
             self.inside[idx, -1] = (lam[idx] >= l0) & (lam[idx] <= l1) & (mu[idx] >= m0) & (mu[idx] <= m1)
@@ -389,7 +394,13 @@ class BatchEstimator:
                 y = self.model.predict(x.reshape(full.size, -1)).astype(np.float64)
                 y = np.where(np.isfinite(y), np.clip(y, self.lo, self.hi), self.fallback)
                 y = np.where(inside.all(axis=1), y, self.fallback)
+                if self.hold > 0:   # a full window without new information keeps the last estimate (FMU status 8)
+                    w64 = self.lam64[full]
+                    static = ((self.fill[full] >= self.P) & self.have_hat[full]
+                              & (w64.max(axis=1) - w64.min(axis=1) < self.hold))
+                    y = np.where(static, self.hat[full], y)
                 self.hat[full] = y
+                self.have_hat[full] = True
             notfull = idx[self.fill[idx] < self.min_pairs]
             self.hat[notfull] = self.fallback
         self.hat[invalid] = self.fallback

@@ -67,6 +67,7 @@ STATUS_IMPLAUSIBLE_FRICTION = 4  # mu no tyre reaches: mass, inertia, radius or 
 STATUS_SLIP_INCONSISTENT = 5   # slip contradicts the friction: radius wrong
 STATUS_WHEEL_LOCKED = 6        # lambda ~ 1: lambda* not identifiable, last estimate held
 STATUS_STEP_TOO_LONG = 7       # valid, but stepped slower than sample_period
+STATUS_HELD_STATIC = 8         # valid, the last estimate held: the full window's slips lie within hold_slip_spread
 STATUS_TEXT = {
     STATUS_ESTIMATING: "estimating",
     STATUS_FILLING: "filling the window",
@@ -76,6 +77,7 @@ STATUS_TEXT = {
     STATUS_SLIP_INCONSISTENT: "slip inconsistent with the friction: check radius and the speed signals",
     STATUS_WHEEL_LOCKED: "wheel locked: optimal slip not identifiable, last estimate held",
     STATUS_STEP_TOO_LONG: "communication step longer than sample_period: estimate degraded",
+    STATUS_HELD_STATIC: "estimate held: the window carries no new information (slip spread below hold_slip_spread)",
 }
 STATUS_LOG_INTERVAL = 0.25  # s of simulated time between two logged changes of valid
 

@@ -208,7 +208,8 @@ class MLPEstimator(StreamingEstimator):
     is recomputed at every pair. ``model_path`` defaults to ``models.DEFAULT_MODEL``; P is the model's input width / 2.
     """
 
-    def __init__(self, model_path: str | Path | None = None, vehicle: Vehicle = Vehicle(), **kwargs):
+    def __init__(self, model_path: str | Path | None = None, vehicle: Vehicle = Vehicle(), *,
+                 hold_slip_spread: float | None = None, **kwargs):
         if model_path is None:
             from optislip.models import DEFAULT_MODEL
 
@@ -219,6 +220,11 @@ class MLPEstimator(StreamingEstimator):
         for name, value in self.model.start_values.items():  # the defaults the model declares, as the FMU
             if name in _PARAMETERS:
                 kwargs.setdefault(name, value)
+        if hold_slip_spread is None:
+            hold_slip_spread = float(self.model.start_values.get("hold_slip_spread", 0.0))
+        if not (math.isfinite(hold_slip_spread) and 0.0 <= hold_slip_spread <= 1.0):
+            raise ValueError(f"hold_slip_spread must be a slip spread in [0, 1], got {hold_slip_spread!r}")
+        self.hold_slip_spread = float(hold_slip_spread)
         super().__init__(vehicle, **kwargs)
 
     def _reset_estimator(self) -> None:
@@ -240,6 +246,13 @@ class MLPEstimator(StreamingEstimator):
 
     def _sample_without_pair(self, t: float) -> None:
         pass
+
+    def _window_static(self) -> bool:
+        """A full window whose slips lie within ``hold_slip_spread`` (after an estimate): hold (as the FMU)."""
+        if not (self.hold_slip_spread > 0.0) or len(self._pairs) < self.window or self._last_hat is None:
+            return False
+        lams = [p[0] for p in self._pairs]
+        return max(lams) - min(lams) < self.hold_slip_spread
 
     def _pair(self, lam: float, mu: float, t: float, mu_torque: float) -> None:
         cls = inv.classify_pair(lam, mu, mu_torque)
@@ -271,6 +284,11 @@ class MLPEstimator(StreamingEstimator):
         if len(self._pairs) < self.model.min_window_pairs:
             self.slip_opt_hat = self.fallback_slip_opt
             self._set_validity(t, False, inv.STATUS_FILLING)
+            return
+        if self._window_static():
+            self.slip_opt_hat = self._last_hat
+            self._set_validity(t, True, inv.STATUS_STEP_TOO_LONG if self.inversion.step_warned
+                               else inv.STATUS_HELD_STATIC)
             return
         self._x[0, :] = pad_partial_window(np.asarray(self._pairs), self.window).astype(np.float32).reshape(-1)
         y = float(self.model.predict(self._x)[0])

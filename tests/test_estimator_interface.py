@@ -208,6 +208,38 @@ def test_locked_wheel_holds_the_last_estimate(drivers, version):
     assert np.abs(out["slip_opt_hat"] - py["slip_opt_hat"]).max() <= 1e-5
 
 
+@pytest.mark.parametrize("version", [2, 3])
+def test_a_window_without_new_information_holds_the_last_estimate(drivers, version):
+    """Open loop at a constant torque the slip settles and the window stops moving: with hold_slip_spread the
+    last estimate is held (valid, status 8) instead of whatever the window-slope features make of float
+    round-off; it estimates again as soon as the slip moves. 0 (the parameter's start value) never holds."""
+    from optislip.estimator.streaming import MLPEstimator
+    from optislip.models import DEFAULT_MODEL
+
+    t, v, w, tw = braking_signals(600)
+    lam = np.where(t < 0.25, 0.08 + 0.03 * np.sin(2 * np.pi * 3.0 * t), 0.08 + 0.03 * np.sin(2 * np.pi * 0.75))
+    lam = np.where(t >= 0.45, lam + 0.02 * (t - 0.45), lam)          # moves again
+    w = v * (1.0 - lam) / VEH.radius
+    spread = 1e-4
+    outs = {}
+    for hold in (0.0, spread):
+        d = drivers(version, {"hold_slip_spread": hold})
+        outs[hold] = d.run(t, v, w, tw)
+        d.close()
+        py = MLPEstimator(DEFAULT_MODEL, hold_slip_spread=hold).run_signals(t, v, w, tw)
+        np.testing.assert_array_equal(outs[hold]["status"], py["status"])
+        np.testing.assert_array_equal(outs[hold]["valid"], py["valid"])
+        assert np.abs(outs[hold]["slip_opt_hat"] - py["slip_opt_hat"]).max() <= 1e-5
+    assert inv.STATUS_HELD_STATIC not in set(outs[0.0]["status"].tolist())
+    held = outs[spread]
+    k = np.flatnonzero(held["status"] == inv.STATUS_HELD_STATIC)
+    assert k.size > 0 and held["valid"][k].all()
+    # held from the first full window inside the spread until the slip moves on again
+    assert t[k[0]] > 0.25 and t[k[-1]] < 0.55
+    np.testing.assert_array_equal(held["slip_opt_hat"][k], held["slip_opt_hat"][k[0] - 1])
+    assert held["status"][-1] == inv.STATUS_ESTIMATING
+
+
 # ---------------------------------------------------------------------------------------- step length
 
 

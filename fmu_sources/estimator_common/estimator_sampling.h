@@ -33,7 +33,8 @@ enum {
     STATUS_IMPLAUSIBLE_FRICTION = 4, /* mu no tyre reaches: check mass, inertia, radius, normal_force */
     STATUS_SLIP_INCONSISTENT = 5, /* slip contradicts the friction: check radius (and the speed signals) */
     STATUS_WHEEL_LOCKED = 6,      /* lambda ~ 1: lambda* not identifiable, last estimate held */
-    STATUS_STEP_TOO_LONG = 7      /* valid, but stepped slower than sample_period: estimate degraded */
+    STATUS_STEP_TOO_LONG = 7,     /* valid, but stepped slower than sample_period: estimate degraded */
+    STATUS_HELD_STATIC = 8        /* valid, the last estimate held: the window's slips barely move */
 };
 
 static const char *status_text(int status) {
@@ -46,6 +47,7 @@ static const char *status_text(int status) {
     case STATUS_SLIP_INCONSISTENT: return "slip inconsistent with the friction: check radius and the speed signals";
     case STATUS_WHEEL_LOCKED: return "wheel locked: optimal slip not identifiable, last estimate held";
     case STATUS_STEP_TOO_LONG: return "communication step longer than sample_period: estimate degraded";
+    case STATUS_HELD_STATIC: return "estimate held: the window carries no new information (slip spread below hold_slip_spread)";
     default: return "unknown";
     }
 }

@@ -104,6 +104,20 @@ static int classify_pair(double lam, double mu, double mu_torque) {
     return STATUS_ESTIMATING;
 }
 
+/* Whether a full window's slips all lie within hold_slip_spread: its slope features are then float round-off
+ * (open loop at a constant torque settles at one slip), so the last estimate is worth more than a new one. */
+static bool window_static(const Variables *v, const ModelState *s) {
+    double lo, hi;
+    int i;
+    if (!(v->hold_slip_spread > 0.0) || s->fill < EST_WINDOW_PAIRS || !s->have_hat) return false;
+    lo = hi = s->window_lam[0];
+    for (i = 1; i < EST_WINDOW_PAIRS; i++) {
+        if (s->window_lam[i] < lo) lo = s->window_lam[i];
+        if (s->window_lam[i] > hi) hi = s->window_lam[i];
+    }
+    return hi - lo < v->hold_slip_spread;
+}
+
 /* The window holds at least EST_MIN_WINDOW_PAIRS pairs: run the network on it (oldest pair first; the
  * positions a partial window lacks hold its oldest pair) and set the outputs. */
 static void estimate(ModelInstance *inst, double t) {
@@ -114,6 +128,11 @@ static void estimate(ModelInstance *inst, double t) {
     const int oldest = s->fill < EST_WINDOW_PAIRS ? 0 : s->head;
     const int missing = EST_WINDOW_PAIRS - s->fill;
     int i;
+    if (window_static(v, s)) {
+        v->slip_opt_hat = s->last_hat;
+        set_validity(inst, t, true, s->step_warned ? STATUS_STEP_TOO_LONG : STATUS_HELD_STATIC);
+        return;
+    }
     for (i = 0; i < EST_WINDOW_PAIRS; i++) {
         int j = (oldest + (i < missing ? 0 : i - missing)) % EST_WINDOW_PAIRS;
         x[2 * i] = (network_real_t)s->window_lam[j];
@@ -194,7 +213,7 @@ const char *model_state_problem(const Variables *v, const ModelState *s) {
     if (s->fill < EST_WINDOW_PAIRS && s->head != s->fill) return "window head differs from fill before the window is full";
     if (s->bad_left < 0 || s->bad_left > EST_WINDOW_PAIRS) return "bad_left outside 0..P";
     if (s->bad_run < 0 || s->bad_run > FAULT_LATCH + FAULT_HIT) return "fault score outside its range";
-    if (s->fault < STATUS_ESTIMATING || s->fault > STATUS_STEP_TOO_LONG) return "fault status outside the enumeration";
-    if (s->bad_status < STATUS_ESTIMATING || s->bad_status > STATUS_STEP_TOO_LONG) return "bad status outside the enumeration";
+    if (s->fault < STATUS_ESTIMATING || s->fault > STATUS_HELD_STATIC) return "fault status outside the enumeration";
+    if (s->bad_status < STATUS_ESTIMATING || s->bad_status > STATUS_HELD_STATIC) return "bad status outside the enumeration";
     return NULL;
 }
