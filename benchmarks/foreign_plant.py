@@ -4,8 +4,9 @@ Written apart from optislip's quarter_car, runway, controller and master: a fami
 wheel plants (per-wheel loads 2-25 t, r 0.3-0.6 m, J 1-60 kg m2, Magic-Formula tyres with lambda* 0.05-0.35,
 normal load varying 0.5-1.0 of static, a brake actuator with a 10-50 ms lag and rate and torque limits,
 wheel-speed sensor noise and quantisation, split-mu and 1-4 surface segments), a simple PI slip controller,
-and a plain fmpy loop (Gauss-Seidel or Jacobi) around the estimator FMU, with its ``normal_force`` input
-connected or not. Each case prints the stopping distance with the estimate against the same loop with the
+and a plain fmpy loop (Gauss-Seidel or Jacobi) or libcosim (the Open Simulation Platform's library, which
+steps the FMU itself: its outputs reach the loop one step late) around the estimator FMU, with its
+``normal_force`` input connected or not. Each case prints the stopping distance with the estimate against the same loop with the
 true lambda* of the surface under the wheel (the oracle), and how often the estimate was valid.
 
     OPTISLIP_CACHE=... nice -n 10 python benchmarks/foreign_plant.py [--cases N] [--seed S] [--fmu PATH]
@@ -212,6 +213,53 @@ class EstimatorFMU:
         shutil.rmtree(self.dir, ignore_errors=True)
 
 
+class EstimatorLibcosim:
+    """The estimator FMU inside a libcosim execution (libcosimpy): libcosim instantiates, initialises and steps
+    it; the loop writes its inputs through an override manipulator and reads its outputs from a last-value
+    observer after each step (so the estimate of the sample at t is available from t + h on)."""
+
+    def __init__(self, fmu: Path, params: dict[str, float]):
+        from fmpy import read_model_description
+        from libcosimpy.CosimExecution import CosimExecution
+        from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+        from libcosimpy.CosimManipulator import CosimManipulator
+        from libcosimpy.CosimObserver import CosimObserver
+        from libcosimpy.CosimSlave import CosimLocalSlave
+
+        log_output_level(CosimLogLevel.ERROR)
+        md = read_model_description(str(fmu))
+        self.vr = {v.name: v.valueReference for v in md.modelVariables}
+        self.messages: list[str] = []
+        self.ex = CosimExecution.from_step_size(step_size=int(round(STEP * 1e9)))
+        self.idx = self.ex.add_local_slave(CosimLocalSlave(fmu_path=str(fmu), instance_name="est"))
+        for name, value in params.items():
+            self.ex.real_initial_value(self.idx, self.vr[name], float(value))
+        self.manip = CosimManipulator.create_override()
+        self.ex.add_manipulator(self.manip)
+        self.obs = CosimObserver.create_last_value()
+        self.ex.add_observer(self.obs)
+        self._pending: dict[str, float] = {}
+
+    def set(self, **values: float) -> None:
+        """Inputs for the next step (written when it starts)."""
+        self._pending.update(values)
+
+    def read(self) -> tuple[float, bool, int]:
+        """(slip_opt_hat, valid, status) after the last step."""
+        hat = self.obs.last_real_values(self.idx, [self.vr["slip_opt_hat"]])[0]
+        valid = bool(self.obs.last_boolean_values(self.idx, [self.vr["valid"]])[0])
+        status = int(self.obs.last_integer_values(self.idx, [self.vr["status"]])[0])
+        return hat, valid, status
+
+    def step(self, t: float, h: float) -> None:
+        names = list(self._pending)
+        self.manip.slave_real_values(self.idx, [self.vr[n] for n in names], [self._pending[n] for n in names])
+        self.ex.step(1)
+
+    def close(self) -> None:
+        self.ex.stop()
+
+
 # ------------------------------------------------------------------------------------------ the loop
 
 
@@ -234,10 +282,12 @@ def run_case(case: GearCase, fmu: Optional[Path], *, coupling: str = "gauss-seid
              estimator_params: Optional[dict[str, float]] = None, t_max: float = 40.0) -> RunOutcome:
     """One rollout: free rolling for FREE_ROLL s, then PI slip control at the estimate (``fmu``) or at the
     true lambda* (``fmu`` None). ``coupling``: ``gauss-seidel`` (the controller sees the estimate of this
-    point) or ``jacobi`` (of the previous point). ``estimator_params`` override the wheel's true mass,
-    inertia and radius given to the FMU (to test wrong parameters)."""
-    if coupling not in ("gauss-seidel", "jacobi"):
-        raise ValueError(f"coupling = {coupling!r}: expected 'gauss-seidel' or 'jacobi'")
+    point), ``jacobi`` (of the previous point) or ``libcosim`` (the FMU stepped by libcosim; its estimate of
+    a point is read after the step, so the controller sees the previous point's, as with ``jacobi``).
+    ``estimator_params`` override the wheel's true mass, inertia and radius given to the FMU (to test wrong
+    parameters)."""
+    if coupling not in ("gauss-seidel", "jacobi", "libcosim"):
+        raise ValueError(f"coupling = {coupling!r}: expected 'gauss-seidel', 'jacobi' or 'libcosim'")
     rng = np.random.default_rng(case.seed)
     r, J, N0 = case.radius, case.inertia, case.static_load
     m = case.load_t * 1000.0           # the mass this wheel decelerates (per-wheel share)
@@ -248,7 +298,7 @@ def run_case(case: GearCase, fmu: Optional[Path], *, coupling: str = "gauss-seid
     if fmu is not None:
         params = {"mass": m, "inertia": J, "radius": r}
         params.update(estimator_params or {})
-        est = EstimatorFMU(fmu, params)
+        est = EstimatorLibcosim(fmu, params) if coupling == "libcosim" else EstimatorFMU(fmu, params)
     v, w, x_brake, t = case.v0, case.v0 / r, 0.0, 0.0
     tb_applied = 0.0
     hat_prev, hat = 0.1, 0.1
@@ -272,9 +322,13 @@ def run_case(case: GearCase, fmu: Optional[Path], *, coupling: str = "gauss-seid
             if connect_normal_force:
                 inputs["normal_force"] = fn
             est.set(**inputs)
-            hat, valid, status = est.read()
-            ref = hat if coupling == "gauss-seidel" else hat_prev
-            hat_prev = hat
+            if coupling == "libcosim":   # the output of the last step: the estimate of the previous point
+                hat, valid, status = est.read() if k > 0 else (0.1, False, 1)
+                ref = hat
+            else:
+                hat, valid, status = est.read()
+                ref = hat if coupling == "gauss-seidel" else hat_prev
+                hat_prev = hat
             ts.append(t), hats.append(hat), sts.append(status), valids.append(valid)
         else:
             ref = surf.lambda_star()
@@ -331,6 +385,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--cases", type=int, default=3, help="number of random wheels (default 3)")
     ap.add_argument("--seed", type=int, default=14, help="random seed of the wheel family (default 14)")
     ap.add_argument("--fmu", type=Path, default=None, help="estimator FMU (default: the shipped model's)")
+    ap.add_argument("--no-libcosim", action="store_true", help="skip the libcosim column (needs libcosimpy)")
     args = ap.parse_args(argv)
     if args.cases < 1 or args.cases > 1000:
         ap.error(f"--cases {args.cases}: expected 1 .. 1000")
@@ -340,20 +395,31 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         fmu = ensure_estimator_fmu()
     rng = np.random.default_rng(args.seed)
+    variants = [("GS+Fn", "gauss-seidel", True), ("GS-noFn", "gauss-seidel", False), ("Jac+Fn", "jacobi", True),
+                ("Jac-noFn", "jacobi", False)]
+    if not args.no_libcosim:
+        variants.append(("libcosim+Fn", "libcosim", True))
     print(f"estimator FMU: {fmu}")
-    print("case   load_t  r_m   J     lam*(segments)        split  | d_true_m | GS+Fn      GS-noFn    Jacobi+Fn  "
-          "| valid% (GS+Fn)")
+    print("case   load_t  r_m   J     lam*(segments)        split  | d_true_m | "
+          + " ".join(f"{n:>11s}" for n, _, _ in variants) + " | valid% (GS+Fn)")
+    gaps: dict[str, list[float]] = {n: [] for n, _, _ in variants}
     for k in range(args.cases):
         case = random_case(rng, k)
         ref = run_case(case, None)
-        runs = [run_case(case, fmu, coupling="gauss-seidel", connect_normal_force=True),
-                run_case(case, fmu, coupling="gauss-seidel", connect_normal_force=False),
-                run_case(case, fmu, coupling="jacobi", connect_normal_force=True)]
+        runs = [run_case(case, fmu, coupling=c, connect_normal_force=fn) for _, c, fn in variants]
+        for (name, _, _), o in zip(variants, runs):
+            gaps[name].append(100 * (o.distance / ref.distance - 1))
         lams = ",".join(f"{s.lambda_star():.2f}" for _, s in case.segments)
-        cells = " ".join(f"{100 * (o.distance / ref.distance - 1):+7.2f}%  " for o in runs)
+        cells = " ".join(f"{gaps[n][-1]:+10.2f}%" for n, _, _ in variants)
         print(f"{case.name:6s} {case.load_t:6.1f} {case.radius:5.2f} {case.inertia:5.1f} {lams:21s} "
-              f"{'yes' if case.other_surface else 'no ':5s} | {ref.distance:8.1f} | {cells}| "
-              f"{100 * runs[0].valid_fraction:5.1f}  status {runs[0].status_counts}")
+              f"{'yes' if case.other_surface else 'no ':5s} | {ref.distance:8.1f} | {cells} | "
+              f"{100 * runs[0].valid_fraction:5.1f}  status {runs[0].status_counts}", flush=True)
+    print("max    " + " " * 54 + "| " + " ".join(f"{max(g):+10.2f}%" for g in gaps.values()))
+    print("mean   " + " " * 54 + "| " + " ".join(f"{np.mean(g):+10.2f}%" for g in gaps.values()))
+    connected = [n for n, _, fn in variants if fn]
+    ok = all(max(gaps[n]) <= 0.5 and np.mean(gaps[n]) <= 0.2 for n in connected)
+    print(f"target (normal force connected, every coupling): every case <= +0.5 %, mean <= +0.2 %: "
+          f"{'met' if ok else 'NOT met'}")
     return 0
 
 
