@@ -49,7 +49,7 @@ RUN_COLUMNS: tuple[str, ...] = (
     "scenario", "controller", "estimator", "fmi_version", "v0", "brake_request_Nm", "stopped", "steps",
     "rmse_slip_opt", "stopping_distance_m", "braking_time_s", "oracle_distance_m", "oracle_time_s",
     "limit_distance_m", "limit_time_s", "paper_rmse", "paper_distance_m", "paper_time_s", "wall_s",
-)
+    "coupling")
 
 
 @dataclass(frozen=True)
@@ -65,6 +65,7 @@ class Task:
     keep_series: bool
     observers: tuple[str, ...] = ()  # open loop: more estimators scored in the same run
     limit: tuple[float, float] | None = None  # the scenario's physics limit, computed once by the planner
+    coupling: str = "gauss-seidel"   # the master's scheme: gauss-seidel, or jacobi (libcosim's, most masters')
 
 
 @dataclass
@@ -135,7 +136,7 @@ def run_task(task: Task) -> dict[str, Any]:
         fmus.update({k: Path(v) for k, v in ensure_fmus(missing, task.fmi_version).items()})
     sc = task.scenario
     system = braking_system(sc, controller=task.controller, estimator=task.estimator, fmi_version=task.fmi_version,
-                            fmus=fmus, observers=task.observers)
+                            fmus=fmus, observers=task.observers, coupling=task.coupling)
     record = ["plant.x", "plant.slip_opt_true"] + (["plant.slip", "plant.v"] if task.keep_series else [])
     record += [f"estimator_{o}.slip_opt_hat" for o in task.observers]
     run = Master(system, record=_optional_record(system, record)).run()
@@ -146,6 +147,7 @@ def run_task(task: Task) -> dict[str, Any]:
                                 brake_request=sc.brake_torque_request(task.controller), estimate=signal,
                                 limit_values=task.limit)
         metrics["wall_s"] = run.wall_s
+        metrics["coupling"] = task.coupling
         out["metrics"].append(metrics)
         if task.keep_series:
             sl = slice(None, None, PLOT_DECIMATION)
@@ -161,7 +163,7 @@ def run_task(task: Task) -> dict[str, Any]:
 
 def plan_tasks(scenarios: Sequence[Scenario], *, controllers: Sequence[str], estimators: Sequence[str],
                open_loop: bool, fmi_version: int, fmus: Mapping[str, Path],
-               plot_scenarios: Sequence[str]) -> list[Task]:
+               plot_scenarios: Sequence[str], coupling: str = "gauss-seidel") -> list[Task]:
     """Every run of the campaign; an SMC oracle run is added where open loop needs it for its oracle.
 
     Open loop scores all estimators in one run (the first drives the unused set-point, the others observe):
@@ -182,7 +184,8 @@ def plan_tasks(scenarios: Sequence[Scenario], *, controllers: Sequence[str], est
 
     fm = {k: str(v) for k, v in fmus.items()}
     return [
-        Task(i, sc, c, e, fmi_version, fm, keep_series=sc.name in plot_scenarios, observers=obs, limit=limit(sc))
+        Task(i, sc, c, e, fmi_version, fm, keep_series=sc.name in plot_scenarios, observers=obs, limit=limit(sc),
+             coupling=coupling)
         for i, (sc, c, e, obs) in enumerate(specs)
     ]
 
@@ -387,6 +390,7 @@ def run_campaign(
     cache_dir: Path | None = None,
     dashboard: bool = False,
     connect_timeout: float = CONNECT_TIMEOUT_S,
+    coupling: str = "gauss-seidel",
 ) -> CampaignResult:
     """Run the campaign and write ``runs.csv``, ``table2.md``, ``table3.md`` and the figures into ``out_dir``.
 
@@ -394,7 +398,9 @@ def run_campaign(
     the paper's Fig. 3 (open loop) and Fig. 4 (closed loop) scenarios present in the set, or to the first
     three scenarios when none is. ``workers`` beyond the available cores is capped (logged as a warning);
     ``dashboard`` opens the Dask dashboard of ``scheduler="local"``; ``connect_timeout`` (s) bounds reaching
-    a scheduler. ``out_dir``, the scheduler address and every scenario are checked before anything runs.
+    a scheduler; ``coupling``: the master's scheme, ``gauss-seidel`` (default) or ``jacobi`` (every input one
+    step late, as libcosim and most third-party masters). ``out_dir``, the scheduler address and every scenario
+    are checked before anything runs.
     """
     problem = output_dir_problem(out_dir, "output folder") or replaceable_dir_problem(out_dir, _owned)
     if problem:
@@ -412,6 +418,8 @@ def run_campaign(
             raise ValueError(f"campaign estimators must be mlp, rls or oracle, got {e!r}")
     if fmi_version not in (2, 3):
         raise ValueError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
+    if coupling not in ("gauss-seidel", "jacobi"):
+        raise ValueError(f"coupling must be 'gauss-seidel' or 'jacobi', got {coupling!r}")
     t0 = time.perf_counter()
     scs = resolve_scenarios(scenarios)  # validates every scenario before anything runs or is written
     names = [s.name for s in scs]
@@ -428,10 +436,11 @@ def run_campaign(
 
         paths.update({k: Path(v) for k, v in ensure_fmus(missing, fmi_version, cache_dir=cache_dir, log=log).items()})
     tasks = plan_tasks(scs, controllers=controllers, estimators=estimators, open_loop=open_loop,
-                       fmi_version=fmi_version, fmus=paths, plot_scenarios=plot_scenarios)
+                       fmi_version=fmi_version, fmus=paths, plot_scenarios=plot_scenarios, coupling=coupling)
     if log:
         where = f"Dask scheduler {scheduler}" if scheduler else f"{workers} local process(es)"
-        log(f"campaign: {len(scs)} scenario(s), {len(tasks)} runs, FMI {fmi_version}, on {where}")
+        log(f"campaign: {len(scs)} scenario(s), {len(tasks)} runs, FMI {fmi_version}, {coupling} coupling, "
+            f"on {where}")
     raw = execute(tasks, workers=workers, scheduler=scheduler, progress=progress, log=log, dashboard=dashboard,
                   connect_timeout=connect_timeout)
     runs = _with_oracles([m for r in raw for m in r["metrics"]])
@@ -534,6 +543,9 @@ def table3_md(runs: Sequence[Mapping[str, Any]], scenarios: Sequence[str], contr
         "Ours beside the paper's numbers. Distance and braking time from v0 = 80 m/s to the stop speed (1 m/s).",
         "",
     ]
+    coupling = next((r.get("coupling") for r in runs if r.get("coupling")), "gauss-seidel")
+    if coupling != "gauss-seidel":   # the paper's numbers are Gauss-Seidel's (no delay); say what ours are
+        out[4:4] = [f"Our runs: {coupling} coupling (every input one communication step late).", ""]
     for title, key, pkey, digits in (("RMSE of λ̂*", "rmse_slip_opt", "paper_rmse", 4),
                                      ("Distance (m)", "stopping_distance_m", "paper_distance_m", 1),
                                      ("Braking time (s)", "braking_time_s", "paper_time_s", 3)):

@@ -273,6 +273,7 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
         fmi_version=args.fmi,
         log=_console_log(args),
         dashboard=args.dashboard,
+        coupling=args.coupling,
         **timeout,
     )
     return 0
@@ -380,6 +381,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --scheduler local: open the Dask dashboard on 127.0.0.1 (no authentication)")
     p.add_argument("--out", default="results", help="output folder (default results/)")
     p.add_argument("--fmi", type=_fmi_version, default=2, metavar="{2,3}", help=f"FMI version of the FMUs: {FMI_HELP} (default 2)")
+    p.add_argument("--coupling", choices=["gauss-seidel", "jacobi"], default="gauss-seidel",
+                   help="master coupling scheme: gauss-seidel, or jacobi (every input one step late, as libcosim and "
+                        "most third-party masters) (default gauss-seidel)")
     p.set_defaults(func=_cmd_campaign)
 
     p = add("ssp", help="write an SSP 1.0 package of the closed-loop system")

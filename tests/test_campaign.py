@@ -111,3 +111,22 @@ def test_scenario_specs(scenario_dir):
         resolve_scenarios("D,D")
     with pytest.raises(ValueError, match="controllers must be pi or smc"):
         cosim.run_campaign("D", controllers=("none",), out_dir="unused")
+
+
+def test_a_jacobi_campaign_equals_jacobi_simulate_and_says_so(scenario_dir, estimators, tmp_path):
+    """``coupling="jacobi"`` (``optislip campaign --coupling jacobi``): every run is our master's Jacobi run of
+    ``simulate``, its rows say so, Table III names the coupling, and the numbers differ from Gauss-Seidel's."""
+    est = [e for e in estimators if e != "oracle"]
+    res = cosim.run_campaign(str(scenario_dir / "W.toml"), workers=1, out_dir=tmp_path, progress=False,
+                             estimators=(est[0], "oracle"), controllers=("pi",), open_loop=False, coupling="jacobi")
+    assert {r["coupling"] for r in res.runs} == {"jacobi"}
+    for r in res.runs:
+        m = cosim.simulate(scenario_dir / "W.toml", controller="pi", estimator=r["estimator"], coupling="jacobi").metrics
+        assert r["stopping_distance_m"] == m["stopping_distance_m"]
+        gs = cosim.simulate(scenario_dir / "W.toml", controller="pi", estimator=r["estimator"]).metrics
+        assert r["stopping_distance_m"] != gs["stopping_distance_m"]
+    assert "Our runs: jacobi coupling" in (tmp_path / "table3.md").read_text()
+    with (tmp_path / "runs.csv").open() as fh:
+        assert {row["coupling"] for row in csv.DictReader(fh)} == {"jacobi"}
+    with pytest.raises(ValueError, match=r"coupling must be 'gauss-seidel' or 'jacobi', got 'seidel'"):
+        cosim.run_campaign(str(scenario_dir / "W.toml"), out_dir=tmp_path / "x", coupling="seidel")
