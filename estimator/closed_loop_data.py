@@ -346,7 +346,10 @@ class BatchEstimator:
         self.min_pairs = self.model.min_window_pairs
         self.B, self.veh, self.h = B, vehicle, step
         self.min_speed, self.fallback, self.lo, self.hi = min_speed, fallback, lo, hi
-        self.hold = float(self.model.start_values.get("hold_slip_spread", 0.0))   # as the FMU: the model's own
+        # hold and low-pass as the FMU would with the model's own declared start values (a model that declares
+        # none ran without them when its stage was trained: its windows stay the recorded ones)
+        self.hold = float(self.model.start_values.get("hold_slip_spread", 0.0))
+        self.tau = float(self.model.start_values.get("output_tau", 0.0))
         self.lam64 = np.zeros((B, self.P))     # the window's slips in double precision (the FMU's spread test)
         self.have_hat = np.zeros(B, bool)
         meta = Path(model_path).with_suffix(".json")
@@ -399,6 +402,10 @@ class BatchEstimator:
                     static = ((self.fill[full] >= self.P) & self.have_hat[full]
                               & (w64.max(axis=1) - w64.min(axis=1) < self.hold))
                     y = np.where(static, self.hat[full], y)
+                if self.tau > 0:
+                    a = self.h / (self.tau + self.h)
+                    filt = self.have_hat[full] & ~(static if self.hold > 0 else False)
+                    y = np.where(filt, self.hat[full] + a * (y - self.hat[full]), y)
                 self.hat[full] = y
                 self.have_hat[full] = True
             notfull = idx[self.fill[idx] < self.min_pairs]

@@ -200,6 +200,13 @@ _PARAMETERS = frozenset(name for name, par in inspect.signature(StreamingEstimat
                         if par.kind is inspect.Parameter.KEYWORD_ONLY)
 
 
+def _fmu_start(name: str) -> float:
+    """The start value of a slip_estimator FMU parameter (its model.toml)."""
+    from optislip.fmu_sources import start_values
+
+    return float(dict(start_values("slip_estimator"))[name])
+
+
 class MLPEstimator(StreamingEstimator):
     """The paper's estimator: the last P pairs (oldest first, interleaved lambda, mu) through the ONNX MLP.
 
@@ -209,7 +216,7 @@ class MLPEstimator(StreamingEstimator):
     """
 
     def __init__(self, model_path: str | Path | None = None, vehicle: Vehicle = Vehicle(), *,
-                 hold_slip_spread: float | None = None, **kwargs):
+                 hold_slip_spread: float | None = None, output_tau: float | None = None, **kwargs):
         if model_path is None:
             from optislip.models import DEFAULT_MODEL
 
@@ -220,11 +227,18 @@ class MLPEstimator(StreamingEstimator):
         for name, value in self.model.start_values.items():  # the defaults the model declares, as the FMU
             if name in _PARAMETERS:
                 kwargs.setdefault(name, value)
+        # as the FMU: the model's declared start value, else the slip_estimator FMU's own (model.toml)
         if hold_slip_spread is None:
-            hold_slip_spread = float(self.model.start_values.get("hold_slip_spread", 0.0))
+            hold_slip_spread = float(self.model.start_values.get("hold_slip_spread",
+                                                                 _fmu_start("hold_slip_spread")))
         if not (math.isfinite(hold_slip_spread) and 0.0 <= hold_slip_spread <= 1.0):
             raise ValueError(f"hold_slip_spread must be a slip spread in [0, 1], got {hold_slip_spread!r}")
         self.hold_slip_spread = float(hold_slip_spread)
+        if output_tau is None:
+            output_tau = float(self.model.start_values.get("output_tau", _fmu_start("output_tau")))
+        if not (math.isfinite(output_tau) and 0.0 <= output_tau <= 10.0):
+            raise ValueError(f"output_tau must be a time constant in [0, 10] s, got {output_tau!r}")
+        self.output_tau = float(output_tau)
         super().__init__(vehicle, **kwargs)
 
     def _reset_estimator(self) -> None:
@@ -296,6 +310,10 @@ class MLPEstimator(StreamingEstimator):
             self.slip_opt_hat = self.fallback_slip_opt
             self._set_validity(t, False, inv.STATUS_IMPLAUSIBLE_FRICTION)
             return
-        self.slip_opt_hat = self.clip(y)
+        y = self.clip(y)
+        if self.output_tau > 0.0 and self._last_hat is not None:   # the FMU's low-pass over samples
+            dt = self.inversion.sample_period
+            y = self._last_hat + dt / (self.output_tau + dt) * (y - self._last_hat)
+        self.slip_opt_hat = y
         self._last_hat = self.slip_opt_hat
         self._set_validity(t, True, self._ok_status())

@@ -171,7 +171,8 @@ def test_batch_estimator_equals_the_streaming_estimator(tmp_path, min_pairs):
                           for k in range(T)])
     for b in range(4):
         n = int(out["n_rows"][b]) - 1
-        ref = MLPEstimator(path, veh).run_signals(out["t"][:n], out["v_meas"][:n, b], out["omega_meas"][:n, b],
+        # the batch mirror runs a model's declared low-pass/hold only (none here): so does the reference
+        ref = MLPEstimator(path, veh, output_tau=0.0, hold_slip_spread=0.0).run_signals(out["t"][:n], out["v_meas"][:n, b], out["omega_meas"][:n, b],
                                                  out["brake_torque"][:n, b])
         np.testing.assert_allclose(batch_hat[:n, b], ref["slip_opt_hat"], rtol=0, atol=1e-6)
         assert np.any(ref["slip_opt_hat"] != 0.1)   # the model's own output was reached, not only the fallback

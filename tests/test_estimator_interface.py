@@ -240,6 +240,37 @@ def test_a_window_without_new_information_holds_the_last_estimate(drivers, versi
     assert held["status"][-1] == inv.STATUS_ESTIMATING
 
 
+@pytest.mark.parametrize("version", [2, 3])
+def test_output_low_pass_is_a_first_order_filter_of_the_network_estimates(drivers, version):
+    """output_tau: each new estimate is last + h / (tau + h) (network - last), from the first estimate on; the
+    same run without it gives the network's own values, so the filter is checked against its recursion. The
+    Python reference does the same, and the default is the FMU's start value (5 ms)."""
+    from optislip.estimator.streaming import MLPEstimator
+    from optislip.fmu_sources import start_values
+    from optislip.models import DEFAULT_MODEL
+
+    t, v, w, tw = braking_signals(300)
+    w = w + np.random.default_rng(4).normal(0.0, 0.02, w.size)   # a noisy wheel speed: a jittery estimate
+    raw = drivers(version, {"output_tau": 0.0, "hold_slip_spread": 0.0})
+    a = raw.run(t, v, w, tw)
+    raw.close()
+    tau = 0.004
+    filt = drivers(version, {"output_tau": tau, "hold_slip_spread": 0.0})
+    b = filt.run(t, v, w, tw)
+    filt.close()
+    est = np.flatnonzero(b["valid"])
+    k0 = est[0]
+    expect = [a["slip_opt_hat"][k0]]
+    for k in est[1:]:
+        expect.append(expect[-1] + TS / (tau + TS) * (a["slip_opt_hat"][k] - expect[-1]))
+    np.testing.assert_allclose(b["slip_opt_hat"][est], expect, rtol=0, atol=1e-12)
+    assert np.std(np.diff(b["slip_opt_hat"][est])) < 0.5 * np.std(np.diff(a["slip_opt_hat"][est]))
+    py = MLPEstimator(DEFAULT_MODEL, output_tau=tau, hold_slip_spread=0.0).run_signals(t, v, w, tw)
+    assert np.abs(py["slip_opt_hat"] - b["slip_opt_hat"]).max() <= 1e-5
+    assert dict(start_values("slip_estimator"))["output_tau"] == 0.005
+    assert MLPEstimator(DEFAULT_MODEL).output_tau == 0.005
+
+
 # ---------------------------------------------------------------------------------------- step length
 
 

@@ -27,7 +27,8 @@ TS = 1e-3
 VEH = Vehicle()
 RMG = VEH.radius * VEH.mass * VEH.g
 ENVELOPE = {"lambda": [0.0, 1.0], "mu": [-0.05, 1.4]}
-WIDE = {"slip_opt_min": 0.0, "slip_opt_max": 1.0}  # no clamping: parity sees the raw network output
+# no clamping, no low-pass, no hold: parity sees the raw network output
+WIDE = {"slip_opt_min": 0.0, "slip_opt_max": 1.0, "output_tau": 0.0, "hold_slip_spread": 0.0}
 
 
 # ---------------------------------------------------------------------------------------------- driver

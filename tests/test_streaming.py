@@ -30,7 +30,7 @@ def _forward(ws, bs, pairs):
 
 def test_window_fills_then_slides(tmp_path):
     ws, bs = _model(tmp_path / "m.onnx")
-    est = MLPEstimator(tmp_path / "m.onnx", fallback_slip_opt=0.11, slip_opt_min=0.0, slip_opt_max=1.0)
+    est = MLPEstimator(tmp_path / "m.onnx", fallback_slip_opt=0.11, slip_opt_min=0.0, slip_opt_max=1.0, output_tau=0.0)
     rng = np.random.default_rng(1)
     pairs = [(float(a), float(b)) for a, b in zip(rng.uniform(0, 0.3, 12), rng.uniform(0, 1.2, 12))]
     for i, (lam, mu) in enumerate(pairs):
@@ -77,9 +77,9 @@ def test_invalid_sample_gives_fallback_and_recovers(tmp_path):
 def test_fmu_exact_driving_equals_push_loop(tmp_path):
     _model(tmp_path / "m.onnx")
     o = simulate_reference(SURFACES["wet_asphalt"], controller="none", brake_request=3000.0, v0=20.0, t_max=0.05)
-    a = MLPEstimator(tmp_path / "m.onnx")
+    a = MLPEstimator(tmp_path / "m.onnx", hold_slip_spread=0.0)
     out = a.run_signals(o["t"], o["v"], o["omega"], o["brake_torque"])
-    b = MLPEstimator(tmp_path / "m.onnx")
+    b = MLPEstimator(tmp_path / "m.onnx", hold_slip_spread=0.0)
     manual = [b.push(o["t"][0], o["v"][0], o["omega"][0], 0.0)]
     for k in range(1, len(o["t"])):
         manual.append(b.push(o["t"][k], o["v"][k], o["omega"][k], o["brake_torque"][k - 1]))

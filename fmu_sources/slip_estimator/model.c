@@ -143,6 +143,8 @@ static void estimate(ModelInstance *inst, double t) {
         double lam_opt = (double)y[0];
         if (lam_opt < v->slip_opt_min) lam_opt = v->slip_opt_min;
         if (lam_opt > v->slip_opt_max) lam_opt = v->slip_opt_max;
+        if (v->output_tau > 0.0 && s->have_hat) /* low-pass over samples: a jittery set-point excites a delayed loop */
+            lam_opt = s->last_hat + v->sample_period / (v->output_tau + v->sample_period) * (lam_opt - s->last_hat);
         v->slip_opt_hat = lam_opt;
         s->last_hat = lam_opt;
         s->have_hat = true;
