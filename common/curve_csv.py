@@ -17,12 +17,13 @@ import math
 import os
 import stat
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath, PureWindowsPath
+from typing import Any, Optional
 
 import numpy as np
 
-__all__ = ["MeasuredCurve", "CurveCsvError", "read_curve_csv", "curve_problems", "MAX_CSV_BYTES", "MAX_POINTS",
-           "MIN_POINTS", "MAX_MU", "MIN_PEAK_DROP"]
+__all__ = ["MeasuredCurve", "CurveCsvError", "read_curve_csv", "curve_problems", "curve_path", "MAX_CSV_BYTES",
+           "MAX_POINTS", "MIN_POINTS", "MAX_MU", "MIN_PEAK_DROP", "MAX_PATH_CHARS"]
 
 #: Largest CSV accepted (bytes): 5000 points of ``0.123456,1.234567`` are ~90 kB.
 MAX_CSV_BYTES = 256 * 1024
@@ -35,6 +36,8 @@ MAX_MU = 3.0
 #: The drop from the peak to either end, as a fraction of the peak mu, below which a curve has no peak
 #: (1 %: ice, 1 - exp(-306 lam), is flat to 1e-13 after lam = 0.1; noise of ~1 % of mu is typical).
 MIN_PEAK_DROP = 0.01
+#: Longest CSV path text accepted in a domain or scenario file.
+MAX_PATH_CHARS = 255
 #: Problems listed in one error at most (a broken 5000-line file would give a 5000-line message).
 MAX_PROBLEMS = 20
 
@@ -141,25 +144,67 @@ def _parse(text: str) -> tuple[list[float], list[float], list[int], list[str]]:
     return slip, mu, lines, problems
 
 
+def curve_path(text: Any, base: Path, key: str, folder: str, problems: list[str]) -> Optional[Path]:
+    """The CSV file that the path text ``text`` of a file in folder ``base`` names, or None and a problem.
+
+    The one rule for CSV paths in input files (domain, scenario): relative to ``base``, no absolute path,
+    drive or backslash, no ``..``, ending in ``.csv``, and its resolved target (symlinks followed) inside
+    ``base``. The result is resolved: :func:`read_curve_csv` opens it without following a final symlink, so
+    a link swapped in after this check is refused. ``key`` and ``folder`` ("domain file") name the origin.
+    """
+    if not isinstance(text, str) or not text or len(text) > MAX_PATH_CHARS or "\0" in text:
+        problems.append(f"{key} = {str(text)[:60]!r}: expected a relative path of 1..{MAX_PATH_CHARS} characters")
+        return None
+    shown = repr(text) if len(text) <= 80 else repr(text[:80]) + f"... ({len(text)} characters)"
+    if PurePosixPath(text).is_absolute() or PureWindowsPath(text).is_absolute() or PureWindowsPath(text).drive \
+            or "\\" in text:
+        problems.append(f"{key} = {shown}: expected a path relative to the {folder}'s folder "
+                        "(no absolute path, no drive, '/' as separator)")
+        return None
+    if ".." in PurePosixPath(text).parts:
+        problems.append(f"{key} = {shown}: expected a path inside the {folder}'s folder (no '..')")
+        return None
+    root = Path(base).resolve()
+    target = (root / text).resolve()
+    if not target.is_relative_to(root):
+        problems.append(f"{key} = {shown}: leads out of the {folder}'s folder (through a symlink) to "
+                        f"{str(target)[:80]!r}: expected a file inside {str(root)[:80]!r}")
+        return None
+    if target.suffix.lower() != ".csv":
+        problems.append(f"{key} = {shown}: expected a .csv file")
+        return None
+    return target
+
+
 def read_curve_csv(path: str | os.PathLike) -> MeasuredCurve:
-    """Read and check the measured curve ``path``; ``CurveCsvError`` listing every problem otherwise."""
+    """Read and check the measured curve ``path``; ``CurveCsvError`` listing every problem otherwise.
+
+    The file is opened without following a symlink in its last component (pass a resolved path, as
+    :func:`curve_path` gives) and without blocking (a FIFO is refused, never waited on); the checks of
+    type and size are made on the opened file, so it cannot be swapped between check and read.
+    """
     path = Path(path)
     source = repr(str(path))
+    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0)
     try:
-        st = os.stat(path)
+        fd = os.open(path, flags)
     except FileNotFoundError:
         raise CurveCsvError(source, ["does not exist"]) from None
     except OSError as exc:
+        if os.path.islink(path):
+            raise CurveCsvError(source, ["is a symbolic link: expected the CSV file itself"]) from None
         raise CurveCsvError(source, [f"cannot be read: {exc.strerror}"]) from None
-    if not stat.S_ISREG(st.st_mode):
-        raise CurveCsvError(source, ["is not a regular file: expected a CSV file of slip,mu points"])
-    if st.st_size > MAX_CSV_BYTES:
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_size > MAX_CSV_BYTES:
+        os.close(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise CurveCsvError(source, ["is not a regular file: expected a CSV file of slip,mu points"])
         raise CurveCsvError(source, [f"has {st.st_size} bytes: expected at most {MAX_CSV_BYTES}"])
-    try:
-        with open(path, "rb") as fh:
+    with os.fdopen(fd, "rb") as fh:
+        try:
             raw = fh.read(MAX_CSV_BYTES + 1)  # the file may grow after the stat
-    except OSError as exc:
-        raise CurveCsvError(source, [f"cannot be read: {exc.strerror}"]) from None
+        except OSError as exc:
+            raise CurveCsvError(source, [f"cannot be read: {exc.strerror}"]) from None
     if len(raw) > MAX_CSV_BYTES:
         raise CurveCsvError(source, [f"has more than {MAX_CSV_BYTES} bytes"])
     try:

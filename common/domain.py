@@ -14,13 +14,14 @@ import math
 import os
 import re
 from dataclasses import dataclass
-from pathlib import Path, PurePosixPath, PureWindowsPath
+from pathlib import Path
 from typing import Any, Optional, Union
 
 import numpy as np
 
 from optislip.common.components import CONTROLLERS
-from optislip.common.curve_csv import CurveCsvError, MeasuredCurve, read_curve_csv
+from optislip.common.curve_csv import MAX_PATH_CHARS as CURVE_PATH_CHARS
+from optislip.common.curve_csv import CurveCsvError, MeasuredCurve, curve_path, read_curve_csv
 from optislip.common.friction import Burckhardt, MagicFormula
 from optislip.common.friction_check import negative_friction_problems
 from optislip.common.friction_fit import FitReport, fit_curve
@@ -36,8 +37,8 @@ MAX_SURFACES = 64
 MAX_SAMPLES_PER_SURFACE = 100_000
 #: Largest relative spread of the sampled parameters (+-50 %: beyond it the family's shape changes).
 MAX_RELATIVE_SPREAD = 0.5
-#: Longest CSV path string accepted (characters).
-MAX_PATH_CHARS = 255
+#: Longest CSV path string accepted (characters): the one limit of common/curve_csv.py.
+MAX_PATH_CHARS = CURVE_PATH_CHARS
 #: (key, unit, upper limit) of the physical ranges: an aircraft main wheel carries up to ~30 t, lands at
 #: up to ~90 m/s; the upper limits only catch unit errors (g for kg, km/h for m/s x 10).
 LIMITS = {
@@ -150,27 +151,7 @@ def _table(data: dict, key: str, allowed: set[str], problems: list[str]) -> dict
 
 def _csv_path(text: Any, base: Path, path: str, problems: list[str]) -> Optional[Path]:
     """The CSV file ``text`` names, resolved inside ``base``; None (and a problem) if it leaves it."""
-    if not isinstance(text, str) or not text or len(text) > MAX_PATH_CHARS or "\0" in text:
-        problems.append(f"{path} = {_show(str(text)[:60])}: expected a relative path of 1..{MAX_PATH_CHARS} characters")
-        return None
-    if PurePosixPath(text).is_absolute() or PureWindowsPath(text).is_absolute() or PureWindowsPath(text).drive \
-            or "\\" in text:
-        problems.append(f"{path} = {_show(text)}: expected a path relative to the domain file's folder "
-                        "(no absolute path, no drive, '/' as separator)")
-        return None
-    if ".." in PurePosixPath(text).parts:
-        problems.append(f"{path} = {_show(text)}: expected a path inside the domain file's folder (no '..')")
-        return None
-    root = base.resolve()
-    target = (root / text).resolve()
-    if not target.is_relative_to(root):
-        problems.append(f"{path} = {_show(text)}: leads out of the domain file's folder (through a symlink) to "
-                        f"{_show(str(target))}: expected a file inside {_show(str(root))}")
-        return None
-    if target.suffix.lower() != ".csv":
-        problems.append(f"{path} = {_show(text)}: expected a .csv file")
-        return None
-    return target
+    return curve_path(text, base, path, "domain file", problems)
 
 
 def _surface(item: Any, i: int, base: Path, problems: list[str]) -> Optional[DomainSurface]:

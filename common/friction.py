@@ -3,7 +3,9 @@
 Two families, both vectorised in NumPy:
 
 * Burckhardt: ``mu = c1 (1 - exp(-c2 lam)) - c3 lam`` (paper eq. 4), peak in closed form;
-* Pacejka Magic Formula: ``mu = D sin(C atan(B lam - E (B lam - atan(B lam))))``, peak found numerically.
+* Pacejka Magic Formula: ``mu = D sin(C atan(B lam - E (B lam - atan(B lam))))``, peak found numerically;
+* Tabulated: measured points joined by a monotone cubic on each side of the peak (:class:`Tabulated`, the
+  twin of ``fmu_sources/friction_common/friction_table.h``).
 
 Surfaces come from Kiencke & Nielsen after Burckhardt (1993), see ``shared/research/algorithms.md`` §5.1:
 the paper's three reference roads (``dry_asphalt``, ``wet_asphalt``, ``snow``) and four held-out ones.
@@ -13,9 +15,10 @@ Everything else in the project (the FMUs' scenarios, tests, the dataset) reads t
 
 from __future__ import annotations
 
+import bisect
 import math
-from dataclasses import dataclass
-from typing import Any, Callable, Union
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence, Union
 
 import numpy as np
 
@@ -193,7 +196,183 @@ class MagicFormula:
         return magic_formula_peak(self.B, self.C, self.D, self.E)
 
 
-FrictionCurve = Union[Burckhardt, MagicFormula]
+#: Most points of a tabulated curve (``FRICTION_TABLE_MAX_POINTS`` of friction_table.h).
+TABLE_MAX_POINTS = 64
+#: Largest mu of a tabulated curve (``FRICTION_TABLE_MAX_MU``; as ``curve_csv.MAX_MU``).
+TABLE_MAX_MU = 3.0
+# The refusal reasons, word for word those of friction_table.h (tests compare the two).
+_T_COUNT = "expected 2 to 64 points"
+_T_FINITE = "slip and mu must be finite numbers"
+_T_RANGE = "slip must lie in [0, 1]"
+_T_ORDER = "slip must be strictly increasing"
+_T_NEG = "mu must be >= 0 (negative friction accelerates the vehicle)"
+_T_BIG = "mu must be <= 3 (a larger value is a unit error)"
+_T_FALLS = "more than one peak: mu falls before the largest value"
+_T_RISES = "more than one peak: mu rises after the largest value"
+
+
+def table_problems(slip: Sequence[float], mu: Sequence[float]) -> list[str]:
+    """Every reason why the points ``(slip, mu)`` are not a valid tabulated curve; [] if none.
+
+    The rules of friction_table.h: 2..64 points, finite, slip in [0, 1] strictly increasing, 0 <= mu <= 3,
+    one peak (with p the first point of largest mu: mu never falls up to p, never rises after it; plateaus
+    are allowed). Each problem names the point (0-based) and its values; the peak check runs only on
+    otherwise valid points and names the first point that breaks it (the point the C reports).
+    """
+    try:
+        s = [float(v) for v in slip]
+        m = [float(v) for v in mu]
+    except (TypeError, ValueError) as exc:
+        return [f"slip and mu must be sequences of numbers ({exc})"]
+    if len(s) != len(m):
+        return [f"{len(s)} slip values and {len(m)} mu values: expected one mu per slip"]
+    if not 2 <= len(s) <= TABLE_MAX_POINTS:
+        return [f"{len(s)} point(s): {_T_COUNT}"]
+    problems = []
+    for i, (a, b) in enumerate(zip(s, m)):
+        where = f"point {i} (slip = {a!r}, mu = {b!r})"
+        if not (math.isfinite(a) and math.isfinite(b)):
+            problems.append(f"{where}: {_T_FINITE}")
+            continue
+        if not 0.0 <= a <= 1.0:
+            problems.append(f"{where}: {_T_RANGE}")
+        if i > 0 and not a > s[i - 1]:
+            problems.append(f"{where}: {_T_ORDER}")
+        if b < 0.0:
+            problems.append(f"{where}: {_T_NEG}")
+        if b > TABLE_MAX_MU:
+            problems.append(f"{where}: {_T_BIG}")
+    if problems:
+        return problems
+    k = 0
+    for i in range(1, len(m)):
+        if m[i] > m[k]:
+            k = i
+    for i in range(1, len(m)):
+        if (i <= k and m[i] < m[i - 1]) or (i > k and m[i] > m[i - 1]):
+            reason = _T_FALLS if i <= k else _T_RISES
+            return [f"point {i} (slip = {s[i]!r}, mu = {m[i]!r}): {reason} "
+                    f"(mu = {m[k]!r} at slip = {s[k]!r})"]
+    return []
+
+
+def _table_knots(s: list[float], m: list[float]) -> tuple[list[float], list[float], list[float], int]:
+    """Knots, values, Fritsch-Carlson slopes and peak index of valid points (friction_table_build)."""
+    k = 0
+    for i in range(1, len(m)):
+        if m[i] > m[k]:
+            k = i
+    if s[0] > 0.0:  # anchored at the origin: a free-rolling tyre carries no force
+        s, m, k = [0.0] + s, [0.0] + m, k + 1
+    n = len(s)
+    d = [(m[i + 1] - m[i]) / (s[i + 1] - s[i]) for i in range(n - 1)]
+    slope = [0.0] * n
+    slope[0] = d[0]
+    slope[n - 1] = d[n - 2]
+    for i in range(1, n - 1):
+        slope[i] = 0.0 if d[i - 1] * d[i] <= 0.0 else 0.5 * (d[i - 1] + d[i])
+    for i in range(n - 1):
+        if d[i] == 0.0:
+            slope[i] = 0.0
+            slope[i + 1] = 0.0
+        else:
+            a = slope[i] / d[i]
+            b = slope[i + 1] / d[i]
+            r = a * a + b * b
+            if r > 9.0:
+                tau = 3.0 / math.sqrt(r)
+                slope[i] = tau * a * d[i]
+                slope[i + 1] = tau * b * d[i]
+    return s, m, slope, k
+
+
+@dataclass(frozen=True)
+class Tabulated:
+    """A tabulated friction curve: measured ``(slip, mu)`` points, monotone cubic on each side of the peak.
+
+    Validated by :func:`table_problems` (ValueError listing every problem, naming ``source``). Monotone
+    piecewise-cubic Hermite with Fritsch-Carlson slopes; a first slip > 0 is anchored at (0, 0); the last mu
+    is held beyond the last point. Same numbers as ``fmu_sources/friction_common/friction_table.h``.
+    """
+
+    slip_points: tuple[float, ...]
+    mu_points: tuple[float, ...]
+    source: str = field(default="<points>", compare=False)
+
+    model = 2  # the plant's `friction_model` code
+
+    def __post_init__(self) -> None:
+        problems = table_problems(self.slip_points, self.mu_points)
+        if problems:
+            raise ValueError(f"tabulated friction curve {self.source}: " + "; ".join(problems[:20])
+                             + (f"; ... and {len(problems) - 20} more" if len(problems) > 20 else ""))
+        object.__setattr__(self, "slip_points", tuple(float(v) for v in self.slip_points))
+        object.__setattr__(self, "mu_points", tuple(float(v) for v in self.mu_points))
+        s, m, slope, k = _table_knots(list(self.slip_points), list(self.mu_points))
+        object.__setattr__(self, "_s", s)
+        object.__setattr__(self, "_m", m)
+        object.__setattr__(self, "_d", slope)
+        object.__setattr__(self, "_k", k)
+        object.__setattr__(self, "_arrays", (np.array(s), np.array(m), np.array(slope)))
+
+    @classmethod
+    def from_curve(cls, curve: Any) -> "Tabulated":
+        """The table of a measured curve (``optislip.common.curve_csv.MeasuredCurve``), named by its source."""
+        return cls(tuple(np.asarray(curve.slip, dtype=float)), tuple(np.asarray(curve.mu, dtype=float)),
+                   source=str(curve.source))
+
+    @property
+    def params(self) -> tuple[float, ...]:
+        """The defining numbers (slip points, then mu points): a hashable key, not the runway's four slots."""
+        return self.slip_points + self.mu_points
+
+    def mu_dmu(self, lam: float) -> tuple[float, float]:
+        """``(mu, dmu/dlam)`` at one slip, in plain floats (the C's operations in the C's order)."""
+        s, m, d = self._s, self._m, self._d  # type: ignore[attr-defined]
+        last = len(s) - 1
+        if not lam >= s[0]:
+            return m[0], 0.0
+        if lam >= s[last]:
+            return m[last], 0.0
+        lo = bisect.bisect_right(s, lam) - 1
+        return _hermite(s[lo], s[lo + 1], m[lo], m[lo + 1], d[lo], d[lo + 1], lam)
+
+    def mu(self, lam: ArrayLike) -> np.ndarray:
+        """Friction at slip ``lam`` (vectorised)."""
+        return self._eval(lam)[0]
+
+    def dmu(self, lam: ArrayLike) -> np.ndarray:
+        """Slope dmu/dlam at slip ``lam`` (0 outside the table)."""
+        return self._eval(lam)[1]
+
+    def _eval(self, lam: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        s, m, d = self._arrays  # type: ignore[attr-defined]
+        lam = np.asarray(lam, dtype=float)
+        lo = np.clip(np.searchsorted(s, lam, side="right") - 1, 0, s.size - 2)
+        with np.errstate(invalid="ignore"):
+            mu, dmu = _hermite(s[lo], s[lo + 1], m[lo], m[lo + 1], d[lo], d[lo + 1], lam)
+            below = ~(lam >= s[0])
+            above = lam >= s[-1]
+        mu = np.where(below, m[0], np.where(above, m[-1], mu))
+        dmu = np.where(below | above, 0.0, dmu)
+        return mu, dmu
+
+    def peak(self) -> tuple[float, float]:
+        """``(lam*, mu*)``: the first point of largest mu (the interpolant never exceeds it)."""
+        return self._s[self._k], self._m[self._k]  # type: ignore[attr-defined]
+
+
+def _hermite(s0: Any, s1: Any, y0: Any, y1: Any, m0: Any, m1: Any, lam: Any) -> tuple[Any, Any]:
+    """The cubic Hermite interval of friction_table_mu: value and slope (floats or arrays alike)."""
+    h = s1 - s0
+    s = (lam - s0) / h
+    u = 1.0 - s
+    dmu = 6.0 * s * u * (y1 - y0) / h + u * (1.0 - 3.0 * s) * m0 + s * (3.0 * s - 2.0) * m1
+    mu = y0 * ((1.0 + 2.0 * s) * u * u) + h * m0 * (s * u * u) + y1 * (s * s * (3.0 - 2.0 * s)) - h * m1 * (s * s * u)
+    return mu, dmu
+
+
+FrictionCurve = Union[Burckhardt, MagicFormula, Tabulated]
 
 #: Kiencke & Nielsen / Burckhardt (1993) sets; algorithms.md §5.1.
 SURFACES: dict[str, Burckhardt] = {
@@ -221,11 +400,11 @@ def get_surface(name: str) -> Burckhardt:
 
 
 #: One surface, or a schedule ``(t, x) -> surface`` (the runway's surface in force at time t and position x).
-FrictionLike = Union[Burckhardt, MagicFormula, Callable[[float, float], Union[Burckhardt, MagicFormula]]]
+FrictionLike = Union[FrictionCurve, Callable[[float, float], FrictionCurve]]
 
 
-def check_friction(surface: Any, where: str) -> Union[Burckhardt, MagicFormula]:
+def check_friction(surface: Any, where: str) -> FrictionCurve:
     """``surface`` itself if it is a friction curve; TypeError naming ``where`` and the value otherwise."""
-    if not isinstance(surface, (Burckhardt, MagicFormula)):
-        raise TypeError(f"{where}: expected a Burckhardt or MagicFormula curve, got {surface!r}")
+    if not isinstance(surface, (Burckhardt, MagicFormula, Tabulated)):
+        raise TypeError(f"{where}: expected a Burckhardt, MagicFormula or Tabulated curve, got {surface!r}")
     return surface

@@ -69,7 +69,7 @@ STATE_TYPES = {"Float64": "double", "Int32": "int32_t", "Boolean": "bool", "UInt
 CAUSALITIES = {"parameter": "CA_PARAMETER", "input": "CA_INPUT", "output": "CA_OUTPUT", "local": "CA_LOCAL"}
 VARIABILITIES = {"fixed": "VA_FIXED", "tunable": "VA_TUNABLE", "discrete": "VA_DISCRETE", "continuous": "VA_CONTINUOUS"}
 VARIABLE_KEYS = {"name", "vr", "type", "causality", "variability", "start", "unit", "min", "max", "description",
-                 "depends", "accept_invalid"}
+                 "depends", "accept_invalid", "array", "index"}  # array, index: set by fmu_sources.expand_variables
 C_KEYWORDS = {
     "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else", "enum", "extern",
     "float", "for", "goto", "if", "inline", "int", "long", "register", "restrict", "return", "short", "signed",
@@ -140,21 +140,36 @@ def load_model(model_dir: str | os.PathLike) -> Model:
     if not (de["stop"] > de["start"] and de["step"] > 0):
         problems.append(f"[model] default_experiment = {de}: expected stop > start and step > 0")
 
-    variables = raw.get("variables", [])
-    if not variables:
+    raw_variables = raw.get("variables", [])
+    if not raw_variables:
         problems.append("no [[variables]]")
+    for i, var in enumerate(raw_variables):
+        if not isinstance(var, dict):
+            continue
+        if {"array", "index"} & set(var):
+            problems.append(f"variables[{i}] ({var.get('name', '?')}): unknown keys {sorted({'array', 'index'} & set(var))}")
+        if "size" in var:
+            size = var["size"]
+            if not isinstance(size, int) or isinstance(size, bool) or not 1 <= size <= fmu_sources.MAX_ARRAY_SIZE:
+                problems.append(f"variables[{i}] ({var.get('name', '?')}): size = {size!r}: expected an integer in "
+                                f"[1, {fmu_sources.MAX_ARRAY_SIZE}]")
+            elif var.get("type") not in TYPES or var.get("causality") == "output":
+                problems.append(f"variables[{i}] ({var.get('name', '?')}): an array (size) must be a parameter, input "
+                                "or local of a known type")
+    variables = fmu_sources.expand_variables([v for v in raw_variables if isinstance(v, dict)])
+    arrays = {v["array"] for v in variables if "array" in v}
     names: set[str] = set()
     vrs: set[int] = set()
     for i, var in enumerate(variables):
         where = f"variables[{i}] ({var.get('name', '?')})"
-        unknown = set(var) - VARIABLE_KEYS
+        unknown = set(var) - VARIABLE_KEYS - {"size"}  # an invalid size is reported above
         if unknown:
             problems.append(f"{where}: unknown keys {sorted(unknown)}")
         name = var.get("name")
         if not isinstance(name, str) or not _IDENT.match(name) or name in C_KEYWORDS or keyword.iskeyword(name):
             problems.append(f"{where}: name {name!r} must be a C identifier (and not a C keyword)")
-        elif name in names:
-            problems.append(f"{where}: duplicate name {name!r}")
+        elif name in names or name in arrays:
+            problems.append(f"{where}: duplicate name {name!r} (or the C field name of an array)")
         names.add(name)
         vr = var.get("vr")
         if not isinstance(vr, int) or isinstance(vr, bool) or not 0 < vr < 2**31:
@@ -309,11 +324,15 @@ def generate_variables_h(model: Model, identifier: str | None = None) -> str:
         "typedef enum {",
     ]
     lines += [f"    vr_{v['name']} = {v['vr']}," for v in model.variables]
-    lines += ["} ValueReference;", "", "/* Every variable of model.toml, by name (value reference order). */",
-              "typedef struct {"]
+    lines += ["} ValueReference;", "", "/* Every variable of model.toml, by name (value reference order); an array",
+              " * variable (size = N) is one field name[N] holding the scalars name_1..name_N. */", "typedef struct {"]
+    sizes = {v["array"]: v["index"] + 1 for v in model.variables if "array" in v}
     for v in model.variables:
         unit = f" [{v['unit']}]" if v.get("unit") else ""
-        lines.append(f"    {TYPES[v['type']][0]} {v['name']}; /* {v['causality']}{unit} */")
+        if "array" not in v:
+            lines.append(f"    {TYPES[v['type']][0]} {v['name']}; /* {v['causality']}{unit} */")
+        elif v["index"] == 0:
+            lines.append(f"    {TYPES[v['type']][0]} {v['array']}[{sizes[v['array']]}]; /* {v['causality']}{unit} */")
     lines += ["} Variables;", ""]
     if model.state_header:
         lines += [f'#include "{model.state_header}" /* defines ModelState */', ""]
@@ -329,16 +348,19 @@ def generate_variables_h(model: Model, identifier: str | None = None) -> str:
     lines += ["#ifdef FRAMEWORK_VARIABLE_TABLE", "static const VariableInfo variable_table[N_VARIABLES] = {"]
     for v in model.variables:
         has_min, has_max = "min" in v, "max" in v
+        offset = (f"offsetof(Variables, {v['name']})" if "array" not in v else
+                  f"offsetof(Variables, {v['array']}) + {v['index']}u * sizeof({TYPES[v['type']][0]})")
         lines.append(
             f"    {{{_c_string(v['name'])}, {v['vr']}u, {TYPES[v['type']][1]}, {CAUSALITIES[v['causality']]}, "
-            f"{VARIABILITIES[v['variability']]}, offsetof(Variables, {v['name']}), "
+            f"{VARIABILITIES[v['variability']]}, {offset}, "
             f"{'true' if has_min else 'false'}, {'true' if has_max else 'false'}, "
             f"{float(v.get('min', 0.0))!r}, {float(v.get('max', 0.0))!r}, "
             f"{'true' if v.get('accept_invalid', False) else 'false'}}},")
     lines += ["};", "", "static void variables_set_start(Variables *v) {"]
     for v in model.variables:
         if "start" in v:
-            lines.append(f"    v->{v['name']} = {_c_value(v['start'], v['type'])};")
+            target = v["name"] if "array" not in v else f"{v['array']}[{v['index']}]"
+            lines.append(f"    v->{target} = {_c_value(v['start'], v['type'])};")
     lines += ["}", "#endif /* FRAMEWORK_VARIABLE_TABLE */", "", "#endif /* OPTISLIP_VARIABLES_H */", ""]
     return "\n".join(lines)
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from optislip.common.components import CONTROLLERS as CONTROLLER_SPECS
 from optislip.common.components import controller as controller_spec
-from optislip.common.friction import Burckhardt, FrictionLike, MagicFormula, check_friction
+from optislip.common.friction import Burckhardt, FrictionLike, MagicFormula, Tabulated, check_friction
 from optislip.common.vehicle import Vehicle
 
 SUBSTEP_MAX = 1e-4          # contract: n = ceil(h / 1e-4), or the nearest integer within 1e-6 relative, >= 1
@@ -89,8 +89,10 @@ def _controller_params(overrides: dict[str, Any] | None) -> dict[str, float]:
 # One vehicle, plain floats
 # ----------------------------------------------------------------------------------------------------------
 
-def _mu_dmu_fn(surface: Union[Burckhardt, MagicFormula]) -> Callable[[float], tuple[float, float]]:
+def _mu_dmu_fn(surface: Union[Burckhardt, MagicFormula, Tabulated]) -> Callable[[float], tuple[float, float]]:
     """A scalar (mu, dmu/dlam) function of slip for a curve (math module: ~10x faster than NumPy scalars)."""
+    if isinstance(surface, Tabulated):
+        return surface.mu_dmu  # the C's operations in the C's order
     if isinstance(surface, Burckhardt):
         c1, c2, c3 = float(surface.c1), float(surface.c2), float(surface.c3)
 
@@ -192,7 +194,7 @@ def simulate_reference(friction: FrictionLike, *, controller: str = "smc", brake
     n_sub = substeps(step)
     dt = step / n_sub
     peak = _oracle_cache()
-    schedule = callable(friction) and not isinstance(friction, (Burckhardt, MagicFormula))
+    schedule = callable(friction) and not isinstance(friction, (Burckhardt, MagicFormula, Tabulated))
     fixed = None if schedule else check_friction(friction, "friction")
     fixed_fn = None if fixed is None else _mu_dmu_fn(fixed)
     fn_cache: dict[tuple, Callable] = {}
@@ -272,6 +274,9 @@ def simulate_reference(friction: FrictionLike, *, controller: str = "smc", brake
 
 def _as_batch(curves: Sequence[Union[Burckhardt, MagicFormula]]) -> tuple[np.ndarray, np.ndarray]:
     model = np.array([check_friction(c, f"friction[{i}]").model for i, c in enumerate(curves)], dtype=np.int64)
+    if np.any(model == 2):
+        raise ValueError(f"friction[{int(np.argmax(model == 2))}]: simulate_batch takes Burckhardt and Magic Formula "
+                         "curves; run a tabulated curve with simulate_reference")
     params = np.array([c.params for c in curves], dtype=float).reshape(-1, 4)
     return model, params
 

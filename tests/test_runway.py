@@ -97,7 +97,7 @@ def test_output_start_values_are_the_plants_defaults_and_dry_asphalt():
 @pytest.mark.parametrize("params,name", [
     ({"n_segments": 2, "seg1_end_kind": 0}, "seg1_end_kind"),
     ({"n_segments": 9}, "n_segments"),
-    ({"seg1_model": 2}, "seg1_model"),
+    ({"seg1_model": 3}, "seg1_model"),
     ({"n_segments": 2, "seg1_end_kind": 1, "seg1_end": -1.0}, "seg1_end"),
     ({"seg1_p2": -3.0}, "segment 1"),
 ])

@@ -9,6 +9,7 @@
 
 #include "model.h"
 #include "friction_check.h"
+#include "friction_table.h"
 
 #define SUBSTEP_MAX 1e-4       /* longest internal substep, s */
 /* h / SUBSTEP_MAX within this relative distance of an integer n takes n substeps: a time built by
@@ -18,33 +19,82 @@
 #define NEWTON_REL_TOL 1e-10
 #define PEAK_GRID 200          /* Magic Formula peak: grid intervals on [0, 1] before golden section */
 #define TWO_PI 6.283185307179586476925286766559
+#define N_TABLES 4             /* tables held as parameters table1..table4 */
 
 /* ---- friction curves ---- */
 
 typedef struct {
-    int model; /* 0 Burckhardt, 1 Magic Formula */
+    int model; /* 0 Burckhardt, 1 Magic Formula, 2 tabulated */
     double p[4];
+    FrictionTable table; /* model 2: the table in force (rebuilt per call: O(64), no state to keep in step) */
 } Friction;
 
-static Friction current_friction(const Variables *v) {
-    Friction f;
-    f.model = v->friction_model;
-    if (f.model == 0) {
-        f.p[0] = v->c1;
-        f.p[1] = v->c2;
-        f.p[2] = v->c3;
-        f.p[3] = 0.0;
-    } else {
-        f.p[0] = v->mf_B;
-        f.p[1] = v->mf_C;
-        f.p[2] = v->mf_D;
-        f.p[3] = v->mf_E;
+/* Table k (1..N_TABLES) of the parameters: its point count (0 = not given) and its slip and mu arrays. */
+static int table_params(const Variables *v, int k, const double **slip, const double **mu) {
+    switch (k) {
+    case 1: *slip = v->table1_slip; *mu = v->table1_mu; return v->table1_points;
+    case 2: *slip = v->table2_slip; *mu = v->table2_mu; return v->table2_points;
+    case 3: *slip = v->table3_slip; *mu = v->table3_mu; return v->table3_points;
+    case 4: *slip = v->table4_slip; *mu = v->table4_mu; return v->table4_points;
+    default: *slip = NULL; *mu = NULL; return 0;
     }
-    return f;
+}
+
+/* The table named by the input table_index: its number 1..N_TABLES, or 0 if it names no given table. */
+static int table_number(const Variables *v) {
+    const double *slip, *mu;
+    const double x = v->table_index;
+    const int k = x >= 1.0 && x <= N_TABLES && x == floor(x) ? (int)x : 0;
+    return k && table_params(v, k, &slip, &mu) > 0 ? k : 0;
+}
+
+/* Build and check table k into t; NULL if valid, else the problem written into msg. */
+static const char *table_problem(const Variables *v, int k, FrictionTable *t, char *msg, size_t size) {
+    const double *slip, *mu;
+    const int n = table_params(v, k, &slip, &mu);
+    const char *why = friction_table_build(t, n, slip, mu);
+    if (!why) return NULL;
+    if (t->bad < 0) {
+        snprintf(msg, size, "table %d (parameter table%d_points = %d): %s", k, k, n, why);
+    } else {
+        snprintf(msg, size, "table %d, point %d (table%d_slip_%d = %.17g, table%d_mu_%d = %.17g): %s", k, t->bad, k,
+                 t->bad + 1, slip[t->bad], k, t->bad + 1, mu[t->bad], why);
+    }
+    return msg;
+}
+
+/* The curve of the current friction inputs; NULL, or the problem written into msg (model 2 only). */
+static const char *current_friction(const Variables *v, Friction *out, char *msg, size_t size) {
+    Friction *f = out;
+    f->model = v->friction_model;
+    if (f->model == 2) {
+        const int k = table_number(v);
+        f->p[0] = v->table_index;
+        f->p[1] = f->p[2] = f->p[3] = 0.0;
+        if (!k) {
+            snprintf(msg, size, "input table_index = %.17g: expected the number of a given table (1..%d with "
+                     "table<k>_points > 0)", v->table_index, N_TABLES);
+            return msg;
+        }
+        return table_problem(v, k, &f->table, msg, size);
+    }
+    if (f->model == 0) {
+        f->p[0] = v->c1;
+        f->p[1] = v->c2;
+        f->p[2] = v->c3;
+        f->p[3] = 0.0;
+    } else {
+        f->p[0] = v->mf_B;
+        f->p[1] = v->mf_C;
+        f->p[2] = v->mf_D;
+        f->p[3] = v->mf_E;
+    }
+    return NULL;
 }
 
 /* mu(lam) and, if dmu != NULL, d mu / d lam. */
 static double friction_mu(const Friction *f, double lam, double *dmu) {
+    if (f->model == 2) return friction_table_mu(&f->table, lam, dmu);
     if (f->model == 0) {
         const double c1 = f->p[0], c2 = f->p[1], c3 = f->p[2];
         const double e = exp(-c2 * lam);
@@ -67,6 +117,10 @@ static double friction_mu(const Friction *f, double lam, double *dmu) {
  * the Magic Formula. */
 static void friction_peak(const Friction *f, double *lam_star, double *mu_star) {
     double lam;
+    if (f->model == 2) {
+        friction_table_peak(&f->table, lam_star, mu_star);
+        return;
+    }
     if (f->model == 0) {
         const double c1 = f->p[0], c2 = f->p[1], c3 = f->p[2];
         if (c3 <= 0.0) {
@@ -225,10 +279,29 @@ ModelStatus model_initialize(ModelInstance *inst) {
         model_log_error(inst, "quarter_car: parameter slip0 = %g must be in [0, 1]", v->slip0);
         return MODEL_ERROR;
     }
-    if (v->friction_model != 0 && v->friction_model != 1) {
-        model_log_error(inst, "quarter_car: parameter friction_model = %d: expected 0 (Burckhardt) or 1 (Magic Formula)",
-                        (int)v->friction_model);
+    if (v->friction_model < 0 || v->friction_model > 2) {
+        model_log_error(inst, "quarter_car: parameter friction_model = %d: expected 0 (Burckhardt), 1 (Magic Formula) "
+                        "or 2 (tabulated)", (int)v->friction_model);
         return MODEL_ERROR;
+    }
+    {
+        int k, given = 0;
+        for (k = 1; k <= N_TABLES; k++) {
+            const double *slip, *mu;
+            FrictionTable t;
+            char problem[512];
+            if (table_params(v, k, &slip, &mu) == 0) continue; /* table k not given */
+            given++;
+            if (table_problem(v, k, &t, problem, sizeof problem)) {
+                model_log_error(inst, "quarter_car: %s", problem);
+                return MODEL_ERROR;
+            }
+        }
+        if (v->friction_model == 2 && !given) {
+            model_log_error(inst, "quarter_car: parameter friction_model = 2 (tabulated) but no table is given: "
+                            "expected table<k>_points >= 2 for some k in 1..%d", N_TABLES);
+            return MODEL_ERROR;
+        }
     }
     if (!(v->speed_noise_std >= 0.0) || !(v->wheel_speed_noise_std >= 0.0)) {
         model_log_error(inst, "quarter_car: parameters speed_noise_std = %g, wheel_speed_noise_std = %g must be >= 0",
@@ -248,10 +321,18 @@ ModelStatus model_initialize(ModelInstance *inst) {
 ModelStatus model_calculate_outputs(ModelInstance *inst) {
     Variables *v = model_variables(inst);
     ModelState *s = model_state(inst);
-    const Friction f = current_friction(v);
-    const double key[5] = {(double)f.model, f.p[0], f.p[1], f.p[2], f.p[3]};
+    Friction f;
+    char why[512];
+    double key[5];
     int i;
     bool same = s->peak_valid;
+    if (current_friction(v, &f, why, sizeof why)) {
+        s->peak_valid = false;
+        model_log_error(inst, "quarter_car: %s", why);
+        return MODEL_ERROR;
+    }
+    key[0] = (double)f.model;
+    for (i = 0; i < 4; i++) key[i + 1] = f.p[i];
     v->v = s->v;
     v->omega = s->omega;
     v->x = s->x;
@@ -264,8 +345,9 @@ ModelStatus model_calculate_outputs(ModelInstance *inst) {
     for (i = 0; i < 5 && same; i++) same = key[i] == s->peak_key[i];
     if (!same) {
         char problem[512];
-        /* checked once per new curve, like the peak: mu < 0 would accelerate the car while braking */
-        if (friction_negative_problem(f.model, f.p, problem, sizeof problem)) {
+        /* checked once per new curve, like the peak: mu < 0 would accelerate the car while braking (a table
+         * was checked as it was built) */
+        if (f.model != 2 && friction_negative_problem(f.model, f.p, problem, sizeof problem)) {
             s->peak_valid = false;
             model_log_error(inst, "quarter_car: inputs %s (friction_model = %d): %s",
                             f.model == 0 ? "c1, c2, c3" : "mf_B, mf_C, mf_D, mf_E", (int)f.model, problem);
@@ -283,7 +365,8 @@ ModelStatus model_calculate_outputs(ModelInstance *inst) {
 ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
     const Variables *p = model_variables(inst);
     ModelState *s = model_state(inst);
-    const Friction f = current_friction(p);
+    Friction f;
+    char why[512];
     const double Tw = p->brake_torque; /* finite and >= 0: checked by the framework on set */
     const double ratio = h / SUBSTEP_MAX;
     const double nearest = floor(ratio + 0.5);
@@ -292,6 +375,10 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
     int n, k;
     double dt;
     if (s->stopped) return MODEL_OK;
+    if (current_friction(p, &f, why, sizeof why)) { /* outputs were calculated first: only a restored state */
+        model_log_error(inst, "quarter_car: %s", why);
+        return MODEL_ERROR;
+    }
     if (nd > 1e8) { /* also keeps the int conversion defined */
         model_log_error(inst, "quarter_car: communication step %g s needs %g substeps of 1e-4 s: expected h <= 1e4 s",
                         h, nd);
@@ -322,11 +409,19 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
 
 const char *model_state_problem(const Variables *v, const ModelState *s) {
     char problem[512];
-    const Friction f = current_friction(v);
+    Friction f;
+    int k;
     (void)s;
     /* no index or size in the state; a NaN anywhere surfaces as a non-finite output (framework check), but a
      * restored curve with mu < 0 could be integrated without being recalculated first */
-    if (v->friction_model != 0 && v->friction_model != 1) return "friction_model outside 0..1";
-    if (friction_negative_problem(f.model, f.p, problem, sizeof problem)) return "friction inputs give mu < 0 on 0 <= slip <= 1";
+    if (v->friction_model < 0 || v->friction_model > 2) return "friction_model outside 0..2";
+    for (k = 1; k <= N_TABLES; k++) {
+        const double *slip, *mu;
+        if (table_params(v, k, &slip, &mu) != 0 && table_problem(v, k, &f.table, problem, sizeof problem))
+            return "a given friction table is invalid";
+    }
+    if (current_friction(v, &f, problem, sizeof problem)) return "table_index names no given table";
+    if (f.model != 2 && friction_negative_problem(f.model, f.p, problem, sizeof problem))
+        return "friction inputs give mu < 0 on 0 <= slip <= 1";
     return NULL;
 }

@@ -17,6 +17,7 @@
 
 typedef struct {
     int32_t model;
+    int32_t table;
     double p[4];
     int32_t end_kind;
     double end;
@@ -25,6 +26,7 @@ typedef struct {
 #define SEGMENT_CASE(i)                                                                                           \
     case i:                                                                                                       \
         s.model = v->seg##i##_model;                                                                              \
+        s.table = v->seg##i##_table;                                                                              \
         s.p[0] = v->seg##i##_p1;                                                                                  \
         s.p[1] = v->seg##i##_p2;                                                                                  \
         s.p[2] = v->seg##i##_p3;                                                                                  \
@@ -34,7 +36,7 @@ typedef struct {
         break;
 
 static Segment get_segment(const Variables *v, int i) {
-    Segment s = {0, {0.0, 0.0, 0.0, 0.0}, 0, 0.0};
+    Segment s = {0, 1, {0.0, 0.0, 0.0, 0.0}, 0, 0.0};
     switch (i) {
         SEGMENT_CASE(1)
         SEGMENT_CASE(2)
@@ -67,9 +69,9 @@ ModelStatus model_initialize(ModelInstance *inst) {
     for (i = 1; i <= v->n_segments; i++) {
         const Segment s = get_segment(v, i);
         int j;
-        if (s.model != 0 && s.model != 1) {
-            model_log_error(inst, "runway: parameter seg%d_model = %d: expected 0 (Burckhardt) or 1 (Magic Formula)", i,
-                            (int)s.model);
+        if (s.model < 0 || s.model > 2) {
+            model_log_error(inst, "runway: parameter seg%d_model = %d: expected 0 (Burckhardt), 1 (Magic Formula) or 2 "
+                            "(tabulated)", i, (int)s.model);
             return MODEL_ERROR;
         }
         for (j = 0; j < 4; j++) {
@@ -88,7 +90,7 @@ ModelStatus model_initialize(ModelInstance *inst) {
                             s.p[1], s.p[2]);
             return MODEL_ERROR;
         }
-        {
+        if (s.model != 2) {
             char problem[512];
             /* the plant refuses such a curve too; refusing the schedule names the segment */
             if (friction_negative_problem(s.model, s.p, problem, sizeof problem)) {
@@ -122,7 +124,9 @@ ModelStatus model_calculate_outputs(ModelInstance *inst) {
         st->segment++;
     }
     s = get_segment(v, st->segment);
-    if (s.model == 0) {
+    if (s.model == 2) {
+        v->table_index = (double)s.table;
+    } else if (s.model == 0) {
         v->c1 = s.p[0];
         v->c2 = s.p[1];
         v->c3 = s.p[2];
