@@ -73,7 +73,9 @@ def scenario_to_dict(scenario: Any) -> dict[str, Any]:
     for seg in scenario.segments:
         d: dict[str, Any] = {}
         f = seg.friction
-        if f.model == 0:
+        if f.model == 2:
+            d["table"] = {"slip": list(f.slip_points), "mu": list(f.mu_points)}
+        elif f.model == 0:
             d["burckhardt"] = [float(f.c1), float(f.c2), float(f.c3)]
         else:
             d["magic_formula"] = {"B": float(f.B), "C": float(f.C), "D": float(f.D), "E": float(f.E)}

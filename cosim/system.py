@@ -35,6 +35,8 @@ COUPLINGS = ("gauss-seidel", "jacobi")
 
 #: Friction outputs of the runway, in the plant input order.
 FRICTION_SIGNALS: tuple[str, ...] = ("c1", "c2", "c3", "mf_B", "mf_C", "mf_D", "mf_E")
+#: The runway output that names the plant's friction table in force (friction_model 2).
+TABLE_SIGNALS: tuple[str, ...] = ("table_index",)
 
 
 @dataclass(frozen=True)
@@ -139,13 +141,30 @@ _ESTIMATOR_FMUS = registry.estimator_fmus()
 def runway_start_values(scenario: Any) -> dict[str, StartValue]:
     """The runway FMU's parameters for the scenario's segments (docs/contracts.md, "runway FMU")."""
     values: dict[str, StartValue] = {"n_segments": len(scenario.segments)}
+    tables = list(scenario.tables)
     for i, seg in enumerate(scenario.segments, start=1):
-        p = seg.friction.params
         values[f"seg{i}_model"] = int(seg.friction.model)
+        if seg.friction.model == 2:  # the curve is the plant's table seg{i}_table
+            values[f"seg{i}_table"] = tables.index(seg.friction) + 1
+            p: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+        else:
+            p = seg.friction.params
         for j in range(4):
             values[f"seg{i}_p{j + 1}"] = float(p[j])
         values[f"seg{i}_end_kind"] = seg.end_kind
         values[f"seg{i}_end"] = seg.end
+    return values
+
+
+def plant_table_values(tables: Any) -> dict[str, StartValue]:
+    """The plant's friction-table parameters (``table<k>_points``, ``table<k>_slip_<i>``, ``table<k>_mu_<i>``)
+    for up to four ``Tabulated`` curves, table k = ``tables[k - 1]`` (quarter_car model.toml)."""
+    values: dict[str, StartValue] = {}
+    for k, table in enumerate(tables, start=1):
+        values[f"table{k}_points"] = len(table.slip_points)
+        for i, (s, m) in enumerate(zip(table.slip_points, table.mu_points), start=1):
+            values[f"table{k}_slip_{i}"] = float(s)
+            values[f"table{k}_mu_{i}"] = float(m)
     return values
 
 
@@ -219,8 +238,12 @@ def braking_system(
     }
     # The friction inputs start at the first segment so that the outputs read at t = 0 (slip_opt_true)
     # already describe the scenario's surface, not the model's default one.
-    names = ("c1", "c2", "c3") if first.model == 0 else ("mf_B", "mf_C", "mf_D", "mf_E")
-    plant_start.update({n: float(v) for n, v in zip(names, first.params)})
+    if first.model == 2:
+        plant_start.update(plant_table_values(scenario.tables))
+        plant_start["table_index"] = 1.0  # the first segment's curve is the first table
+    else:
+        names = ("c1", "c2", "c3") if first.model == 0 else ("mf_B", "mf_C", "mf_D", "mf_E")
+        plant_start.update({n: float(v) for n, v in zip(names, first.params)})
 
     ctrl_start: dict[str, StartValue] = {
         "mode": CONTROLLER_MODES[controller],
@@ -235,7 +258,7 @@ def braking_system(
     connections = [Connection(("plant", "x"), ("runway", "x"))]
     # Only the family in use is wired (the plant's friction_model is fixed for the run; the other family's
     # inputs keep their start values), which saves four transfers per step.
-    family = FRICTION_SIGNALS[:3] if first.model == 0 else FRICTION_SIGNALS[3:]
+    family = FRICTION_SIGNALS[:3] if first.model == 0 else FRICTION_SIGNALS[3:] if first.model == 1 else TABLE_SIGNALS
     connections += [Connection(("runway", s), ("plant", s)) for s in family]
     order = ["plant", "runway"]
     est_start: dict[str, StartValue] = {"mass": veh.mass, "inertia": veh.inertia, "radius": veh.radius, "g": veh.g}

@@ -21,6 +21,12 @@ brake request, the communication step, the vehicle and the sensor noise. A file 
     [[segments]]
     surface = "snow"
 
+A segment may also give a measured curve: ``curve = "curves/dry.csv"`` (a ``slip,mu`` CSV read with
+``common.curve_csv``, relative to the scenario file's folder and inside it: no absolute path, no ``..``, no
+symlink out), or the points inline: ``table = { slip = [...], mu = [...] }``. Both become a
+``common.friction.Tabulated`` curve (2..64 points, one peak, mu >= 0; friction_model 2 of the plant, which
+holds at most ``MAX_TABLES`` distinct tables); all segments of such a scenario are tabulated.
+
 Validation is strict: every problem in a file is collected and reported in one ``ScenarioError`` that
 names each key; nothing runs on a broken file. Files are read by ``common.toml_input.read_toml`` (size,
 UTF-8, nesting depth, non-regular files). Refused besides wrong types and unknown keys: non-finite numbers,
@@ -50,15 +56,18 @@ from pathlib import Path
 from typing import Any, Callable, Union
 
 from optislip.common import components as registry
-from optislip.common.friction import SURFACES, Burckhardt, MagicFormula, get_surface
+from optislip.common.curve_csv import CurveCsvError, curve_path, read_curve_csv
+from optislip.common.friction import SURFACES, Burckhardt, MagicFormula, Tabulated, get_surface
 from optislip.common.friction_check import negative_friction_problems
 from optislip.common.toml_input import TomlInputError, read_toml
 from optislip.common.vehicle import Vehicle
 
-FrictionCurve = Union[Burckhardt, MagicFormula]
+FrictionCurve = Union[Burckhardt, MagicFormula, Tabulated]
 
 #: The largest number of segments the runway FMU holds.
 MAX_SEGMENTS = 8
+#: The largest number of distinct friction tables the plant holds (quarter_car table1..table4).
+MAX_TABLES = 4
 #: Letters of the paper's scenario names.
 PAPER_SURFACES: dict[str, str] = {"D": "dry_asphalt", "W": "wet_asphalt", "S": "snow"}
 #: Switching instants of the built-in three-surface scenarios, s after brake onset.
@@ -82,7 +91,8 @@ _NAME_RE = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9 ._@+-]{0,62}[A-Za-z0-9._@+-])?"
 _TOP_KEYS = {"name", "v0", "brake_request", "step", "stop_speed", "t_max", "vehicle", "sensors", "segments"}
 _VEHICLE_KEYS = {"mass", "inertia", "radius", "g"}
 _SENSOR_KEYS = {"speed_noise_std", "wheel_speed_noise_std", "seed"}
-_SEGMENT_KEYS = {"surface", "burckhardt", "magic_formula", "until_time", "until_distance"}
+_SEGMENT_KEYS = {"surface", "burckhardt", "magic_formula", "curve", "table", "until_time", "until_distance"}
+_FRICTION_KEYS = ("surface", "burckhardt", "magic_formula", "curve", "table")
 _MF_KEYS = ("B", "C", "D", "E")
 
 
@@ -95,6 +105,8 @@ def scenario_name_problem(name: Any) -> str | None:
 
 
 def _friction_problems(friction: "FrictionCurve", prefix: str) -> list[str]:
+    if isinstance(friction, Tabulated):
+        return []  # checked as it was built (Tabulated refuses mu < 0)
     return [f"{prefix}: {p}" for p in negative_friction_problems(friction.model, friction.params)]
 
 
@@ -119,6 +131,7 @@ class Segment:
     until_time: float | None = None
     until_distance: float | None = None
     surface: str | None = None  # the surface name when the segment was given by name
+    curve: str | None = None  # the CSV path text when the segment was given as a measured curve
 
     @property
     def end_kind(self) -> int:
@@ -170,8 +183,17 @@ class Scenario:
 
     @property
     def friction_model(self) -> int:
-        """The plant's ``friction_model`` (0 Burckhardt, 1 Magic Formula); one family per scenario."""
+        """The plant's ``friction_model`` (0 Burckhardt, 1 Magic Formula, 2 tabulated); one family per scenario."""
         return self.segments[0].friction.model
+
+    @property
+    def tables(self) -> tuple[Tabulated, ...]:
+        """The distinct tabulated curves of the segments, in order of first use (the plant's table1, table2, ...)."""
+        out: list[Tabulated] = []
+        for seg in self.segments:
+            if isinstance(seg.friction, Tabulated) and seg.friction not in out:
+                out.append(seg.friction)
+        return tuple(out)
 
     def brake_torque_request(self, controller: str) -> float:
         """The pilot's Tb for ``controller`` (``none``, ``pi``, ``smc``): the file's value or the default."""
@@ -264,7 +286,7 @@ def scenario_from_file(path: str | Path) -> Scenario:
         data = read_toml(path, "scenario file")
     except TomlInputError as exc:
         raise ScenarioError(str(path), [str(exc)]) from None
-    return scenario_from_dict(data, source=str(path), default_name=path.stem)
+    return scenario_from_dict(data, source=str(path), default_name=path.stem, base=path.parent)
 
 
 #: Problems listed in a ScenarioError's message (all are in its ``problems``).
@@ -294,8 +316,12 @@ def _is_number(value: Any) -> bool:
         return False
 
 
-def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_name: str = "scenario") -> Scenario:
-    """Validate a parsed scenario table; one ``ScenarioError`` lists every problem with its key."""
+def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_name: str = "scenario",
+                       base: Path | None = None) -> Scenario:
+    """Validate a parsed scenario table; one ``ScenarioError`` lists every problem with its key.
+
+    ``base``: the folder that ``curve`` paths are relative to (the scenario file's); None refuses them.
+    """
     problems: list[str] = []
     if not isinstance(data, dict):
         raise ScenarioError(source, [f"a scenario must be a table, got {type(data).__name__}"])
@@ -378,7 +404,7 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_
             problems.append(f"segments: at most {MAX_SEGMENTS} segments (the runway's size), got {len(raw_segments)}")
         last = len(raw_segments) - 1
         for i, seg in enumerate(raw_segments):
-            parsed = _parse_segment(seg, i, i == last, problems)
+            parsed = _parse_segment(seg, i, i == last, problems, base)
             if parsed is not None:
                 segments.append(parsed)
         if len(segments) == len(raw_segments):
@@ -389,7 +415,41 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_
     return Scenario(name=name, segments=tuple(segments), vehicle=vehicle, sensors=sensors, source=source, **top)
 
 
-def _parse_segment(seg: Any, i: int, is_last: bool, problems: list[str]) -> Segment | None:
+def _table_friction(value: Any, key: str, problems: list[str]) -> Tabulated | None:
+    """The inline ``table = { slip = [...], mu = [...] }`` of a segment, or None and a problem."""
+    if not isinstance(value, dict) or set(value) != {"slip", "mu"} or not all(
+            isinstance(value[k], list) and all(_is_number(v) for v in value[k]) for k in ("slip", "mu")):
+        problems.append(f"{key}: must be a table {{ slip = [...], mu = [...] }} of two lists of finite numbers, "
+                        f"got {_show(value)}")
+        return None
+    try:
+        return Tabulated(tuple(float(v) for v in value["slip"]), tuple(float(v) for v in value["mu"]), source=key)
+    except ValueError as exc:
+        problems.append(f"{key}: {exc}")
+        return None
+
+
+def _curve_friction(value: Any, key: str, base: Path | None, problems: list[str]) -> Tabulated | None:
+    """The measured curve of a segment's ``curve = "file.csv"``, as a table; or None and a problem."""
+    if base is None:
+        problems.append(f"{key}: a measured curve needs a scenario file (its path is relative to the file's folder)")
+        return None
+    target = curve_path(value, base, key, "scenario file", problems)
+    if target is None:
+        return None
+    try:
+        measured = read_curve_csv(target)
+    except CurveCsvError as exc:
+        problems.append(f"{key} = {_show(value)}: {exc}")
+        return None
+    try:
+        return Tabulated.from_curve(measured)
+    except ValueError as exc:
+        problems.append(f"{key} = {_show(value)}: {exc}")
+        return None
+
+
+def _parse_segment(seg: Any, i: int, is_last: bool, problems: list[str], base: Path | None = None) -> Segment | None:
     prefix = f"segments[{i}]."
     if not isinstance(seg, dict):
         problems.append(f"segments[{i}]: must be a table, got {_show(seg)}")
@@ -398,14 +458,18 @@ def _parse_segment(seg: Any, i: int, is_last: bool, problems: list[str]) -> Segm
     for key in sorted(set(seg) - _SEGMENT_KEYS):
         problems.append(f"{prefix}{_key(key)}: unknown key (known: {', '.join(sorted(_SEGMENT_KEYS))})")
         ok = False
-    given = [k for k in ("surface", "burckhardt", "magic_formula") if k in seg]
+    given = [k for k in _FRICTION_KEYS if k in seg]
     friction: FrictionCurve | None = None
     if len(given) != 1:
         problems.append(
-            f"{prefix}surface: give exactly one of surface, burckhardt, magic_formula"
+            f"{prefix}surface: give exactly one of {', '.join(_FRICTION_KEYS)}"
             f" (got {', '.join(given) if given else 'none'})"
         )
         ok = False
+    elif given[0] in ("curve", "table"):
+        friction = (_curve_friction(seg["curve"], f"{prefix}curve", base, problems) if given[0] == "curve"
+                    else _table_friction(seg["table"], f"{prefix}table", problems))
+        ok = ok and friction is not None
     elif given[0] == "surface":
         try:
             friction = get_surface(seg["surface"])
@@ -465,7 +529,8 @@ def _parse_segment(seg: Any, i: int, is_last: bool, problems: list[str]) -> Segm
             ok = False
     if not ok or friction is None:
         return None
-    return Segment(friction, until_time=until_time, until_distance=until_distance, surface=seg.get("surface"))
+    return Segment(friction, until_time=until_time, until_distance=until_distance, surface=seg.get("surface"),
+                   curve=seg.get("curve"))
 
 
 def _check_schedule(segments: list[Segment], problems: list[str]) -> None:
@@ -473,9 +538,10 @@ def _check_schedule(segments: list[Segment], problems: list[str]) -> None:
     families = {s.friction.model for s in segments}
     if len(families) > 1:
         problems.append(
-            "segments: all segments must use one friction family (Burckhardt, or Magic Formula), the plant's"
-            " friction_model is fixed for a run"
+            "segments: all segments must use one friction family (Burckhardt, Magic Formula, or tabulated: curve /"
+            " table), the plant's friction_model is fixed for a run"
         )
+    problems += _table_count_problems(segments)
     for kind, attr in (("until_time", "until_time"), ("until_distance", "until_distance")):
         previous: tuple[int, float] | None = None
         for i, seg in enumerate(segments):
@@ -488,6 +554,17 @@ def _check_schedule(segments: list[Segment], problems: list[str]) -> None:
                     f" = {_show(previous[1])}"
                 )
             previous = (i, value)
+
+
+def _table_count_problems(segments: Any) -> list[str]:
+    """At most MAX_TABLES distinct tabulated curves (the plant's table parameters)."""
+    tables: list[Tabulated] = []
+    for seg in segments:
+        if isinstance(seg.friction, Tabulated) and seg.friction not in tables:
+            tables.append(seg.friction)
+    if len(tables) > MAX_TABLES:
+        return [f"segments: {len(tables)} distinct tabulated curves: the plant holds at most {MAX_TABLES}"]
+    return []
 
 
 def _limit_problems(v0: Any, step: Any) -> list[str]:
@@ -521,6 +598,8 @@ def _check_values(s: Scenario) -> list[str]:
         problems.append("segments: all segments must use one friction family")
     elif s.segments[-1].end_kind != 0 or any(seg.end_kind == 0 for seg in s.segments[:-1]):
         problems.append("segments: every segment but the last needs an end, the last none")
+    else:
+        problems += _table_count_problems(s.segments)
     for key in ("mass", "inertia", "radius", "g"):
         value = getattr(s.vehicle, key)
         if not _is_number(value) or value <= 0:
