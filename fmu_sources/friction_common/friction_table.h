@@ -1,8 +1,9 @@
 /*
  * friction_table.h -- a tabulated friction curve mu(slip): a measured curve simulated as measured.
  * The C twin of common/friction.py Tabulated (same checks, same messages, same floating-point operations
- * in the same order, so both give the same numbers to the last bits). Self-contained C99, static functions,
- * no pointers inside the struct (it may live in an FMU state).
+ * in the same order, so both give the same numbers to the last bits). Self-contained C99, static inline
+ * functions (a model that uses some of them compiles without unused-function warnings), no pointers inside
+ * the struct (it may live in an FMU state). friction_curves.h dispatches model 2 to it.
  *
  * Points (slip_i, mu_i), i = 0..n-1, 2 <= n <= FRICTION_TABLE_MAX_POINTS, are refused unless: finite,
  * 0 <= slip <= 1 strictly increasing, 0 <= mu <= FRICTION_TABLE_MAX_MU, and exactly one peak: with p the
@@ -22,6 +23,7 @@
 #define OPTISLIP_FRICTION_TABLE_H
 
 #include <math.h>
+#include <stdio.h>
 
 #define FRICTION_TABLE_MAX_POINTS 64
 /* a larger friction coefficient is a unit error (as common/curve_csv.py MAX_MU) */
@@ -37,7 +39,7 @@ typedef struct {
 } FrictionTable;
 
 /* Validate the n points and build t; NULL when valid, else a static message (t->bad names the point). */
-static const char *friction_table_build(FrictionTable *t, int n, const double *slip, const double *mu) {
+static inline const char *friction_table_build(FrictionTable *t, int n, const double *slip, const double *mu) {
     double d[FRICTION_TABLE_MAX_POINTS];
     int i, k, off, m;
     t->n = 0;
@@ -95,7 +97,7 @@ static const char *friction_table_build(FrictionTable *t, int n, const double *s
 }
 
 /* mu(lam) and, if dmu != NULL, d mu / d lam (a built table). */
-static double friction_table_mu(const FrictionTable *t, double lam, double *dmu) {
+static inline double friction_table_mu(const FrictionTable *t, double lam, double *dmu) {
     int lo = 0, hi = t->n - 1;
     double h, s, u, y0, y1, m0, m1;
     if (!(lam >= t->slip[0])) { /* below the first point (only a negative or NaN slip when anchored) */
@@ -124,9 +126,24 @@ static double friction_table_mu(const FrictionTable *t, double lam, double *dmu)
 }
 
 /* The peak: the first point of largest mu (the interpolant never exceeds it). */
-static void friction_table_peak(const FrictionTable *t, double *lam_star, double *mu_star) {
+static inline void friction_table_peak(const FrictionTable *t, double *lam_star, double *mu_star) {
     *lam_star = t->slip[t->peak];
     *mu_star = t->mu[t->peak];
+}
+
+/* Build table number k (1-based, for the message) of a model's parameters table<k>_points, table<k>_slip_<i>,
+ * table<k>_mu_<i> into t; NULL if valid, else msg filled with the problem naming the table and the point. */
+static inline const char *friction_table_problem(FrictionTable *t, int k, int n, const double *slip, const double *mu,
+                                                 char *msg, size_t size) {
+    const char *why = friction_table_build(t, n, slip, mu);
+    if (!why) return NULL;
+    if (t->bad < 0) {
+        snprintf(msg, size, "table %d (parameter table%d_points = %d): %s", k, k, n, why);
+    } else {
+        snprintf(msg, size, "table %d, point %d (table%d_slip_%d = %.17g, table%d_mu_%d = %.17g): %s", k, t->bad, k,
+                 t->bad + 1, slip[t->bad], k, t->bad + 1, mu[t->bad], why);
+    }
+    return msg;
 }
 
 #endif /* OPTISLIP_FRICTION_TABLE_H */
