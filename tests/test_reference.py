@@ -128,7 +128,7 @@ def test_bad_input_is_named():
         simulate_reference(SURFACES["snow"], controller="pid")
     with pytest.raises(ValueError, match="kd"):
         simulate_reference(SURFACES["snow"], controller="pi", controller_params={"kd": 1.0})
-    with pytest.raises(TypeError, match="Burckhardt or MagicFormula"):
+    with pytest.raises(TypeError, match="Burckhardt, MagicFormula or Tabulated"):
         simulate_reference("snow")
     with pytest.raises(ValueError, match="step"):
         simulate_reference(SURFACES["snow"], step=0.0)
