@@ -147,7 +147,8 @@ def load_model(model_dir: str | os.PathLike) -> Model:
         if not isinstance(var, dict):
             continue
         if {"array", "index"} & set(var):
-            problems.append(f"variables[{i}] ({var.get('name', '?')}): unknown keys {sorted({'array', 'index'} & set(var))}")
+            reserved = sorted({"array", "index"} & set(var))
+            problems.append(f"variables[{i}] ({var.get('name', '?')}): unknown keys {reserved}")
         if "size" in var:
             size = var["size"]
             if not isinstance(size, int) or isinstance(size, bool) or not 1 <= size <= fmu_sources.MAX_ARRAY_SIZE:
