@@ -396,3 +396,16 @@ def test_the_table_limits_are_one_number_in_c_and_python():
     rows = {v["name"]: v for v in fmu_sources.variable_table("quarter_car")}
     assert rows["table1_points"]["max"] == TABLE_MAX_POINTS and f"table1_slip_{TABLE_MAX_POINTS}" in rows
     assert rows["table_index"]["max"] == MAX_TABLES == sum(f"table{k}_points" in rows for k in range(1, 9))
+
+
+def test_a_tabulated_scenario_survives_an_ssp_package(tmp_path):
+    """write_ssp carries the tables (plant start values, annotation): the package runs the same distance."""
+    from optislip.cosim.ssp import write_ssp
+
+    sc = Scenario(name="TT", segments=(Segment(sampled(DRY, 20), until_time=0.5),
+                                       Segment(sampled(SURFACES["snow"], 20))), v0=20.0)
+    path = write_ssp(sc, controller="smc", estimator="oracle", out_path=tmp_path / "tt.ssp", log=None)
+    packaged = cosim.simulate(path, oracle=False)
+    direct = cosim.simulate(sc, controller="smc", estimator="oracle", oracle=False)
+    assert packaged.metrics["stopping_distance_m"] == direct.metrics["stopping_distance_m"]
+    assert packaged.scenario.tables == sc.tables
