@@ -55,6 +55,11 @@ def plants() -> dict[int, Path]:
     return {v: ensure_fmus(["quarter_car"], v)["quarter_car"] for v in VERSIONS}
 
 
+@pytest.fixture(scope="module")
+def wheels() -> dict[int, Path]:
+    return {v: ensure_fmus(["wheel"], v)["wheel"] for v in VERSIONS}
+
+
 def _table_params(table: Tabulated, **extra) -> dict:
     params = {"friction_model": 2, "table_index": 1.0}
     params.update(plant_table_values([table]))
@@ -234,6 +239,29 @@ def test_fmu_refusals_of_counts_and_indices(plants, v):
     assert "table 1, point 3" in _refusal(plants[v], _table_params(t, friction_model=0, table1_mu_4=-1.0))
 
 
+@pytest.mark.parametrize("v", VERSIONS)
+def test_wheel_fmu_takes_the_same_tables(wheels, v):
+    """The wheel FMU has quarter_car's table parameters and table_index input: mu, fx and the peak are the
+    NumPy twin's, and a broken table is refused with the same message."""
+    rng = np.random.default_rng(5)
+    t = random_table(rng)
+    worst = 0.0
+    for lam in rng.random(20):
+        w = Slave(wheels[v], "wheel")
+        w.init(_table_params(t, v_ground=40.0, normal_force=50000.0, omega0=40.0 * (1.0 - lam) / 0.5, radius=0.5))
+        slip, mu, fx, peak = w.get("slip", "mu", "fx", "slip_opt_true")
+        w.close()
+        worst = max(worst, abs(mu - float(t.mu(slip))))
+        assert fx == mu * 50000.0 and peak == t.peak()[0]
+    assert worst <= 1e-12, worst
+    bad = _table_params(t, table1_mu_2=-0.5)
+    w = Slave(wheels[v], "wheel")
+    with pytest.raises(FMICallException):
+        w.init(bad)
+    assert "wheel: table 1, point 1 (table1_slip_2" in w.last_error() and "mu must be >= 0" in w.last_error()
+    w.close()
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Acceptance: a Burckhardt curve sampled at 40 points reproduces the analytic stopping distance within 1 %
 
@@ -369,7 +397,12 @@ def test_curve_reader_refuses_a_final_symlink_and_a_fifo_without_blocking(tmp_pa
 
 
 def test_array_rows_expand_to_consecutive_scalars(tmp_path):
-    rows = {v["name"]: v for v in fmu_sources.variable_table("quarter_car")}
+    plant = fmu_sources.variable_table("quarter_car")
+    wheel = fmu_sources.variable_table("wheel")
+    def interface(rows: list[dict]) -> list[dict]:
+        return [{k: x for k, x in r.items() if k != "vr" or "array" in r} for r in rows if r["name"].startswith("table")]
+    assert interface(plant) == interface(wheel)  # one table interface (and array value references), two models
+    rows = {v["name"]: v for v in plant}
     for k in range(1, 5):
         for name, base in ((f"table{k}_slip", 1000 * k + 1), (f"table{k}_mu", 1000 * k + 101)):
             assert [rows[f"{name}_{i}"]["vr"] for i in range(1, 65)] == list(range(base, base + 64))

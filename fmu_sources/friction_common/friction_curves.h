@@ -54,6 +54,64 @@ static inline void friction_use_table(Friction *f, const FrictionTable *t, int n
     f->table = *t;
 }
 
+/* ---- model 2: the friction tables a model holds as parameters ---- */
+
+#define FRICTION_TABLES 4 /* tables table1..table4 of a model (parameters table<k>_points, _slip, _mu) */
+
+/* A model's tables, read from its Variables by FRICTION_TABLE_SET (a view for one call: never kept). */
+typedef struct {
+    int points[FRICTION_TABLES]; /* 0: table not given */
+    const double *slip[FRICTION_TABLES];
+    const double *mu[FRICTION_TABLES];
+} FrictionTableSet;
+
+/* The tables of a Variables struct with the fields table<k>_points, table<k>_slip[], table<k>_mu[] (model.toml
+ * rows with size = FRICTION_TABLE_MAX_POINTS; quarter_car and wheel carry the same rows). */
+#define FRICTION_TABLE_SET(v)                                                                                     \
+    {{(int)(v)->table1_points, (int)(v)->table2_points, (int)(v)->table3_points, (int)(v)->table4_points},        \
+     {(v)->table1_slip, (v)->table2_slip, (v)->table3_slip, (v)->table4_slip},                                    \
+     {(v)->table1_mu, (v)->table2_mu, (v)->table3_mu, (v)->table4_mu}}
+
+/* Build table k (1..FRICTION_TABLES) into t; NULL, or the problem (table, point, reason) in msg. */
+static inline const char *friction_table_set_build(const FrictionTableSet *ts, int k, FrictionTable *t, char *msg,
+                                                   size_t size) {
+    return friction_table_problem(t, k, ts->points[k - 1], ts->slip[k - 1], ts->mu[k - 1], msg, size);
+}
+
+/* Every given table is valid, and model 2 has one: NULL, or the first problem in msg (for initialization; a
+ * table is checked even when the model runs a formula: it is what the importer asked for). */
+static inline const char *friction_tables_problem(const FrictionTableSet *ts, int model, char *msg, size_t size) {
+    FrictionTable t;
+    int k, given = 0;
+    for (k = 1; k <= FRICTION_TABLES; k++) {
+        if (ts->points[k - 1] == 0) continue;
+        given++;
+        if (friction_table_set_build(ts, k, &t, msg, size)) return msg;
+    }
+    if (model == 2 && !given) {
+        snprintf(msg, size, "parameter friction_model = 2 (tabulated) but no table is given: expected "
+                 "table<k>_points >= 2 for some k in 1..%d", FRICTION_TABLES);
+        return msg;
+    }
+    return NULL;
+}
+
+/* Model 2: the curve of the table that the input `index` names (a Real holding 1..FRICTION_TABLES, since
+ * connections are real-valued), built into f; NULL, or the problem in msg. Rebuilt per call (O(64)). */
+static inline const char *friction_make_table(Friction *f, const FrictionTableSet *ts, double index, char *msg,
+                                              size_t size) {
+    FrictionTable t;
+    const int k = index >= 1.0 && index <= FRICTION_TABLES && index == floor(index) ? (int)index : 0;
+    if (!k || ts->points[k - 1] == 0) {
+        snprintf(msg, size, "input table_index = %.17g: expected the number of a given table (1..%d with "
+                 "table<k>_points > 0)", index, FRICTION_TABLES);
+        return msg;
+    }
+    if (friction_table_set_build(ts, k, &t, msg, size)) return msg;
+    friction_use_table(f, &t, k);
+    return NULL;
+}
+
 /* mu(lam) and, if dmu != NULL, d mu / d lam. */
 static inline double friction_mu(const Friction *f, double lam, double *dmu) {
     if (f->model == 2) return friction_table_mu(&f->table, lam, dmu);

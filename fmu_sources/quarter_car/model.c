@@ -13,45 +13,12 @@
 #include "sensor_noise.h"
 #include "wheel_physics.h"
 
-#define N_TABLES 4 /* friction tables held as parameters table1..table4 (friction_model 2) */
-
-/* Table k (1..N_TABLES) of the parameters: its point count (0 = not given) and its slip and mu arrays. */
-static int table_params(const Variables *v, int k, const double **slip, const double **mu) {
-    switch (k) {
-    case 1: *slip = v->table1_slip; *mu = v->table1_mu; return v->table1_points;
-    case 2: *slip = v->table2_slip; *mu = v->table2_mu; return v->table2_points;
-    case 3: *slip = v->table3_slip; *mu = v->table3_mu; return v->table3_points;
-    case 4: *slip = v->table4_slip; *mu = v->table4_mu; return v->table4_points;
-    default: *slip = NULL; *mu = NULL; return 0;
-    }
-}
-
-/* Build and check table k into t; NULL if valid, else the problem (naming table and point) in msg. */
-static const char *table_problem(const Variables *v, int k, FrictionTable *t, char *msg, size_t size) {
-    const double *slip, *mu;
-    const int n = table_params(v, k, &slip, &mu);
-    return friction_table_problem(t, k, n, slip, mu, msg, size);
-}
-
 /* The curve of the current friction inputs into f; NULL, or the problem in msg (model 2: table_index names no
  * given table). A table is rebuilt per call (O(64), twice per step): nothing of it needs to live in the state. */
 static const char *current_friction(const Variables *v, Friction *f, char *msg, size_t size) {
-    const double x = v->table_index;
-    const double *slip, *mu;
-    FrictionTable t;
-    int k;
-    if (v->friction_model != 2) {
-        *f = friction_make(v->friction_model, v->c1, v->c2, v->c3, v->mf_B, v->mf_C, v->mf_D, v->mf_E);
-        return NULL;
-    }
-    k = x >= 1.0 && x <= N_TABLES && x == floor(x) ? (int)x : 0;
-    if (!k || table_params(v, k, &slip, &mu) == 0) {
-        snprintf(msg, size, "input table_index = %.17g: expected the number of a given table (1..%d with "
-                 "table<k>_points > 0)", x, N_TABLES);
-        return msg;
-    }
-    if (table_problem(v, k, &t, msg, size)) return msg;
-    friction_use_table(f, &t, k);
+    const FrictionTableSet ts = FRICTION_TABLE_SET(v);
+    if (v->friction_model == 2) return friction_make_table(f, &ts, v->table_index, msg, size);
+    *f = friction_make(v->friction_model, v->c1, v->c2, v->c3, v->mf_B, v->mf_C, v->mf_D, v->mf_E);
     return NULL;
 }
 
@@ -100,21 +67,10 @@ ModelStatus model_initialize(ModelInstance *inst) {
         return MODEL_ERROR;
     }
     {
-        int k, given = 0;
-        for (k = 1; k <= N_TABLES; k++) {
-            const double *slip, *mu;
-            FrictionTable t;
-            char problem[512];
-            if (table_params(v, k, &slip, &mu) == 0) continue; /* table k not given */
-            given++;
-            if (table_problem(v, k, &t, problem, sizeof problem)) {
-                model_log_error(inst, "quarter_car: %s", problem);
-                return MODEL_ERROR;
-            }
-        }
-        if (v->friction_model == 2 && !given) {
-            model_log_error(inst, "quarter_car: parameter friction_model = 2 (tabulated) but no table is given: "
-                            "expected table<k>_points >= 2 for some k in 1..%d", N_TABLES);
+        const FrictionTableSet ts = FRICTION_TABLE_SET(v);
+        char problem[512];
+        if (friction_tables_problem(&ts, v->friction_model, problem, sizeof problem)) {
+            model_log_error(inst, "quarter_car: %s", problem);
             return MODEL_ERROR;
         }
     }
@@ -217,17 +173,12 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
 const char *model_state_problem(const Variables *v, const ModelState *s) {
     char problem[512];
     Friction f;
-    FrictionTable t;
-    int k;
+    const FrictionTableSet ts = FRICTION_TABLE_SET(v);
     (void)s;
     /* no index or size in the state; a NaN anywhere surfaces as a non-finite output (framework check), but a
      * restored curve with mu < 0 (or a broken table) could be integrated without being recalculated first */
     if (v->friction_model < 0 || v->friction_model > 2) return "friction_model outside 0..2";
-    for (k = 1; k <= N_TABLES; k++) {
-        const double *slip, *mu;
-        if (table_params(v, k, &slip, &mu) != 0 && table_problem(v, k, &t, problem, sizeof problem))
-            return "a given friction table is invalid";
-    }
+    if (friction_tables_problem(&ts, v->friction_model, problem, sizeof problem)) return "a friction table is invalid";
     if (current_friction(v, &f, problem, sizeof problem)) return "table_index names no given table";
     if (f.model != 2 && friction_negative_problem(f.model, f.p, problem, sizeof problem))
         return "friction inputs give mu < 0 on 0 <= slip <= 1";
