@@ -428,7 +428,9 @@ def test_the_table_limits_are_one_number_in_c_and_python():
     assert f"#define FRICTION_TABLE_MAX_POINTS {TABLE_MAX_POINTS}\n" in header
     rows = {v["name"]: v for v in fmu_sources.variable_table("quarter_car")}
     assert rows["table1_points"]["max"] == TABLE_MAX_POINTS and f"table1_slip_{TABLE_MAX_POINTS}" in rows
-    assert rows["table_index"]["max"] == MAX_TABLES == sum(f"table{k}_points" in rows for k in range(1, 9))
+    curves = (Path(fmu_sources.SOURCES_DIR) / "friction_common" / "friction_curves.h").read_text()
+    assert f"#define FRICTION_TABLES {MAX_TABLES} " in curves
+    assert MAX_TABLES == sum(f"table{k}_points" in rows for k in range(1, 9))
 
 
 def test_a_tabulated_scenario_survives_an_ssp_package(tmp_path):
