@@ -399,8 +399,11 @@ def test_curve_reader_refuses_a_final_symlink_and_a_fifo_without_blocking(tmp_pa
 def test_array_rows_expand_to_consecutive_scalars(tmp_path):
     plant = fmu_sources.variable_table("quarter_car")
     wheel = fmu_sources.variable_table("wheel")
+
     def interface(rows: list[dict]) -> list[dict]:
-        return [{k: x for k, x in r.items() if k != "vr" or "array" in r} for r in rows if r["name"].startswith("table")]
+        tables = [r for r in rows if r["name"].startswith("table")]
+        return [{k: x for k, x in r.items() if k != "vr" or "array" in r} for r in tables]
+
     assert interface(plant) == interface(wheel)  # one table interface (and array value references), two models
     rows = {v["name"]: v for v in plant}
     for k in range(1, 5):
