@@ -112,6 +112,22 @@ static inline const char *friction_make_table(Friction *f, const FrictionTableSe
     return NULL;
 }
 
+/* The curve of the friction inputs into f: models 0 and 1 from the coefficients, model 2 the table `index`
+ * names; NULL, or the problem in msg. */
+static inline const char *friction_from_inputs(Friction *f, int model, double c1, double c2, double c3, double B,
+                                               double C, double D, double E, double index,
+                                               const FrictionTableSet *ts, char *msg, size_t size) {
+    if (model == 2) return friction_make_table(f, ts, index, msg, size);
+    *f = friction_make(model, c1, c2, c3, B, C, D, E);
+    return NULL;
+}
+
+/* friction_from_inputs of a Variables struct v with the friction variables of quarter_car and wheel
+ * (friction_model, c1..c3, mf_B..mf_E, table_index and the tables). */
+#define FRICTION_FROM_VARIABLES(v, f, msg, size)                                                                  \
+    friction_from_inputs((f), (v)->friction_model, (v)->c1, (v)->c2, (v)->c3, (v)->mf_B, (v)->mf_C, (v)->mf_D,  \
+                         (v)->mf_E, (v)->table_index, &(const FrictionTableSet)FRICTION_TABLE_SET(v), (msg), (size))
+
 /* mu(lam) and, if dmu != NULL, d mu / d lam. */
 static inline double friction_mu(const Friction *f, double lam, double *dmu) {
     if (f->model == 2) return friction_table_mu(&f->table, lam, dmu);

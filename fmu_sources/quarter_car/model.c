@@ -13,13 +13,10 @@
 #include "sensor_noise.h"
 #include "wheel_physics.h"
 
-/* The curve of the current friction inputs into f; NULL, or the problem in msg (model 2: table_index names no
- * given table). A table is rebuilt per call (O(64), twice per step): nothing of it needs to live in the state. */
+/* The curve of the current friction inputs (friction_curves.h; a table is rebuilt per call, O(64), so nothing
+ * of it lives in the state); NULL, or the problem in msg. */
 static const char *current_friction(const Variables *v, Friction *f, char *msg, size_t size) {
-    const FrictionTableSet ts = FRICTION_TABLE_SET(v);
-    if (v->friction_model == 2) return friction_make_table(f, &ts, v->table_index, msg, size);
-    *f = friction_make(v->friction_model, v->c1, v->c2, v->c3, v->mf_B, v->mf_C, v->mf_D, v->mf_E);
-    return NULL;
+    return FRICTION_FROM_VARIABLES(v, f, msg, size);
 }
 
 /* ---- model interface ---- */
