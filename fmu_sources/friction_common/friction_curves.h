@@ -1,7 +1,8 @@
 /*
  * friction_curves.h -- the friction curves mu(slip) of the C models (quarter_car, wheel): Burckhardt
- * (model 0) and the Pacejka Magic Formula (model 1), their slope and their peak on 0 <= slip <= 1.
- * The C twin of common/friction.py (Burckhardt, MagicFormula). A model lists `include = ["friction_common"]`
+ * (model 0), the Pacejka Magic Formula (model 1) and tabulated curves (model 2, friction_table.h), their
+ * slope and their peak on 0 <= slip <= 1. The C twin of common/friction.py (Burckhardt, MagicFormula,
+ * Tabulated). A model lists `include = ["friction_common"]`
  * in model.toml and includes this header; the functions are static inline, so a model that uses only some
  * of them compiles without unused-function warnings.
  *
@@ -14,12 +15,15 @@
 #include <math.h>
 #include <stdbool.h>
 
+#include "friction_table.h"
+
 #define FRICTION_PEAK_GRID 200 /* Magic Formula peak: grid intervals on [0, 1] before golden section */
 #define FRICTION_PEAK_KEY 5    /* doubles of a peak-cache key: model, p[0..3] */
 
 typedef struct {
-    int model;   /* 0 Burckhardt (p = c1, c2, c3, 0), 1 Magic Formula (p = B, C, D, E) */
-    double p[4];
+    int model;   /* 0 Burckhardt (p = c1, c2, c3, 0), 1 Magic Formula (p = B, C, D, E), 2 tabulated */
+    double p[4]; /* model 2: p = table number, 0, 0, 0 (the peak-cache key) */
+    FrictionTable table; /* model 2 only: the table in force (friction_use_table) */
 } Friction;
 
 /* The curve selected by `model` from the friction inputs every braking model carries (same names as the
@@ -42,8 +46,91 @@ static inline Friction friction_make(int model, double c1, double c2, double c3,
     return f;
 }
 
+/* Model 2: the curve of table number `number`, already built and checked (friction_table_problem). */
+static inline void friction_use_table(Friction *f, const FrictionTable *t, int number) {
+    f->model = 2;
+    f->p[0] = (double)number;
+    f->p[1] = f->p[2] = f->p[3] = 0.0;
+    f->table = *t;
+}
+
+/* ---- model 2: the friction tables a model holds as parameters ---- */
+
+#define FRICTION_TABLES 4 /* tables table1..table4 of a model (parameters table<k>_points, _slip, _mu) */
+
+/* A model's tables, read from its Variables by FRICTION_TABLE_SET (a view for one call: never kept). */
+typedef struct {
+    int points[FRICTION_TABLES]; /* 0: table not given */
+    const double *slip[FRICTION_TABLES];
+    const double *mu[FRICTION_TABLES];
+} FrictionTableSet;
+
+/* The tables of a Variables struct with the fields table<k>_points, table<k>_slip[], table<k>_mu[] (model.toml
+ * rows with size = FRICTION_TABLE_MAX_POINTS; quarter_car and wheel carry the same rows). */
+#define FRICTION_TABLE_SET(v)                                                                                     \
+    {{(int)(v)->table1_points, (int)(v)->table2_points, (int)(v)->table3_points, (int)(v)->table4_points},        \
+     {(v)->table1_slip, (v)->table2_slip, (v)->table3_slip, (v)->table4_slip},                                    \
+     {(v)->table1_mu, (v)->table2_mu, (v)->table3_mu, (v)->table4_mu}}
+
+/* Build table k (1..FRICTION_TABLES) into t; NULL, or the problem (table, point, reason) in msg. */
+static inline const char *friction_table_set_build(const FrictionTableSet *ts, int k, FrictionTable *t, char *msg,
+                                                   size_t size) {
+    return friction_table_problem(t, k, ts->points[k - 1], ts->slip[k - 1], ts->mu[k - 1], msg, size);
+}
+
+/* Every given table is valid, and model 2 has one: NULL, or the first problem in msg (for initialization; a
+ * table is checked even when the model runs a formula: it is what the importer asked for). */
+static inline const char *friction_tables_problem(const FrictionTableSet *ts, int model, char *msg, size_t size) {
+    FrictionTable t;
+    int k, given = 0;
+    for (k = 1; k <= FRICTION_TABLES; k++) {
+        if (ts->points[k - 1] == 0) continue;
+        given++;
+        if (friction_table_set_build(ts, k, &t, msg, size)) return msg;
+    }
+    if (model == 2 && !given) {
+        snprintf(msg, size, "parameter friction_model = 2 (tabulated) but no table is given: expected "
+                 "table<k>_points >= 2 for some k in 1..%d", FRICTION_TABLES);
+        return msg;
+    }
+    return NULL;
+}
+
+/* Model 2: the curve of the table that the input `index` names (a Real holding 1..FRICTION_TABLES, since
+ * connections are real-valued), built into f; NULL, or the problem in msg. Rebuilt per call (O(64)). */
+static inline const char *friction_make_table(Friction *f, const FrictionTableSet *ts, double index, char *msg,
+                                              size_t size) {
+    FrictionTable t;
+    const int k = index >= 1.0 && index <= FRICTION_TABLES && index == floor(index) ? (int)index : 0;
+    if (!k || ts->points[k - 1] == 0) {
+        snprintf(msg, size, "input table_index = %.17g: expected the number of a given table (1..%d with "
+                 "table<k>_points > 0)", index, FRICTION_TABLES);
+        return msg;
+    }
+    if (friction_table_set_build(ts, k, &t, msg, size)) return msg;
+    friction_use_table(f, &t, k);
+    return NULL;
+}
+
+/* The curve of the friction inputs into f: models 0 and 1 from the coefficients, model 2 the table `index`
+ * names; NULL, or the problem in msg. */
+static inline const char *friction_from_inputs(Friction *f, int model, double c1, double c2, double c3, double B,
+                                               double C, double D, double E, double index,
+                                               const FrictionTableSet *ts, char *msg, size_t size) {
+    if (model == 2) return friction_make_table(f, ts, index, msg, size);
+    *f = friction_make(model, c1, c2, c3, B, C, D, E);
+    return NULL;
+}
+
+/* friction_from_inputs of a Variables struct v with the friction variables of quarter_car and wheel
+ * (friction_model, c1..c3, mf_B..mf_E, table_index and the tables). */
+#define FRICTION_FROM_VARIABLES(v, f, msg, size)                                                                  \
+    friction_from_inputs((f), (v)->friction_model, (v)->c1, (v)->c2, (v)->c3, (v)->mf_B, (v)->mf_C, (v)->mf_D,  \
+                         (v)->mf_E, (v)->table_index, &(const FrictionTableSet)FRICTION_TABLE_SET(v), (msg), (size))
+
 /* mu(lam) and, if dmu != NULL, d mu / d lam. */
 static inline double friction_mu(const Friction *f, double lam, double *dmu) {
+    if (f->model == 2) return friction_table_mu(&f->table, lam, dmu);
     if (f->model == 0) {
         const double c1 = f->p[0], c2 = f->p[1], c3 = f->p[2];
         const double e = exp(-c2 * lam);
@@ -66,6 +153,10 @@ static inline double friction_mu(const Friction *f, double lam, double *dmu) {
  * Magic Formula. */
 static inline void friction_peak(const Friction *f, double *lam_star, double *mu_star) {
     double lam;
+    if (f->model == 2) {
+        friction_table_peak(&f->table, lam_star, mu_star);
+        return;
+    }
     if (f->model == 0) {
         const double c1 = f->p[0], c2 = f->p[1], c3 = f->p[2];
         if (c3 <= 0.0) {

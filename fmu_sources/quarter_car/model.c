@@ -13,8 +13,10 @@
 #include "sensor_noise.h"
 #include "wheel_physics.h"
 
-static Friction current_friction(const Variables *v) {
-    return friction_make(v->friction_model, v->c1, v->c2, v->c3, v->mf_B, v->mf_C, v->mf_D, v->mf_E);
+/* The curve of the current friction inputs (friction_curves.h; a table is rebuilt per call, O(64), so nothing
+ * of it lives in the state); NULL, or the problem in msg. */
+static const char *current_friction(const Variables *v, Friction *f, char *msg, size_t size) {
+    return FRICTION_FROM_VARIABLES(v, f, msg, size);
 }
 
 /* ---- model interface ---- */
@@ -56,10 +58,18 @@ ModelStatus model_initialize(ModelInstance *inst) {
         model_log_error(inst, "quarter_car: parameter slip0 = %g must be in [0, 1]", v->slip0);
         return MODEL_ERROR;
     }
-    if (v->friction_model != 0 && v->friction_model != 1) {
-        model_log_error(inst, "quarter_car: parameter friction_model = %d: expected 0 (Burckhardt) or 1 (Magic Formula)",
-                        (int)v->friction_model);
+    if (v->friction_model < 0 || v->friction_model > 2) {
+        model_log_error(inst, "quarter_car: parameter friction_model = %d: expected 0 (Burckhardt), 1 (Magic Formula) "
+                        "or 2 (tabulated)", (int)v->friction_model);
         return MODEL_ERROR;
+    }
+    {
+        const FrictionTableSet ts = FRICTION_TABLE_SET(v);
+        char problem[512];
+        if (friction_tables_problem(&ts, v->friction_model, problem, sizeof problem)) {
+            model_log_error(inst, "quarter_car: %s", problem);
+            return MODEL_ERROR;
+        }
     }
     if (!(v->speed_noise_std >= 0.0) || !(v->wheel_speed_noise_std >= 0.0)) {
         model_log_error(inst, "quarter_car: parameters speed_noise_std = %g, wheel_speed_noise_std = %g must be >= 0",
@@ -79,7 +89,13 @@ ModelStatus model_initialize(ModelInstance *inst) {
 ModelStatus model_calculate_outputs(ModelInstance *inst) {
     Variables *v = model_variables(inst);
     ModelState *s = model_state(inst);
-    const Friction f = current_friction(v);
+    Friction f;
+    char why[512];
+    if (current_friction(v, &f, why, sizeof why)) {
+        s->peak_valid = false;
+        model_log_error(inst, "quarter_car: %s", why);
+        return MODEL_ERROR;
+    }
     v->v = s->v;
     v->omega = s->omega;
     v->x = s->x;
@@ -91,8 +107,9 @@ ModelStatus model_calculate_outputs(ModelInstance *inst) {
     /* the peak is recomputed only when the friction inputs change (the numeric one costs ~300 evaluations) */
     if (!friction_key_matches(&f, s->peak_key, s->peak_valid)) {
         char problem[512];
-        /* checked once per new curve, like the peak: mu < 0 would accelerate the car while braking */
-        if (friction_negative_problem(f.model, f.p, problem, sizeof problem)) {
+        /* checked once per new curve, like the peak: mu < 0 would accelerate the car while braking (a table
+         * was checked as it was built) */
+        if (f.model != 2 && friction_negative_problem(f.model, f.p, problem, sizeof problem)) {
             s->peak_valid = false;
             model_log_error(inst, "quarter_car: inputs %s (friction_model = %d): %s",
                             f.model == 0 ? "c1, c2, c3" : "mf_B, mf_C, mf_D, mf_E", (int)f.model, problem);
@@ -110,12 +127,17 @@ ModelStatus model_calculate_outputs(ModelInstance *inst) {
 ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
     const Variables *p = model_variables(inst);
     ModelState *s = model_state(inst);
-    const Friction f = current_friction(p);
+    Friction f;
+    char why[512];
     const double Tw = p->brake_torque; /* finite and >= 0: checked by the framework on set */
     const double nd = wheel_substeps(h);
     int n, k;
     double dt;
     if (s->stopped) return MODEL_OK;
+    if (current_friction(p, &f, why, sizeof why)) { /* outputs are calculated first: only a restored state */
+        model_log_error(inst, "quarter_car: %s", why);
+        return MODEL_ERROR;
+    }
     if (nd > WHEEL_SUBSTEPS_LIMIT) {
         model_log_error(inst, "quarter_car: communication step %g s needs %g substeps of 1e-4 s: expected h <= 1e4 s",
                         h, nd);
@@ -147,11 +169,15 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
 
 const char *model_state_problem(const Variables *v, const ModelState *s) {
     char problem[512];
-    const Friction f = current_friction(v);
+    Friction f;
+    const FrictionTableSet ts = FRICTION_TABLE_SET(v);
     (void)s;
     /* no index or size in the state; a NaN anywhere surfaces as a non-finite output (framework check), but a
-     * restored curve with mu < 0 could be integrated without being recalculated first */
-    if (v->friction_model != 0 && v->friction_model != 1) return "friction_model outside 0..1";
-    if (friction_negative_problem(f.model, f.p, problem, sizeof problem)) return "friction inputs give mu < 0 on 0 <= slip <= 1";
+     * restored curve with mu < 0 (or a broken table) could be integrated without being recalculated first */
+    if (v->friction_model < 0 || v->friction_model > 2) return "friction_model outside 0..2";
+    if (friction_tables_problem(&ts, v->friction_model, problem, sizeof problem)) return "a friction table is invalid";
+    if (current_friction(v, &f, problem, sizeof problem)) return "table_index names no given table";
+    if (f.model != 2 && friction_negative_problem(f.model, f.p, problem, sizeof problem))
+        return "friction inputs give mu < 0 on 0 <= slip <= 1";
     return NULL;
 }

@@ -13,8 +13,10 @@
 #include "sensor_noise.h"
 #include "wheel_physics.h"
 
-static Friction current_friction(const Variables *v) {
-    return friction_make(v->friction_model, v->c1, v->c2, v->c3, v->mf_B, v->mf_C, v->mf_D, v->mf_E);
+/* The curve of the current friction inputs (friction_curves.h; a table is rebuilt per call, O(64), so nothing
+ * of it lives in the state); NULL, or the problem in msg. */
+static const char *current_friction(const Variables *v, Friction *f, char *msg, size_t size) {
+    return FRICTION_FROM_VARIABLES(v, f, msg, size);
 }
 
 /* omega0 = 0: the wheel touches down free rolling at the ground speed of its first step */
@@ -52,10 +54,18 @@ ModelStatus model_initialize(ModelInstance *inst) {
                         v->inertia, v->radius, v->min_speed);
         return MODEL_ERROR;
     }
-    if (v->friction_model != 0 && v->friction_model != 1) {
-        model_log_error(inst, "wheel: parameter friction_model = %d: expected 0 (Burckhardt) or 1 (Magic Formula)",
-                        (int)v->friction_model);
+    if (v->friction_model < 0 || v->friction_model > 2) {
+        model_log_error(inst, "wheel: parameter friction_model = %d: expected 0 (Burckhardt), 1 (Magic Formula) or 2 "
+                        "(tabulated)", (int)v->friction_model);
         return MODEL_ERROR;
+    }
+    {
+        const FrictionTableSet ts = FRICTION_TABLE_SET(v);
+        char problem[512];
+        if (friction_tables_problem(&ts, v->friction_model, problem, sizeof problem)) {
+            model_log_error(inst, "wheel: %s", problem);
+            return MODEL_ERROR;
+        }
     }
     s->omega = v->omega0;
     s->started = false;
@@ -71,9 +81,15 @@ ModelStatus model_initialize(ModelInstance *inst) {
 ModelStatus model_calculate_outputs(ModelInstance *inst) {
     Variables *v = model_variables(inst);
     ModelState *s = model_state(inst);
-    const Friction f = current_friction(v);
+    Friction f;
+    char why[512];
     const double omega = s->started ? s->omega : start_omega(v);
     double slip = 0.0;
+    if (current_friction(v, &f, why, sizeof why)) {
+        s->peak_valid = false;
+        model_log_error(inst, "wheel: %s", why);
+        return MODEL_ERROR;
+    }
     if (v->v_ground >= v->min_speed) {
         slip = (v->v_ground - v->radius * omega) / v->v_ground;
         if (slip < 0.0) slip = 0.0; /* v fell below r omega since the last step */
@@ -82,7 +98,7 @@ ModelStatus model_calculate_outputs(ModelInstance *inst) {
     /* checked once per new curve, like the peak: mu < 0 would push the aircraft while braking */
     if (!friction_key_matches(&f, s->peak_key, s->peak_valid)) {
         char problem[512];
-        if (friction_negative_problem(f.model, f.p, problem, sizeof problem)) {
+        if (f.model != 2 && friction_negative_problem(f.model, f.p, problem, sizeof problem)) { /* tables: built */
             s->peak_valid = false;
             model_log_error(inst, "wheel: inputs %s (friction_model = %d): %s",
                             f.model == 0 ? "c1, c2, c3" : "mf_B, mf_C, mf_D, mf_E", (int)f.model, problem);
@@ -107,7 +123,8 @@ ModelStatus model_calculate_outputs(ModelInstance *inst) {
 ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
     const Variables *p = model_variables(inst);
     ModelState *s = model_state(inst);
-    const Friction f = current_friction(p);
+    Friction f;
+    char why[512];
     const double v = p->v_ground, cmd = p->brake_torque_cmd; /* finite, >= 0: checked by the framework on set */
     const double rfz = p->radius * p->normal_force;
     const double nd = wheel_substeps(h);
@@ -115,6 +132,10 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
     double dt, decay, fx_sum = 0.0;
     int n, k;
     (void)t;
+    if (current_friction(p, &f, why, sizeof why)) { /* outputs are calculated first: only a restored state */
+        model_log_error(inst, "wheel: %s", why);
+        return MODEL_ERROR;
+    }
     if (nd > WHEEL_SUBSTEPS_LIMIT) {
         model_log_error(inst, "wheel: communication step %g s needs %g substeps of 1e-4 s: expected h <= 1e4 s", h, nd);
         return MODEL_ERROR;
@@ -142,11 +163,14 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
 
 const char *model_state_problem(const Variables *v, const ModelState *s) {
     char problem[512];
-    const Friction f = current_friction(v);
-    /* no index or size in the state; a restored curve with mu < 0 could be integrated without a recalculation,
-     * and a negative torque or wheel speed would leave the documented ranges */
-    if (v->friction_model != 0 && v->friction_model != 1) return "friction_model outside 0..1";
-    if (friction_negative_problem(f.model, f.p, problem, sizeof problem)) {
+    Friction f;
+    const FrictionTableSet ts = FRICTION_TABLE_SET(v);
+    /* no index or size in the state; a restored curve with mu < 0 (or a broken table) could be integrated without
+     * a recalculation, and a negative torque or wheel speed would leave the documented ranges */
+    if (v->friction_model < 0 || v->friction_model > 2) return "friction_model outside 0..2";
+    if (friction_tables_problem(&ts, v->friction_model, problem, sizeof problem)) return "a friction table is invalid";
+    if (current_friction(v, &f, problem, sizeof problem)) return "table_index names no given table";
+    if (f.model != 2 && friction_negative_problem(f.model, f.p, problem, sizeof problem)) {
         return "friction inputs give mu < 0 on 0 <= slip <= 1";
     }
     if (!(s->torque >= 0.0 && s->torque <= v->torque_max)) return "applied brake torque outside [0, torque_max]";
