@@ -312,60 +312,70 @@ class Airframe:
         self._dist = N("position/distance-from-start-mag-mt")
         self._x0 = self._dist.get_double_value()
         self._t0 = fdm.get_sim_time()
+        # Per gear, bound methods only (the step is on the hot path): the contact point's x and y (structural,
+        # fixed for a BOGEY gear without orientation) are set once; z follows the compression each step.
         self._gear_nodes = []
         for k, i in enumerate(self.gear_index):
-            ext = [N(f"external_reactions/optislip_brake{k}/{p}") for p in
-                   ("x", "y", "z", "magnitude", "location-x-in", "location-y-in", "location-z-in")] \
-                if self.brakes == "external" else []
-            self._gear_nodes.append((self._units[i], N(f"gear/unit[{i}]/wheel-speed-fps"),
-                                     N(f"gear/unit[{i}]/x-position"), N(f"gear/unit[{i}]/y-position"),
-                                     N(f"gear/unit[{i}]/z-position"), N(f"gear/unit[{i}]/compression-ft"), ext))
+            unit = self._units[i]
+            gx, gy = N(f"gear/unit[{i}]/x-position").get_double_value(), N(f"gear/unit[{i}]/y-position").get_double_value()
+            gz = N(f"gear/unit[{i}]/z-position").get_double_value()
+            setters: tuple = ()
+            if self.brakes == "external":
+                ext = {p: N(f"external_reactions/optislip_brake{k}/{p}") for p in
+                       ("x", "y", "z", "magnitude", "location-x-in", "location-y-in", "location-z-in")}
+                ext["location-x-in"].set_double_value(gx)
+                ext["location-y-in"].set_double_value(gy)
+                ext["z"].set_double_value(0.0)
+                setters = tuple(ext[p].set_double_value for p in ("x", "y", "magnitude", "location-z-in"))
+            self._gear_nodes.append((unit.get_body_x_force, unit.get_body_y_force, unit.get_body_z_force,
+                                     N(f"gear/unit[{i}]/wheel-speed-fps").get_double_value,
+                                     N(f"gear/unit[{i}]/compression-ft").get_double_value, gx, gy, gz, setters))
+        self._get_theta, self._get_phi, self._get_psi = (n.get_double_value for n in self._att)
+        self._get_r, self._set_steer, self._run = self._r.get_double_value, self._steer.set_double_value, fdm.run
+        self._psi_ref = math.radians(cfg.heading)
         self.states = self._read()
 
     # ------------------------------------------------------------------------------------------------
     def ground_normal(self, unit: Any) -> float:
         """The ground-normal force of gear ``unit`` (lbf, >= 0 on the ground): its force on the airframe
         projected on the local vertical (the runway is level)."""
-        st, ct = math.sin(self._att[0].get_double_value()), math.cos(self._att[0].get_double_value())
-        sp, cp = math.sin(self._att[1].get_double_value()), math.cos(self._att[1].get_double_value())
+        th, ph = self._get_theta(), self._get_phi()
+        st, ct, sp, cp = math.sin(th), math.cos(th), math.sin(ph), math.cos(ph)
         return st * unit.get_body_x_force() - sp * ct * unit.get_body_y_force() - cp * ct * unit.get_body_z_force()
 
     def _read(self) -> list[GearState]:
-        th, ph = self._att[0].get_double_value(), self._att[1].get_double_value()
-        st, ct, sp, cp = math.sin(th), math.cos(th), math.sin(ph), math.cos(ph)
+        th, ph = self._get_theta(), self._get_phi()
+        st, spct, cpct = math.sin(th), math.sin(ph) * math.cos(th), math.cos(ph) * math.cos(th)
         out = []
-        for name, (unit, ws, gx, gy, gz, gc, _) in zip(self.gear_names, self._gear_nodes):
-            fn = st * unit.get_body_x_force() - sp * ct * unit.get_body_y_force() - cp * ct * unit.get_body_z_force()
-            z_in = gz.get_double_value() + 12.0 * gc.get_double_value()  # compressed along body z (BOGEY)
-            out.append(GearState(name, ws.get_double_value() * FT, max(fn, 0.0) * LBF,
-                                 (gx.get_double_value() * 0.0254, gy.get_double_value() * 0.0254, z_in * 0.0254)))
+        for name, (fx, fy, fz, ws, gc, gx, gy, gz, _) in zip(self.gear_names, self._gear_nodes):
+            fn = st * fx() - spct * fy() - cpct * fz()
+            # compressed along body z (BOGEY): the point FGLGear's force acts at
+            out.append(GearState(name, ws() * FT, fn * LBF if fn > 0.0 else 0.0,
+                                 (gx * 0.0254, gy * 0.0254, (gz + 12.0 * gc()) * 0.0254)))
         return out
 
     def step(self, forces: Sequence[float] = ()) -> list[GearState]:
         """One JSBSim step with ``forces[k]`` (N, retarding positive) on braked gear k, applied parallel to
         the runway against the contact point's rolling velocity at the compressed contact point; returns
         the braked gears' states after the step."""
-        psi = self._att[2].get_double_value()
-        cs, ss = math.cos(psi), math.sin(psi)
+        psi = self._get_psi()
         if self.brakes == "external":
             if len(forces) != len(self._gear_nodes):
                 raise ValueError(f"step: expected {len(self._gear_nodes)} forces, got {len(forces)}")
-            for f, (_, ws, gx, gy, gz, gc, (dx, dy, dz, mag, lx, ly, lz)) in zip(forces, self._gear_nodes):
-                v = ws.get_double_value()
+            cs, ss = math.cos(psi), math.sin(psi)
+            for f, (_, _, _, ws, gc, _, _, gz, (set_x, set_y, set_mag, set_z)) in zip(forces, self._gear_nodes):
+                v = ws()
                 sg = 1.0 if v > 0.0 else -1.0 if v < 0.0 else 0.0
-                dx.set_double_value(-sg * cs)
-                dy.set_double_value(-sg * ss)
-                dz.set_double_value(0.0)
-                mag.set_double_value(f / LBF)
-                lx.set_double_value(gx.get_double_value())
-                ly.set_double_value(gy.get_double_value())
-                lz.set_double_value(gz.get_double_value() + 12.0 * gc.get_double_value())
+                set_x(-sg * cs)
+                set_y(-sg * ss)
+                set_mag(f / LBF)
+                set_z(gz + 12.0 * gc())
         cfg = self.config
         if cfg.steer_gain or cfg.steer_rate_gain:  # nose-wheel steering holds the runway heading
-            err = math.remainder(psi - math.radians(cfg.heading), 2.0 * math.pi)
-            cmd = -cfg.steer_gain * err - cfg.steer_rate_gain * self._r.get_double_value()
-            self._steer.set_double_value(max(-1.0, min(1.0, cmd)))
-        self.fdm.run()
+            err = math.remainder(psi - self._psi_ref, 2.0 * math.pi)
+            cmd = -cfg.steer_gain * err - cfg.steer_rate_gain * self._get_r()
+            self._set_steer(-1.0 if cmd < -1.0 else 1.0 if cmd > 1.0 else cmd)
+        self._run()
         self.states = self._read()
         return self.states
 

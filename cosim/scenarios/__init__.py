@@ -54,6 +54,8 @@ from optislip.common.friction import SURFACES, Burckhardt, MagicFormula, get_sur
 from optislip.common.friction_check import negative_friction_problems
 from optislip.common.toml_input import TomlInputError, read_toml
 from optislip.common.vehicle import Vehicle
+from optislip.cosim.scenarios.aircraft import (AircraftTable, aircraft_scenario_names, builtin_aircraft_dict,
+                                               parse_aircraft_table)
 
 FrictionCurve = Union[Burckhardt, MagicFormula]
 
@@ -79,7 +81,8 @@ MAX_STEP = 1.0
 #: '-' and inner spaces, starting with a letter or digit (so never '', '.', '..', a path, an option or a '|').
 _NAME_RE = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9 ._@+-]{0,62}[A-Za-z0-9._@+-])?")
 
-_TOP_KEYS = {"name", "v0", "brake_request", "step", "stop_speed", "t_max", "vehicle", "sensors", "segments"}
+_TOP_KEYS = {"name", "v0", "brake_request", "step", "stop_speed", "t_max", "vehicle", "sensors", "segments",
+             "aircraft", "right_segments"}
 _VEHICLE_KEYS = {"mass", "inertia", "radius", "g"}
 _SENSOR_KEYS = {"speed_noise_std", "wheel_speed_noise_std", "seed"}
 _SEGMENT_KEYS = {"surface", "burckhardt", "magic_formula", "until_time", "until_distance"}
@@ -162,6 +165,9 @@ class Scenario:
     vehicle: Vehicle = field(default_factory=Vehicle)
     sensors: Sensors = field(default_factory=Sensors)
     source: str | None = None  # the file it came from, if any
+    # an aircraft landing rollout (cosim/rollout.py): the [aircraft] table, the right gear's runway if split
+    aircraft: "AircraftTable | None" = None
+    right_segments: tuple[Segment, ...] = ()
 
     def __post_init__(self) -> None:
         problems = _check_values(self)
@@ -249,11 +255,14 @@ def load_scenario(spec: "str | Path | Scenario") -> Scenario:
         return spec
     if isinstance(spec, str) and spec in PAPER_SCENARIOS:
         return paper_scenario(spec)
+    if isinstance(spec, str) and spec in aircraft_scenario_names():
+        return scenario_from_dict(builtin_aircraft_dict(spec), source=f"built-in {spec}")
     path = Path(spec)
     if path.exists():  # a directory, FIFO, ... is refused by name in scenario_from_file
         return scenario_from_file(path)
     raise ValueError(
-        f"scenario {str(spec)!r} is neither a built-in name ({', '.join(PAPER_SCENARIOS)}) nor an existing file"
+        f"scenario {str(spec)!r} is neither a built-in name ({', '.join(PAPER_SCENARIOS + aircraft_scenario_names())})"
+        " nor an existing file"
     )
 
 
@@ -384,9 +393,42 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_
         if len(segments) == len(raw_segments):
             _check_schedule(segments, problems)
 
+    aircraft = None
+    right: list[Segment] = []
+    if "aircraft" in data:
+        aircraft = parse_aircraft_table(data["aircraft"], problems)
+        if aircraft is not None:
+            if "v0" not in top:
+                top["v0"] = aircraft.touchdown_speed
+            elif top["v0"] != aircraft.touchdown_speed and "touchdown_speed" in data["aircraft"]:
+                problems.append(f"v0: must equal aircraft.touchdown_speed ({aircraft.touchdown_speed:g}) or be left"
+                                f" out, got {_show(top['v0'])}")
+            else:
+                aircraft = replace(aircraft, touchdown_speed=top["v0"])
+    if "right_segments" in data:
+        raw_right = data["right_segments"]
+        if "aircraft" not in data:
+            problems.append("right_segments: only for an aircraft rollout (an [aircraft] table)")
+        elif not isinstance(raw_right, list) or not raw_right or len(raw_right) > MAX_SEGMENTS:
+            problems.append(f"right_segments: must be an array of 1-{MAX_SEGMENTS} tables, got {_show(raw_right)}")
+        else:
+            for i, seg in enumerate(raw_right):
+                sub: list[str] = []
+                parsed = _parse_segment(seg, i, i == len(raw_right) - 1, sub)
+                problems += [("right_" + p) if p.startswith("segments") else p for p in sub]
+                if parsed is not None:
+                    right.append(parsed)
+            if len(right) == len(raw_right):
+                sub = []
+                _check_schedule(right, sub)
+                problems += [("right_" + p) if p.startswith("segments") else p for p in sub]
+            if segments and right and right[0].friction.model != segments[0].friction.model:
+                problems.append("right_segments: must use the friction family of segments (one per run)")
+
     if problems:
         raise ScenarioError(source, problems)
-    return Scenario(name=name, segments=tuple(segments), vehicle=vehicle, sensors=sensors, source=source, **top)
+    return Scenario(name=name, segments=tuple(segments), vehicle=vehicle, sensors=sensors, source=source,
+                    aircraft=aircraft, right_segments=tuple(right), **top)
 
 
 def _parse_segment(seg: Any, i: int, is_last: bool, problems: list[str]) -> Segment | None:

@@ -1,0 +1,353 @@
+"""An aircraft landing rollout: JSBSim as the airframe (cosim/airframe.py) and, per braked main gear, a wheel
+FMU, a slip_controller FMU and an estimator FMU, in a thin fixed-step loop (the master's ``System`` assumes an
+FMU plant; the airframe is a Python object).
+
+Per braked gear k at each communication point t_j = j h (docs/aircraft.md):
+
+1. controller: set slip (wheel), slip_ref (the estimator's last output, the wheel's ``slip_opt_true`` for the
+   oracle, or 0.10 for the fixed target), v (the axle's ground speed); read brake_torque;
+2. wheel: set v_ground and normal_force (per wheel: the gear's ground-normal force / braked wheels) from
+   JSBSim and brake_torque_cmd; the runway's friction parameters when the gear enters a new segment;
+3. estimator: set v_meas, omega_meas, brake_torque (the wheel's measured applied torque) and normal_force
+   (unless the normal-force connection is off: then it keeps 0 and the estimator uses mass g);
+4. doStep of the three, then read the wheel's outputs and the estimator's slip_opt_hat (used at t_{j+1}:
+   one step of delay, as an importer's master would give it);
+
+then JSBSim steps once with each gear's force = braked wheels x the wheel's ``fx_mean`` (the mean tyre force
+over the step just taken). The FMU calls are raw ctypes calls through prototype-less function pointers, as
+in the master's generated loop.
+
+References: ``controller="stock"`` is JSBSim's own brakes at full pedal (no FMU); ``estimator="fixed"`` a
+fixed slip target of :data:`FIXED_SLIP_TARGET`.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import math
+import time
+from array import array
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from optislip.common import components as registry
+from optislip.cosim.airframe import Airframe, AirframeConfig
+from optislip.cosim.master import FMUCallError, _Instance
+
+__all__ = ["FIXED_SLIP_TARGET", "AircraftRun", "run_rollout", "rollout_metrics", "airframe_config",
+           "static_wheel_load", "GEAR_SIGNALS"]
+
+#: The classic anti-skid set-point of the fixed-target reference.
+FIXED_SLIP_TARGET = 0.10
+G = 9.80665
+#: Recorded per gear (suffixed ``[k]``): axle ground speed, normal force per wheel, slip, mu, set-point, true
+#: optimal slip, applied brake torque per wheel, the gear's tyre force.
+GEAR_SIGNALS = ("v_ground", "normal_force", "slip", "mu", "slip_ref", "slip_opt_true", "brake_torque", "fx")
+_WHEEL_OUT = ("slip", "mu", "fx_mean", "brake_torque", "omega_meas", "brake_torque_meas", "slip_opt_true")
+_FRICTION = {0: ("c1", "c2", "c3"), 1: ("mf_B", "mf_C", "mf_D", "mf_E")}
+ESTIMATOR_CHOICES = ("mlp", "rls", "oracle", "fixed")
+CONTROLLER_CHOICES = ("pi", "smc", "stock")
+
+
+@dataclass
+class AircraftRun:
+    """One rollout: ``t`` (s), ``signals`` (``speed``, ``distance``, ``<gear signal>[k]``), the metrics."""
+
+    t: np.ndarray
+    signals: dict[str, np.ndarray]
+    metrics: dict[str, Any]
+    gear_names: list[str] = field(default_factory=list)
+    wall_s: float = 0.0
+    loop_s: float = 0.0
+
+
+def airframe_config(scenario: Any) -> AirframeConfig:
+    """The airframe of an aircraft scenario (its ``[aircraft]`` table and step)."""
+    a = scenario.aircraft
+    if a is None:
+        raise ValueError(f"scenario {scenario.name!r} has no [aircraft] table: not an aircraft rollout")
+    return AirframeConfig(model=a.model, landing_weight=a.landing_weight, touchdown_speed=scenario.v0,
+                          flaps=a.flaps, spoilers=a.spoilers, reverse_thrust=a.reverse_thrust, step=scenario.step)
+
+
+def static_wheel_load(af: Airframe, braked_wheels: int) -> float:
+    """The static load of one braked wheel (N): the main gears' share of the weight from the gear positions
+    (nose gear = the first contact of both bundled files), split over the two gears' braked wheels."""
+    fdm = af.fdm
+    x_nose = fdm["gear/unit[0]/x-position"]
+    x_main = sum(fdm[f"gear/unit[{i}]/x-position"] for i in af.gear_index) / len(af.gear_index)
+    x_cg = fdm["inertia/cg-x-in"]
+    share = (x_cg - x_nose) / (x_main - x_nose)
+    return fdm["inertia/weight-lbs"] * 4.4482216152605 * share / (len(af.gear_index) * braked_wheels)
+
+
+def _raw(inst: _Instance, fname: str) -> Any:
+    fn = ctypes.CFUNCTYPE(ctypes.c_int)(ctypes.cast(inst.f[fname], ctypes.c_void_p).value)
+    fn.argtypes = None
+    return fn
+
+
+class _Port:
+    """A group of real variables of one instance with its ctypes buffers: ``vals[i]`` and a bound call."""
+
+    def __init__(self, inst: _Instance, names: Sequence[str], write: bool) -> None:
+        v3 = inst.version == 3
+        n = len(names)
+        self.vr = (ctypes.c_uint * n)(*[inst.var(v).vr for v in names])
+        self.vals = (ctypes.c_double * n)()
+        self.n = ctypes.c_size_t(n)
+        fname = ("fmi3SetFloat64" if v3 else "fmi2SetReal") if write else ("fmi3GetFloat64" if v3 else "fmi2GetReal")
+        args = (ctypes.c_void_p(inst.handle), self.vr, self.n, self.vals) + ((self.n,) if v3 else ())
+        self.call = functools.partial(_raw(inst, fname), *args)
+
+
+def _do_step(inst: _Instance, tt: ctypes.c_double, hh: ctypes.c_double) -> Any:
+    h = ctypes.c_void_p(inst.handle)
+    if inst.version == 3:
+        flags = [ctypes.pointer(ctypes.c_bool(False)) for _ in range(3)]
+        return functools.partial(_raw(inst, "fmi3DoStep"), h, tt, hh, ctypes.c_bool(True), *flags,
+                                 ctypes.pointer(ctypes.c_double(0.0)))
+    return functools.partial(_raw(inst, "fmi2DoStep"), h, tt, hh, ctypes.c_int(1))
+
+
+def _fmus(names: list[str], fmi_version: int, fmus: Mapping[str, Path] | None, cache_dir: Path | None,
+          log: Any) -> dict[str, Path]:
+    paths = {k: Path(v) for k, v in dict(fmus or {}).items()}
+    missing = [n for n in names if n not in paths]
+    if missing:
+        from optislip.cosim.fmus import ensure_fmus
+
+        paths.update({k: Path(v) for k, v in ensure_fmus(missing, fmi_version, cache_dir=cache_dir, log=log).items()})
+    return paths
+
+
+def _segment_index(segments: Sequence[Any], i: int, t: float, x: float) -> int:
+    """The runway segment in force (only moves forward: segment i ends once t >= its time or x >= its distance)."""
+    while i < len(segments) - 1:
+        s = segments[i]
+        if (s.until_time is not None and t >= s.until_time) or (s.until_distance is not None and x >= s.until_distance):
+            i += 1
+        else:
+            break
+    return i
+
+
+def run_rollout(scenario: Any, *, controller: str = "pi", estimator: str | Path = "mlp", normal_force: bool = True,
+                fmi_version: int = 2, fmus: Mapping[str, Path] | None = None, cache_dir: Path | None = None,
+                controller_params: Mapping[str, float] | None = None, max_time: float | None = None,
+                log: Any = None) -> AircraftRun:
+    """Run aircraft scenario ``scenario`` (with an ``[aircraft]`` table) to its stop speed (see the module
+    docstring). ``controller``: pi, smc or stock (JSBSim's brakes); ``estimator``: mlp, rls, oracle, fixed
+    or the path of an estimator FMU; ``normal_force``: connect the gear's normal force to the estimator;
+    ``max_time`` (s) ends the run early (tests). Raises FMUCallError on a failed FMU call."""
+    t_start = time.perf_counter()
+    if controller not in CONTROLLER_CHOICES:
+        raise ValueError(f"controller must be one of {', '.join(CONTROLLER_CHOICES)}, got {controller!r}")
+    if fmi_version not in (2, 3):
+        raise ValueError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
+    est = str(estimator)
+    drop_in: Path | None = None
+    if controller != "stock" and est not in ESTIMATOR_CHOICES:
+        drop_in = Path(estimator)
+        if drop_in.suffix.lower() != ".fmu" or not drop_in.is_file():
+            raise ValueError(f"estimator must be one of {', '.join(ESTIMATOR_CHOICES)} or the path of an existing"
+                             f" .fmu file, got {est!r}")
+        est = drop_in.name
+    table = scenario.aircraft
+    cfg = airframe_config(scenario)
+    h = float(scenario.step)
+    kmax = int(round((max_time if max_time is not None else scenario.t_max) / h))
+    stop_speed = float(scenario.stop_speed)
+    if controller == "stock":
+        return _stock_rollout(scenario, cfg, kmax, stop_speed, t_start)
+
+    need = ["wheel", "slip_controller"]
+    est_model = registry.estimator_fmus().get(est)
+    if est_model:
+        need.append(est_model)
+    paths = _fmus(need, fmi_version, fmus, cache_dir, log)
+    est_path = drop_in if drop_in is not None else (paths[est_model] if est_model else None)
+
+    af = Airframe(cfg, brakes="external")
+    messages: list = []
+    insts: list[_Instance] = []
+    try:
+        n_w = table.braked_wheels
+        fz_static = static_wheel_load(af, n_w)
+        lanes = [scenario.segments, scenario.right_segments or scenario.segments]
+        family = scenario.segments[0].friction.model
+        ctrl_start = {"mode": registry.controller(controller).mode, "brake_request": table.torque_max}
+        ctrl_start.update(controller_params or {})
+        gears = []
+        for k, state in enumerate(af.states):
+            seg = lanes[min(k, 1)][0].friction
+            wheel_start = {"inertia": table.wheel_inertia, "radius": table.wheel_radius,
+                           "omega0": state.v_ground / table.wheel_radius, "actuator_tau": table.actuator_tau,
+                           "torque_rate_max": table.torque_rate_max, "torque_max": table.torque_max,
+                           "omega_noise_std": table.omega_noise_std, "torque_noise_std": table.torque_noise_std,
+                           "seed": table.seed + k, "friction_model": family,
+                           "v_ground": state.v_ground, "normal_force": state.normal_force / n_w}
+            wheel_start.update({n: float(p) for n, p in zip(_FRICTION[family], seg.params)})
+            w = _Instance(f"wheel{k}", paths["wheel"], messages, log)
+            c = _Instance(f"controller{k}", paths["slip_controller"], messages, log)
+            e = _Instance(f"estimator{k}", est_path, messages, log) if est_path is not None else None
+            for inst, start in ((w, wheel_start), (c, ctrl_start),
+                                (e, {"mass": fz_static / G, "inertia": table.wheel_inertia,
+                                     "radius": table.wheel_radius, "g": G})):
+                if inst is None:
+                    continue
+                insts.append(inst)
+                inst.instantiate()
+                inst.set_start_values(start)
+                inst.initialize(0.0, scenario.t_max)
+            gears.append((w, c, e))
+        tt, hh = ctypes.c_double(0.0), ctypes.c_double(h)
+        lanes_state = [[lanes[min(g, 1)], 0] for g in range(len(gears))]
+        plan = []
+        for k, (w, c, e) in enumerate(gears):
+            wout = _Port(w, _WHEEL_OUT, False)
+            wout.call()
+            win = _Port(w, ("v_ground", "normal_force", "brake_torque_cmd"), True)
+            wfric = _Port(w, _FRICTION[family], True)
+            cin = _Port(c, ("slip", "slip_ref", "v"), True)
+            cout = _Port(c, ("brake_torque",), False)
+            steps = [_do_step(c, tt, hh), _do_step(w, tt, hh)]
+            ein = eout = None
+            if e is not None:
+                ein = _Port(e, ("v_meas", "omega_meas", "brake_torque", "normal_force"), True)
+                eout = _Port(e, ("slip_opt_hat",), False)
+                steps.append(_do_step(e, tt, hh))
+                eout.call()
+            plan.append((wout, win, wfric, cin, cout, ein, eout, steps))
+        ref_kind = "oracle" if est == "oracle" else "fixed" if est == "fixed" else "estimator"
+        ncol = 3 + len(GEAR_SIGNALS) * len(gears)
+        rec = array("d")
+        states = af.states
+        k = 0
+        stopped = False
+        t_loop = time.perf_counter()
+        while True:
+            speed = af.speed
+            x = af.distance
+            t = k * h
+            row = [t, speed, x]
+            forces = []
+            for g, (wout, win, wfric, cin, cout, ein, eout, steps) in enumerate(plan):
+                st = states[g]
+                wo = wout.vals
+                lane = lanes_state[g]
+                i = _segment_index(lane[0], lane[1], t, x)
+                if i != lane[1]:
+                    lane[1] = i
+                    for j, p in enumerate(lane[0][i].friction.params[:len(_FRICTION[family])]):
+                        wfric.vals[j] = p
+                    if wfric.call() > 1:
+                        raise FMUCallError(f"wheel{g}: setting the friction parameters failed at t = {t:.6g} s")
+                ref = wo[6] if ref_kind == "oracle" else FIXED_SLIP_TARGET if ref_kind == "fixed" else eout.vals[0]
+                ci = cin.vals
+                ci[0] = wo[0]
+                ci[1] = ref
+                ci[2] = st.v_ground
+                s1 = cin.call() | cout.call()
+                fzw = st.normal_force / n_w
+                wi = win.vals
+                wi[0] = st.v_ground
+                wi[1] = fzw
+                wi[2] = cout.vals[0]
+                s1 |= win.call()
+                if ein is not None:
+                    ei = ein.vals
+                    ei[0] = st.v_ground
+                    ei[1] = wo[4]
+                    ei[2] = wo[5]
+                    ei[3] = fzw if normal_force else 0.0
+                    s1 |= ein.call()
+                row += (st.v_ground, fzw, wo[0], wo[1], ref, wo[6], wo[3], wo[2] * n_w)
+                tt.value = t
+                for step in steps:
+                    s1 |= step()
+                s1 |= wout.call()
+                if eout is not None:
+                    s1 |= eout.call()
+                if s1 > 1:
+                    raise FMUCallError(f"gear {g}: an FMU call failed at t = {t:.6g} s (step {k})"
+                                       + "".join(f"\n    FMU log [{m[1]}] {m[0]}: {m[3]}" for m in messages[-3:]))
+                forces.append(wo[2] * n_w)
+            rec.extend(row)
+            if speed < stop_speed:
+                stopped = True
+                break
+            if k >= kmax:
+                break
+            states = af.step(forces)
+            k += 1
+        t_loop = time.perf_counter() - t_loop
+    finally:
+        for inst in insts:
+            inst.free()
+        af.close()
+    data = np.frombuffer(rec, dtype=np.float64).reshape(-1, ncol).copy()
+    run = _to_run(data, af.gear_names, scenario, controller, est, fmi_version, normal_force, stopped)
+    run.loop_s = t_loop
+    run.wall_s = time.perf_counter() - t_start
+    if not np.isfinite(data).all():
+        bad = np.argwhere(~np.isfinite(data))[0]
+        raise FMUCallError(f"a recorded signal is not finite at t = {data[bad[0], 0]:.6g} s (column {bad[1]})")
+    return run
+
+
+def _stock_rollout(scenario: Any, cfg: AirframeConfig, kmax: int, stop_speed: float, t_start: float) -> AircraftRun:
+    rows = []
+    with Airframe(cfg, brakes="stock") as af:
+        k = 0
+        t_loop = time.perf_counter()
+        while True:
+            rows.append([k * cfg.step, af.speed, af.distance] +
+                        [v for s in af.states for v in (s.v_ground, s.normal_force, math.nan, math.nan, math.nan,
+                                                        math.nan, math.nan, math.nan)])
+            if af.speed < stop_speed or k >= kmax:
+                break
+            af.step()
+            k += 1
+        t_loop = time.perf_counter() - t_loop
+        run = _to_run(np.array(rows), af.gear_names, scenario, "stock", "none", 0, False, af.speed < stop_speed,
+                      braked_wheels=1)
+    run.loop_s, run.wall_s = t_loop, time.perf_counter() - t_start
+    return run
+
+
+def _to_run(data: np.ndarray, gear_names: list[str], scenario: Any, controller: str, estimator: str,
+            fmi_version: int, normal_force: bool, stopped: bool, braked_wheels: int | None = None) -> AircraftRun:
+    signals = {"speed": data[:, 1], "distance": data[:, 2]}
+    for g in range(len(gear_names)):
+        for j, name in enumerate(GEAR_SIGNALS):
+            signals[f"{name}[{g}]"] = data[:, 3 + g * len(GEAR_SIGNALS) + j]
+    n_w = braked_wheels if braked_wheels is not None else scenario.aircraft.braked_wheels
+    metrics = rollout_metrics(data[:, 0], signals, len(gear_names), n_w)
+    metrics.update({"scenario": scenario.name, "aircraft": scenario.aircraft.model, "controller": controller,
+                    "estimator": estimator, "fmi_version": fmi_version, "normal_force_connected": bool(normal_force),
+                    "stopped": bool(stopped), "gears": list(gear_names)})
+    return AircraftRun(data[:, 0], signals, metrics, list(gear_names))
+
+
+def rollout_metrics(t: np.ndarray, signals: Mapping[str, np.ndarray], n_gears: int, braked_wheels: int,
+                    min_speed: float = 3.0) -> dict[str, Any]:
+    """Stopping time and distance (at the last recorded point), RMSE of the set-point against the true optimal
+    slip while the axle runs above ``min_speed`` (the estimators' own threshold), the normal-load range per gear
+    (N, the gear's load = braked_wheels x the per-wheel signal)."""
+    out: dict[str, Any] = {"stop_time_s": float(t[-1]), "stop_distance_m": float(signals["distance"][-1])}
+    rmse = []
+    loads = []
+    for g in range(n_gears):
+        ref, true = signals[f"slip_ref[{g}]"], signals[f"slip_opt_true[{g}]"]
+        sel = (signals[f"v_ground[{g}]"] > min_speed) & np.isfinite(ref)
+        rmse.append(float(np.sqrt(np.mean((ref[sel] - true[sel]) ** 2))) if sel.any() else math.nan)
+        fz = signals[f"normal_force[{g}]"] * braked_wheels
+        loads.append([float(fz.min()), float(fz.max())])
+    out["slip_opt_rmse"] = rmse
+    out["normal_load_range_n"] = loads
+    return out
