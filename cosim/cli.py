@@ -236,6 +236,21 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         raise UsageError(f"{shown}: the SSP package {args.scenario!r} fixes its own controller, estimator and FMI "
                          "version; run it without these options (or write another package with optislip ssp)")
     opts = {**SIMULATE_DEFAULTS, **given}
+    from optislip.cosim.aircraft_campaign import is_aircraft_scenario, simulate_aircraft
+
+    if is_aircraft_scenario(args.scenario):
+        if opts["controller"] not in ("pi", "smc") or args.coupling or args.fixed_duration:
+            raise UsageError("an aircraft scenario runs with --controller pi or smc (no --coupling, no"
+                             " --fixed-duration)")
+        run = simulate_aircraft(args.scenario, controller=opts["controller"], estimator=opts["estimator"],
+                                fmi_version=opts["fmi"], out_dir=Path(args.out) if args.out else None,
+                                log=None if args.json else _console_log(args))
+        if args.json:
+            print(json.dumps(run.metrics, indent=2, sort_keys=True, default=str))
+        else:
+            for key, value in run.metrics.items():
+                print(f"{key:>24}: {value}")
+        return 0
     result = simulate(
         args.scenario,
         controller=opts["controller"],
@@ -265,6 +280,11 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     if args.dashboard and args.scheduler != "local":
         raise UsageError("--dashboard needs --scheduler local (a remote scheduler has its own dashboard)")
     timeout = {} if args.scheduler_timeout is None else {"connect_timeout": args.scheduler_timeout}
+    if args.scenarios == "aircraft":
+        from optislip.cosim.aircraft_campaign import run_aircraft_campaign
+
+        run_aircraft_campaign(out_dir=Path(args.out), fmi_version=args.fmi, log=_console_log(args))
+        return 0
     run_campaign(
         args.scenarios,
         workers=workers,
@@ -348,7 +368,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_export)
 
     p = add("simulate", help="run one scenario")
-    p.add_argument("scenario", help=f"a built-in scenario ({_builtin_names()}), a scenario TOML file, or an SSP "
+    p.add_argument("scenario", help=f"a built-in scenario ({_builtin_names()}), a built-in aircraft rollout"
+                   " (737-D, A320-split, ...: docs/aircraft.md), a scenario TOML file, or an SSP "
                    "package from optislip ssp (which fixes controller, estimator and FMI version)")
     p.add_argument("--controller", choices=list(registry.CONTROLLERS), default=None,
                    help=f"slip controller; none: open loop, the pilot's torque (default {registry.DEFAULT_CONTROLLER})")
@@ -367,8 +388,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("campaign", help="run the paper's experiments (Tables II and III)")
     p.add_argument("--scenarios", default="paper",
-                   help="paper (the 15 built-ins), NAME,NAME,... of built-ins, or a folder of scenario TOML files "
-                        "(default paper)")
+                   help="paper (the 15 built-ins), aircraft (the JSBSim landing rollouts, docs/aircraft.md), "
+                        "NAME,NAME,... of built-ins, or a folder of scenario TOML files (default paper)")
     p.add_argument("--workers", type=_positive_int, default=1,
                    help="local worker processes (default 1; more than the CPU cores is capped, with a warning)")
     p.add_argument("--scheduler", type=_scheduler, default=None,

@@ -32,7 +32,8 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
                   "optislip.estimator.mlp", "optislip.estimator.fit", "optislip.estimator.data_sources",
                   "optislip.estimator.ensemble", "optislip.estimator.closed_loop_check",
                   "optislip.estimator.extras", "optislip.estimator.recipe", "optislip.estimator.train_command")),
-    ("cosim", ("optislip.cosim", "optislip.cosim.*", "optislip.cosim.airframe")),
+    ("cosim", ("optislip.cosim", "optislip.cosim.*", "optislip.cosim.airframe", "optislip.cosim.rollout",
+               "optislip.cosim.aircraft_campaign", "optislip.cosim.scenarios.aircraft")),
     ("cli", ("optislip.cosim.cli",)),
 )
 
