@@ -5,7 +5,8 @@ FMU plant; the airframe is a Python object).
 Per braked gear k at each communication point t_j = j h (docs/aircraft.md):
 
 1. controller: set slip (wheel), slip_ref (the estimator's last output, the wheel's ``slip_opt_true`` for the
-   oracle, or 0.10 for the fixed target), v (the axle's ground speed); read brake_torque;
+   oracle, or 0.10 for the fixed target), v (the axle's ground speed) and brake_request (twice the torque of
+   the dry-asphalt peak at the wheel's present load, capped at torque_max); read brake_torque;
 2. wheel: set v_ground and normal_force (per wheel: the gear's ground-normal force / braked wheels) from
    JSBSim and brake_torque_cmd; the runway's friction parameters when the gear enters a new segment;
 3. estimator: set v_meas, omega_meas, brake_torque (the wheel's measured applied torque) and normal_force
@@ -35,6 +36,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from optislip.common import components as registry
+from optislip.common.friction import get_surface
 from optislip.cosim.airframe import Airframe, AirframeConfig
 from optislip.cosim.master import FMUCallError, _Instance
 
@@ -213,7 +215,7 @@ def run_rollout(scenario: Any, *, controller: str = "pi", estimator: str | Path 
             wout.call()
             win = _Port(w, ("v_ground", "normal_force", "brake_torque_cmd"), True)
             wfric = _Port(w, _FRICTION[family], True)
-            cin = _Port(c, ("slip", "slip_ref", "v"), True)
+            cin = _Port(c, ("slip", "slip_ref", "v", "brake_request"), True)
             cout = _Port(c, ("brake_torque",), False)
             steps = [_do_step(c, tt, hh), _do_step(w, tt, hh)]
             ein = eout = None
@@ -223,6 +225,10 @@ def run_rollout(scenario: Any, *, controller: str = "pi", estimator: str | Path 
                 steps.append(_do_step(e, tt, hh))
                 eout.call()
             plan.append((wout, win, wfric, cin, cout, ein, eout, steps))
+        # the controller's authority follows the load: twice the torque of the dry-asphalt peak at the wheel's
+        # present normal force (the quarter car's default rule, with a load that changes), capped at torque_max
+        request_gain = 2.0 * get_surface("dry_asphalt").peak()[1] * table.wheel_radius
+        torque_max = table.torque_max
         ref_kind = "oracle" if est == "oracle" else "fixed" if est == "fixed" else "estimator"
         ncol = 3 + len(GEAR_SIGNALS) * len(gears)
         rec = array("d")
@@ -252,8 +258,10 @@ def run_rollout(scenario: Any, *, controller: str = "pi", estimator: str | Path 
                 ci[0] = wo[0]
                 ci[1] = ref
                 ci[2] = st.v_ground
-                s1 = cin.call() | cout.call()
                 fzw = st.normal_force / n_w
+                tb = request_gain * fzw
+                ci[3] = tb if tb < torque_max else torque_max
+                s1 = cin.call() | cout.call()
                 wi = win.vals
                 wi[0] = st.v_ground
                 wi[1] = fzw

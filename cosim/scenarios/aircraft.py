@@ -14,8 +14,8 @@ aircraft scenarios. A file looks like::
     wheel_radius = 0.56        # m
     wheel_inertia = 20.0       # kg m2, one wheel with its brake's rotating parts
     actuator_tau = 0.02        # s, brake actuator lag
-    torque_rate_max = 2.0e5    # N m / s (0: no rate limit)
-    torque_max = 8.0e4         # N m per wheel (also the controller's brake request)
+    torque_rate_max = 6.0e5    # N m / s (0: no rate limit)
+    torque_max = 1.2e5         # N m per wheel (also the controller's brake request)
     [[segments]]               # the runway by distance (until_distance), as any scenario
     surface = "dry_asphalt"
     [[right_segments]]         # optional: the right gear's runway (a split runway); default: segments
@@ -50,8 +50,8 @@ class AircraftTable:
     wheel_radius: float = 0.56
     wheel_inertia: float = 20.0
     actuator_tau: float = 0.02
-    torque_rate_max: float = 2.0e5
-    torque_max: float = 8.0e4
+    torque_rate_max: float = 6.0e5
+    torque_max: float = 1.2e5
     omega_noise_std: float = 0.0
     torque_noise_std: float = 0.0
     seed: int = 0
@@ -59,8 +59,8 @@ class AircraftTable:
 
 #: Per bundled aircraft: its landing weight (kg), wheel radius (m), wheel inertia (kg m2), torque limit (N m).
 DEFAULT_WHEELS: dict[str, dict[str, float]] = {
-    "737": {"landing_weight": 60000.0, "wheel_radius": 0.56, "wheel_inertia": 20.0, "torque_max": 8.0e4},
-    "A320": {"landing_weight": 62000.0, "wheel_radius": 0.58, "wheel_inertia": 22.0, "torque_max": 8.5e4},
+    "737": {"landing_weight": 60000.0, "wheel_radius": 0.56, "wheel_inertia": 20.0, "torque_max": 1.2e5},
+    "A320": {"landing_weight": 64500.0, "wheel_radius": 0.58, "wheel_inertia": 22.0, "torque_max": 1.25e5},
 }
 
 #: (key, lowest, highest) of the numeric keys; None as landing_weight keeps the model's weight.
