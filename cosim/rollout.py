@@ -232,66 +232,93 @@ def run_rollout(scenario: Any, *, controller: str = "pi", estimator: str | Path 
         ref_kind = "oracle" if est == "oracle" else "fixed" if est == "fixed" else "estimator"
         ncol = 3 + len(GEAR_SIGNALS) * len(gears)
         rec = array("d")
-        states = af.states
-        k = 0
-        stopped = False
-        t_loop = time.perf_counter()
-        while True:
-            speed = af.speed
-            x = af.distance
-            t = k * h
-            row = [t, speed, x]
-            forces = []
-            for g, (wout, win, wfric, cin, cout, ein, eout, steps) in enumerate(plan):
-                st = states[g]
-                wo = wout.vals
+        extend = rec.extend
+        inf = math.inf
+        n_fric = len(_FRICTION[family])
+        # Per gear, everything the step needs as locals (bound calls and ctypes buffers): the loop is hot.
+        hot = []
+        for wout, win, wfric, cin, cout, ein, eout, steps in plan:
+            hot.append((wout.vals, wout.call, win.vals, win.call, cin.vals, cin.call, cout.vals, cout.call,
+                        ein.vals if ein else None, ein.call if ein else None, eout.vals if eout else None,
+                        eout.call if eout else None, tuple(steps)))
+        mode = 1 if ref_kind == "oracle" else 2 if ref_kind == "fixed" else 0
+        has_est = est_path is not None
+
+        def ends(g: int) -> tuple[float, float]:
+            lane, i = lanes_state[g]
+            if i >= len(lane) - 1:
+                return inf, inf
+            seg = lane[i]
+            return (seg.until_distance if seg.until_distance is not None else inf,
+                    seg.until_time if seg.until_time is not None else inf)
+
+        def switch(t: float, x: float) -> tuple[float, float]:
+            """Set the friction of the gears that entered a new segment; the next switching distance, time."""
+            for g, (_, _, wfric, *_rest) in enumerate(plan):
                 lane = lanes_state[g]
                 i = _segment_index(lane[0], lane[1], t, x)
                 if i != lane[1]:
                     lane[1] = i
-                    for j, p in enumerate(lane[0][i].friction.params[:len(_FRICTION[family])]):
+                    for j, p in enumerate(lane[0][i].friction.params[:n_fric]):
                         wfric.vals[j] = p
                     if wfric.call() > 1:
                         raise FMUCallError(f"wheel{g}: setting the friction parameters failed at t = {t:.6g} s")
-                ref = wo[6] if ref_kind == "oracle" else FIXED_SLIP_TARGET if ref_kind == "fixed" else eout.vals[0]
-                ci = cin.vals
+            e = [ends(g) for g in range(len(plan))]
+            return min(v[0] for v in e), min(v[1] for v in e)
+
+        next_x, next_t = switch(0.0, 0.0)
+        states = af.states
+        get_speed, get_dist, x0 = af._vg.get_double_value, af._dist.get_double_value, af._x0
+        af_step = af.step
+        forces = [0.0] * len(hot)
+        fixed = FIXED_SLIP_TARGET
+        k = 0
+        stopped = False
+        t_loop = time.perf_counter()
+        while True:
+            speed = get_speed() * 0.3048
+            x = get_dist() - x0
+            t = k * h
+            if x >= next_x or t >= next_t:
+                next_x, next_t = switch(t, x)
+            extend((t, speed, x))
+            tt.value = t
+            for g, (wo, wget, wi, wset, ci, cset, co, cget, ei, eset, eo, eget, steps) in enumerate(hot):
+                _, vg, fn, _ = states[g]
+                ref = eo[0] if mode == 0 else wo[6] if mode == 1 else fixed
+                fzw = fn / n_w
+                tb = request_gain * fzw
                 ci[0] = wo[0]
                 ci[1] = ref
-                ci[2] = st.v_ground
-                fzw = st.normal_force / n_w
-                tb = request_gain * fzw
+                ci[2] = vg
                 ci[3] = tb if tb < torque_max else torque_max
-                s1 = cin.call() | cout.call()
-                wi = win.vals
-                wi[0] = st.v_ground
+                s1 = cset() | cget()
+                wi[0] = vg
                 wi[1] = fzw
-                wi[2] = cout.vals[0]
-                s1 |= win.call()
-                if ein is not None:
-                    ei = ein.vals
-                    ei[0] = st.v_ground
+                wi[2] = co[0]
+                s1 |= wset()
+                if has_est:
+                    ei[0] = vg
                     ei[1] = wo[4]
                     ei[2] = wo[5]
                     ei[3] = fzw if normal_force else 0.0
-                    s1 |= ein.call()
-                row += (st.v_ground, fzw, wo[0], wo[1], ref, wo[6], wo[3], wo[2] * n_w)
-                tt.value = t
+                    s1 |= eset()
+                extend((vg, fzw, wo[0], wo[1], ref, wo[6], wo[3], wo[2] * n_w))
                 for step in steps:
                     s1 |= step()
-                s1 |= wout.call()
-                if eout is not None:
-                    s1 |= eout.call()
+                s1 |= wget()
+                if has_est:
+                    s1 |= eget()
                 if s1 > 1:
                     raise FMUCallError(f"gear {g}: an FMU call failed at t = {t:.6g} s (step {k})"
                                        + "".join(f"\n    FMU log [{m[1]}] {m[0]}: {m[3]}" for m in messages[-3:]))
-                forces.append(wo[2] * n_w)
-            rec.extend(row)
+                forces[g] = wo[2] * n_w
             if speed < stop_speed:
                 stopped = True
                 break
             if k >= kmax:
                 break
-            states = af.step(forces)
+            states = af_step(forces)
             k += 1
         t_loop = time.perf_counter() - t_loop
     finally:
