@@ -125,3 +125,19 @@ def test_aircraft_table_problems_are_listed_together():
         assert key in text
     with pytest.raises(ScenarioError, match="right_segments: only for an aircraft"):
         scenario_from_dict({"segments": [{"surface": "snow"}], "right_segments": [{"surface": "snow"}]})
+
+
+@pytest.mark.slow  # two full rollouts (the run and its oracle): ~6 s of CPU, 25 s on the loaded CI machine
+def test_simulate_command_runs_an_aircraft_scenario(fmus, tmp_path, capsys):
+    import json
+
+    from optislip.cosim.cli import main
+
+    assert main(["simulate", "A320-D", "--controller", "smc", "--estimator", "rls", "--json",
+                 "--out", str(tmp_path)]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["stopped"] and m["aircraft"] == "A320" and m["estimator"] == "rls"
+    assert m["oracle_distance_m"] > 0 and m["gap_to_oracle"] == pytest.approx(
+        m["stop_distance_m"] / m["oracle_distance_m"] - 1)
+    assert sorted(p.suffix for p in tmp_path.iterdir()) == [".json", ".png"]
+    assert main(["simulate", "A320-D", "--controller", "none"]) != 0  # no open loop for an aircraft
