@@ -129,6 +129,9 @@ class GearState(NamedTuple):
     contact: tuple[float, float, float]
 
 
+_new_tuple = tuple.__new__  # a GearState without NamedTuple's Python-level __new__ (hot path)
+
+
 def _float_text(value: float) -> str:
     return repr(float(value))
 
@@ -350,8 +353,8 @@ class Airframe:
         for name, (fx, fy, fz, ws, gc, gx, gy, gz, _) in zip(self.gear_names, self._gear_nodes):
             fn = st * fx() - spct * fy() - cpct * fz()
             # compressed along body z (BOGEY): the point FGLGear's force acts at
-            out.append(GearState(name, ws() * FT, fn * LBF if fn > 0.0 else 0.0,
-                                 (gx * 0.0254, gy * 0.0254, (gz + 12.0 * gc()) * 0.0254)))
+            out.append(_new_tuple(GearState, (name, ws() * FT, fn * LBF if fn > 0.0 else 0.0,
+                                              (gx * 0.0254, gy * 0.0254, (gz + 12.0 * gc()) * 0.0254))))
         return out
 
     def step(self, forces: Sequence[float] = ()) -> list[GearState]:

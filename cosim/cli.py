@@ -280,10 +280,14 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     if args.dashboard and args.scheduler != "local":
         raise UsageError("--dashboard needs --scheduler local (a remote scheduler has its own dashboard)")
     timeout = {} if args.scheduler_timeout is None else {"connect_timeout": args.scheduler_timeout}
-    if args.scenarios == "aircraft":
+    from optislip.cosim.scenarios.aircraft import aircraft_scenario_names
+
+    names = args.scenarios.split(",")
+    if args.scenarios == "aircraft" or all(n in aircraft_scenario_names() for n in names):
         from optislip.cosim.aircraft_campaign import run_aircraft_campaign
 
-        run_aircraft_campaign(out_dir=Path(args.out), fmi_version=args.fmi, log=_console_log(args))
+        run_aircraft_campaign(None if args.scenarios == "aircraft" else names, out_dir=Path(args.out),
+                              fmi_version=args.fmi, log=_console_log(args))
         return 0
     run_campaign(
         args.scenarios,
@@ -389,7 +393,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("campaign", help="run the paper's experiments (Tables II and III)")
     p.add_argument("--scenarios", default="paper",
                    help="paper (the 15 built-ins), aircraft (the JSBSim landing rollouts, docs/aircraft.md), "
-                        "NAME,NAME,... of built-ins, or a folder of scenario TOML files (default paper)")
+                        "NAME,NAME,... of built-ins (all of the paper's or all aircraft ones), or a folder of "
+                        "scenario TOML files (default paper)")
     p.add_argument("--workers", type=_positive_int, default=1,
                    help="local worker processes (default 1; more than the CPU cores is capped, with a warning)")
     p.add_argument("--scheduler", type=_scheduler, default=None,
