@@ -53,7 +53,7 @@ def main() -> None:
     cfg = airframe_config(scenario)
     run_rollout(scenario, controller=args.controller, estimator=args.estimator, fmi_version=args.fmi,
                 max_time=0.01)  # builds / caches the FMUs outside the timing
-    coupled, bare, airframe, oracle = [], [], [], []
+    coupled, bare, airframe, oracle, python = [], [], [], [], []
     steps = 0
     for _ in range(args.repeat):  # interleaved, so that a change of machine load hits all three alike
         run = run_rollout(scenario, controller=args.controller, estimator=args.estimator, fmi_version=args.fmi)
@@ -63,15 +63,20 @@ def main() -> None:
         airframe.append(airframe_only(cfg, steps))
         oracle.append(run_rollout(scenario, controller=args.controller, estimator="oracle", fmi_version=args.fmi,
                                   max_time=steps * scenario.step).loop_s)
-    c, b, a, o = min(coupled), min(bare), min(airframe), min(oracle)
+        python.append(run_rollout(scenario, controller=args.controller, estimator=args.estimator,
+                                  fmi_version=args.fmi, backend="python").loop_s)
+    c, b, a, o, p = min(coupled), min(bare), min(airframe), min(oracle), min(python)
     print(f"{args.scenario}, {args.controller} + {args.estimator}, FMI {args.fmi}: {steps} steps of"
           f" {scenario.step * 1e3:g} ms ({steps * scenario.step:.2f} s simulated); best of {args.repeat};"
           f" {platform.python_implementation()} {platform.python_version()}, load average"
-          f" {os.getloadavg()[0]:.2f}")
-    print(f"  bare JSBSim         {b:8.3f} s  {b / steps * 1e6:7.2f} us/step  {steps * scenario.step / b:7.1f} x real time")
+          f" {os.getloadavg()[0]:.2f}; FMU calls in the C kernel ({run.metrics.get('backend', '?')})")
+    print(f"  bare JSBSim         {b:8.3f} s  {b / steps * 1e6:7.2f} us/step"
+          f"  {steps * scenario.step / b:7.1f} x real time")
     print(f"  Airframe.step       {a:8.3f} s  {a / steps * 1e6:7.2f} us/step  ratio {a / b:5.2f}")
     print(f"  coupled, oracle     {o:8.3f} s  {o / steps * 1e6:7.2f} us/step  ratio {o / b:5.2f} (wheels and"
           " controllers, no estimator FMU)")
+    print(f"  coupled, Python     {p:8.3f} s  {p / steps * 1e6:7.2f} us/step  ratio {p / b:5.2f} (FMU calls"
+          " from Python)")
     print(f"  coupled rollout     {c:8.3f} s  {c / steps * 1e6:7.2f} us/step  ratio {c / b:5.2f} (target <= 4)")
 
 

@@ -260,7 +260,8 @@ class Airframe:
         gr = fdm.get_ground_reactions()
         # gear unit index of each braked gear (units keep the file's contact order)
         root = ET.parse(self._dir / "aircraft" / AIRCRAFT[config.model].folder / AIRCRAFT[config.model].file).getroot()
-        contacts = [c.get("name", "") for c in root.find("ground_reactions").findall("contact")]  # type: ignore[union-attr]
+        ground = root.find("ground_reactions")
+        contacts = [c.get("name", "") for c in ground.findall("contact")] if ground is not None else []
         self.gear_index = [contacts.index(n) for n in self.gear_names]
         self.n_units = gr.get_num_gear_units()
         self._units = [gr.get_gear_unit(i) for i in range(self.n_units)]
@@ -277,7 +278,8 @@ class Airframe:
     def _start(self, pedal: float) -> None:
         cfg, fdm = self.config, self.fdm
         v0 = cfg.touchdown_speed / FT
-        ic = {"ic/h-agl-ft": 8.0, "ic/terrain-elevation-ft": 0.0, "ic/lat-geod-deg": RUNWAY_LATITUDE, "ic/long-gc-deg": 0.0,
+        ic = {"ic/h-agl-ft": 8.0, "ic/terrain-elevation-ft": 0.0, "ic/lat-geod-deg": RUNWAY_LATITUDE,
+              "ic/long-gc-deg": 0.0,
               "ic/psi-true-deg": cfg.heading, "ic/theta-deg": 0.0, "ic/phi-deg": 0.0,
               "ic/u-fps": v0, "ic/v-fps": 0.0, "ic/w-fps": 0.0}
         for k, v in ic.items():
@@ -320,7 +322,8 @@ class Airframe:
         self._gear_nodes = []
         for k, i in enumerate(self.gear_index):
             unit = self._units[i]
-            gx, gy = N(f"gear/unit[{i}]/x-position").get_double_value(), N(f"gear/unit[{i}]/y-position").get_double_value()
+            gx = N(f"gear/unit[{i}]/x-position").get_double_value()
+            gy = N(f"gear/unit[{i}]/y-position").get_double_value()
             gz = N(f"gear/unit[{i}]/z-position").get_double_value()
             setters: tuple = ()
             if self.brakes == "external":
@@ -336,6 +339,9 @@ class Airframe:
         self._get_theta, self._get_phi, self._get_psi = (n.get_double_value for n in self._att)
         self._get_r, self._set_steer, self._run = self._r.get_double_value, self._steer.set_double_value, fdm.run
         self._psi_ref = math.radians(cfg.heading)
+        self._external = self.brakes == "external"
+        self._k_psi, self._k_r = cfg.steer_gain, cfg.steer_rate_gain
+        self._steer_on = bool(cfg.steer_gain or cfg.steer_rate_gain)
         self.states = self._read()
 
     # ------------------------------------------------------------------------------------------------
@@ -350,11 +356,15 @@ class Airframe:
         th, ph = self._get_theta(), self._get_phi()
         st, spct, cpct = math.sin(th), math.sin(ph) * math.cos(th), math.cos(ph) * math.cos(th)
         out = []
+        raw = []
         for name, (fx, fy, fz, ws, gc, gx, gy, gz, _) in zip(self.gear_names, self._gear_nodes):
             fn = st * fx() - spct * fy() - cpct * fz()
-            # compressed along body z (BOGEY): the point FGLGear's force acts at
-            out.append(_new_tuple(GearState, (name, ws() * FT, fn * LBF if fn > 0.0 else 0.0,
-                                              (gx * 0.0254, gy * 0.0254, (gz + 12.0 * gc()) * 0.0254))))
+            v = ws()
+            z_in = gz + 12.0 * gc()  # compressed along body z (BOGEY): the point FGLGear's force acts at
+            raw.append((v, z_in))
+            out.append(_new_tuple(GearState, (name, v * FT, fn * LBF if fn > 0.0 else 0.0,
+                                              (gx * 0.0254, gy * 0.0254, z_in * 0.0254))))
+        self._raw = raw  # rolling speed (ft/s) and contact z (in) of the state the next step starts from
         return out
 
     def step(self, forces: Sequence[float] = ()) -> list[GearState]:
@@ -362,21 +372,20 @@ class Airframe:
         the runway against the contact point's rolling velocity at the compressed contact point; returns
         the braked gears' states after the step."""
         psi = self._get_psi()
-        if self.brakes == "external":
+        if self._external:
             if len(forces) != len(self._gear_nodes):
                 raise ValueError(f"step: expected {len(self._gear_nodes)} forces, got {len(forces)}")
             cs, ss = math.cos(psi), math.sin(psi)
-            for f, (_, _, _, ws, gc, _, _, gz, (set_x, set_y, set_mag, set_z)) in zip(forces, self._gear_nodes):
-                v = ws()
+            for f, (v, z_in), node in zip(forces, self._raw, self._gear_nodes):
+                set_x, set_y, set_mag, set_z = node[8]
                 sg = 1.0 if v > 0.0 else -1.0 if v < 0.0 else 0.0
                 set_x(-sg * cs)
                 set_y(-sg * ss)
                 set_mag(f / LBF)
-                set_z(gz + 12.0 * gc())
-        cfg = self.config
-        if cfg.steer_gain or cfg.steer_rate_gain:  # nose-wheel steering holds the runway heading
+                set_z(z_in)
+        if self._steer_on:  # nose-wheel steering holds the runway heading
             err = math.remainder(psi - self._psi_ref, 2.0 * math.pi)
-            cmd = -cfg.steer_gain * err - cfg.steer_rate_gain * self._get_r()
+            cmd = -self._k_psi * err - self._k_r * self._get_r()
             self._set_steer(-1.0 if cmd < -1.0 else 1.0 if cmd > 1.0 else cmd)
         self._run()
         self.states = self._read()

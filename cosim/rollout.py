@@ -138,15 +138,121 @@ def _segment_index(segments: Sequence[Any], i: int, t: float, x: float) -> int:
     return i
 
 
+class _NativeGears:
+    """The FMU calls of one step, every gear, as one call of the master's C kernel (``cosim.native``: the same
+    calls as the Python loop, so the same results; calls on different instances are independent, so their
+    order across gears does not matter). Bus: t, speed, distance, then per gear the wheel outputs W (7), the
+    controller inputs C (4) and output CO, the wheel inputs WI (3), the estimator inputs EI (4) and output EO;
+    the kernel records the bus at t_k (before the doSteps) into row k."""
+
+    W, C, CO, WI, EI, EO, PER = 0, 7, 11, 12, 15, 19, 20
+
+    def __init__(self, gears: list[tuple[_Instance, _Instance, _Instance | None]], mode: int, fixed: float,
+                 h: float, rows: int) -> None:
+        from optislip.cosim import native
+
+        dll = native.load_kernel()
+        self.n_bus = 3 + self.PER * len(gears)
+        self.bus = (ctypes.c_double * self.n_bus)()
+        self.rec = np.zeros((rows, self.n_bus))
+        self._keep: list[Any] = []
+        self.labels: list[str] = []
+
+        def vrs(inst: _Instance, names: Sequence[str]) -> int:
+            arr = (ctypes.c_uint32 * len(names))(*[inst.var(v).vr for v in names])
+            self._keep.append(arr)
+            return ctypes.addressof(arr)
+
+        def call(inst: _Instance, kind: str, names: Sequence[str], off: int) -> dict[str, Any]:
+            v3 = inst.version == 3
+            fname = {"get": "fmi3GetFloat64" if v3 else "fmi2GetReal",
+                     "set": "fmi3SetFloat64" if v3 else "fmi2SetReal"}[kind]
+            code = {("get", False): native.GET_REAL2, ("get", True): native.GET_REAL3,
+                    ("set", False): native.SET_REAL2, ("set", True): native.SET_REAL3}[(kind, v3)]
+            return {"code": code, "n": len(names), "off": off, "fn": native._fn_address(inst, fname),
+                    "handle": inst.handle, "vr": vrs(inst, names), "label": f"{inst.name} {fname}"}
+
+        def step(inst: _Instance) -> dict[str, Any]:
+            v3 = inst.version == 3
+            fname = "fmi3DoStep" if v3 else "fmi2DoStep"
+            return {"code": native.DOSTEP3 if v3 else native.DOSTEP2, "fn": native._fn_address(inst, fname),
+                    "handle": inst.handle, "label": f"{inst.name} {fname}"}
+
+        def copy(dst: int, src: int) -> dict[str, Any]:
+            return {"code": native.COPY, "off": dst, "src": src, "label": "copy"}
+
+        first: list[dict[str, Any]] = []
+        sets: list[dict[str, Any]] = []
+        steps: list[dict[str, Any]] = []
+        gets: list[dict[str, Any]] = []
+        self.base = []
+        for g, (w, c, e) in enumerate(gears):
+            b = 3 + self.PER * g
+            self.base.append(b)
+            W, C, CO, WI, EI, EO = (b + o for o in (self.W, self.C, self.CO, self.WI, self.EI, self.EO))
+            first.append(call(w, "get", _WHEEL_OUT, W))
+            sets.append(copy(C, W))  # slip
+            if mode == 0:
+                sets.append(copy(C + 1, EO))  # the estimator's output of the previous step
+            elif mode == 1:
+                sets.append(copy(C + 1, W + 6))  # the wheel's true optimal slip
+            else:
+                self.bus[C + 1] = fixed
+            sets += [call(c, "set", ("slip", "slip_ref", "v", "brake_request"), C),
+                     call(c, "get", ("brake_torque",), CO), copy(WI + 2, CO),
+                     call(w, "set", ("v_ground", "normal_force", "brake_torque_cmd"), WI)]
+            steps += [step(c), step(w)]
+            gets.append(call(w, "get", _WHEEL_OUT, W))
+            if e is not None:
+                first.append(call(e, "get", ("slip_opt_hat",), EO))
+                sets += [copy(EI + 1, W + 4), copy(EI + 2, W + 5),
+                         call(e, "set", ("v_meas", "omega_meas", "brake_torque", "normal_force"), EI)]
+                steps.append(step(e))
+                gets.append(call(e, "get", ("slip_opt_hat",), EO))
+        body = sets + [{"code": native.RECORD, "label": "record"}] + steps + gets
+        self.body, self.body_labels = self._pack(native.Op, body)
+        self.first, self.first_labels = self._pack(native.Op, first)
+        fn = ctypes.CFUNCTYPE(ctypes.c_int)(ctypes.cast(dll.optislip_run, ctypes.c_void_p).value)
+        fn.argtypes = None  # prototype-less: every argument below is a ctypes object of the exact C type
+        self.k = ctypes.c_int64(0)
+        self.fail_op = ctypes.c_int64(-1)
+        self.fail_status = ctypes.c_int(0)
+        common = (ctypes.c_int(0), ctypes.c_void_p(ctypes.addressof(self.bus)), ctypes.c_int64(self.n_bus),
+                  ctypes.c_double(h), ctypes.c_void_p(self.rec.ctypes.data), ctypes.c_int64(rows),
+                  ctypes.pointer(self.k), ctypes.c_int64(rows), ctypes.pointer(self.fail_op),
+                  ctypes.pointer(self.fail_status))
+        self.run_body = functools.partial(fn, self.body, ctypes.c_int64(len(body)), *common)
+        self.run_first = functools.partial(fn, self.first, ctypes.c_int64(len(first)), *common)
+
+    def _pack(self, op_type: Any, ops: list[dict[str, Any]]) -> tuple[Any, list[str]]:
+        arr = (op_type * max(1, len(ops)))()
+        for i, o in enumerate(ops):
+            for key, value in o.items():
+                if key != "label":
+                    setattr(arr[i], key, value)
+        self._keep.append(arr)
+        return arr, [o["label"] for o in ops]
+
+    def failure(self, code: int, labels: list[str], t: float) -> FMUCallError:
+        """The error of a kernel return code other than 0 (the failed call and its status)."""
+        what = labels[self.fail_op.value] if 0 <= self.fail_op.value < len(labels) else f"op {self.fail_op.value}"
+        return FMUCallError(f"{what} returned status {self.fail_status.value} at t = {t:.6g} s (native kernel"
+                            f" code {code})")
+
+
 def run_rollout(scenario: Any, *, controller: str = "pi", estimator: str | Path = "mlp", normal_force: bool = True,
                 fmi_version: int = 2, fmus: Mapping[str, Path] | None = None, cache_dir: Path | None = None,
                 controller_params: Mapping[str, float] | None = None, max_time: float | None = None,
-                log: Any = None) -> AircraftRun:
+                log: Any = None, backend: str = "auto") -> AircraftRun:
     """Run aircraft scenario ``scenario`` (with an ``[aircraft]`` table) to its stop speed (see the module
     docstring). ``controller``: pi, smc or stock (JSBSim's brakes); ``estimator``: mlp, rls, oracle, fixed
     or the path of an estimator FMU; ``normal_force``: connect the gear's normal force to the estimator;
-    ``max_time`` (s) ends the run early (tests). Raises FMUCallError on a failed FMU call."""
+    ``max_time`` (s) ends the run early (tests); ``backend``: ``native`` (the FMU calls of a step in the
+    master's C kernel), ``python`` (ctypes calls from Python; the same results) or ``auto`` (native when the
+    kernel builds). Raises FMUCallError on a failed FMU call."""
     t_start = time.perf_counter()
+    if backend not in ("auto", "native", "python"):
+        raise ValueError(f"backend must be auto, native or python, got {backend!r}")
     if controller not in CONTROLLER_CHOICES:
         raise ValueError(f"controller must be one of {', '.join(CONTROLLER_CHOICES)}, got {controller!r}")
     if fmi_version not in (2, 3):
@@ -274,8 +380,17 @@ def run_rollout(scenario: Any, *, controller: str = "pi", estimator: str | Path 
         fixed = FIXED_SLIP_TARGET
         k = 0
         stopped = False
-        t_loop = time.perf_counter()
-        while True:
+        if backend == "auto":
+            from optislip.cosim import native
+
+            backend = "native" if native.available() else "python"
+        if backend == "native":
+            ng = _NativeGears(gears, mode, fixed, h, kmax + 1)
+            data, stopped, t_loop = _native_loop(ng, af, switch, next_x, next_t, h, kmax, stop_speed, n_w,
+                                                 request_gain, torque_max, normal_force, has_est)
+        else:
+            t_loop = time.perf_counter()
+        while backend == "python":
             speed = get_speed() * 0.3048
             x = get_dist() - x0
             t = k * h
@@ -320,19 +435,83 @@ def run_rollout(scenario: Any, *, controller: str = "pi", estimator: str | Path 
                 break
             states = af_step(forces)
             k += 1
-        t_loop = time.perf_counter() - t_loop
+        if backend == "python":
+            t_loop = time.perf_counter() - t_loop
+            data = np.frombuffer(rec, dtype=np.float64).reshape(-1, ncol).copy()
     finally:
         for inst in insts:
             inst.free()
         af.close()
-    data = np.frombuffer(rec, dtype=np.float64).reshape(-1, ncol).copy()
     run = _to_run(data, af.gear_names, scenario, controller, est, fmi_version, normal_force, stopped)
     run.loop_s = t_loop
+    run.metrics["backend"] = backend
     run.wall_s = time.perf_counter() - t_start
     if not np.isfinite(data).all():
         bad = np.argwhere(~np.isfinite(data))[0]
         raise FMUCallError(f"a recorded signal is not finite at t = {data[bad[0], 0]:.6g} s (column {bad[1]})")
     return run
+
+
+def _native_loop(ng: _NativeGears, af: Airframe, switch: Any, next_x: float, next_t: float, h: float, kmax: int,
+                 stop_speed: float, n_w: int, request_gain: float, torque_max: float, normal_force: bool,
+                 has_est: bool) -> tuple[np.ndarray, bool, float]:
+    """The step loop of :func:`run_rollout` with the FMU calls in the C kernel: (record in the Python loop's
+    column layout, stopped, loop seconds)."""
+    bus = ng.bus
+    code = ng.run_first()
+    if code:
+        raise ng.failure(code, ng.first_labels, 0.0)
+    get_speed, get_dist, x0 = af._vg.get_double_value, af._dist.get_double_value, af._x0
+    af_step = af.step
+    kk = ng.k
+    run_body = ng.run_body
+    gears = [(b, b + ng.C + 2, b + ng.C + 3, b + ng.WI, b + ng.WI + 1, b + ng.EI, b + ng.EI + 3, b + ng.W + 2)
+             for b in ng.base]
+    forces = [0.0] * len(gears)
+    states = af.states
+    k = 0
+    stopped = False
+    t_loop = time.perf_counter()
+    while True:
+        speed = get_speed() * 0.3048
+        x = get_dist() - x0
+        t = k * h
+        if x >= next_x or t >= next_t:
+            next_x, next_t = switch(t, x)
+        bus[0] = t
+        bus[1] = speed
+        bus[2] = x
+        for g, (_, cv, creq, wv, wfz, ev, efz, _) in enumerate(gears):
+            _, vg, fn, _ = states[g]
+            fzw = fn / n_w
+            tb = request_gain * fzw
+            bus[cv] = vg
+            bus[creq] = tb if tb < torque_max else torque_max
+            bus[wv] = vg
+            bus[wfz] = fzw
+            if has_est:
+                bus[ev] = vg
+                bus[efz] = fzw if normal_force else 0.0
+        kk.value = k
+        code = run_body()
+        if code:
+            raise ng.failure(code, ng.body_labels, t)
+        if speed < stop_speed:
+            stopped = True
+            break
+        if k >= kmax:
+            break
+        for g, gear in enumerate(gears):
+            forces[g] = bus[gear[7]] * n_w
+        states = af_step(forces)
+        k += 1
+    t_loop = time.perf_counter() - t_loop
+    rec = ng.rec[:k + 1]
+    cols = [rec[:, 0], rec[:, 1], rec[:, 2]]
+    for b in ng.base:
+        cols += [rec[:, b + ng.WI], rec[:, b + ng.WI + 1], rec[:, b + ng.W], rec[:, b + ng.W + 1],
+                 rec[:, b + ng.C + 1], rec[:, b + ng.W + 6], rec[:, b + ng.W + 3], rec[:, b + ng.W + 2] * n_w]
+    return np.column_stack(cols), stopped, t_loop
 
 
 def _stock_rollout(scenario: Any, cfg: AirframeConfig, kmax: int, stop_speed: float, t_start: float) -> AircraftRun:

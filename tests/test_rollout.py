@@ -69,6 +69,16 @@ def test_fmi2_and_fmi3_give_the_same_rollout(fmus):
         assert np.array_equal(a.signals[k], b.signals[k]), k
 
 
+@pytest.mark.parametrize("estimator", ["mlp", "oracle", "fixed"])
+def test_the_c_kernel_and_the_python_loop_give_the_same_rollout(fmus, estimator):
+    """The FMU calls of a step in cosim.native's kernel, or from Python: bit for bit the same run."""
+    a = short("737-D-W-D", fmus, 1.0, controller="smc", estimator=estimator, backend="python")
+    b = short("737-D-W-D", fmus, 1.0, controller="smc", estimator=estimator, backend="native")
+    assert a.metrics["backend"] == "python" and b.metrics["backend"] == "native"
+    for k in a.signals:
+        assert np.array_equal(a.signals[k], b.signals[k]), k
+
+
 def test_split_runway_gives_each_gear_its_surface_and_holds_the_heading(fmus):
     run = short("A320-split", fmus, 3.0, controller="pi", estimator="oracle")
     s = run.signals
