@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import statistics
 import time
 
 from optislip.cosim.airframe import Airframe
@@ -78,6 +79,9 @@ def main() -> None:
     print(f"  coupled, Python     {p:8.3f} s  {p / steps * 1e6:7.2f} us/step  ratio {p / b:5.2f} (FMU calls"
           " from Python)")
     print(f"  coupled rollout     {c:8.3f} s  {c / steps * 1e6:7.2f} us/step  ratio {c / b:5.2f} (target <= 4)")
+    ratios = sorted(ci / bi for ci, bi in zip(coupled, bare))
+    print(f"  coupled / bare within each repetition (the load changes between them): median"
+          f" {statistics.median(ratios):.2f}, range {ratios[0]:.2f}-{ratios[-1]:.2f}")
 
 
 if __name__ == "__main__":

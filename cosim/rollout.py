@@ -15,8 +15,9 @@ Per braked gear k at each communication point t_j = j h (docs/aircraft.md):
    one step of delay, as an importer's master would give it);
 
 then JSBSim steps once with each gear's force = braked wheels x the wheel's ``fx_mean`` (the mean tyre force
-over the step just taken). The FMU calls are raw ctypes calls through prototype-less function pointers, as
-in the master's generated loop.
+over the step just taken). The FMU calls of a step are one call of the master's C kernel (``cosim.native``,
+``backend="native"``, the default when it builds), or raw ctypes calls from Python through prototype-less
+function pointers as in the master's generated loop (``backend="python"``); both give the same results.
 
 References: ``controller="stock"`` is JSBSim's own brakes at full pedal (no FMU); ``estimator="fixed"`` a
 fixed slip target of :data:`FIXED_SLIP_TARGET`.
