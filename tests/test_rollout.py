@@ -151,3 +151,21 @@ def test_simulate_command_runs_an_aircraft_scenario(fmus, tmp_path, capsys):
         m["stop_distance_m"] / m["oracle_distance_m"] - 1)
     assert sorted(p.suffix for p in tmp_path.iterdir()) == [".json", ".png"]
     assert main(["simulate", "A320-D", "--controller", "none"]) != 0  # no open loop for an aircraft
+
+
+@pytest.mark.slow  # five full rollouts
+def test_aircraft_campaign_writes_the_table_json_and_plots(fmus, tmp_path):
+    import json
+
+    from optislip.cosim.aircraft_campaign import VARIANTS, run_aircraft_campaign
+
+    rows = run_aircraft_campaign(["737-D"], out_dir=tmp_path, controllers=("pi",), log=None)
+    assert [r["variant"] for r in rows] == ["stock"] + [v[0] for v in VARIANTS]
+    oracle = next(r for r in rows if r["variant"] == "oracle")
+    assert oracle["gap_to_oracle"] == 0.0
+    for r in rows:
+        assert r["gap_to_oracle"] == pytest.approx(r["stop_distance_m"] / oracle["stop_distance_m"] - 1)
+    table = (tmp_path / "aircraft_table.md").read_text()
+    assert table.count("| 737-D |") == len(rows)
+    assert len(json.loads((tmp_path / "aircraft_metrics.json").read_text())) == len(rows)
+    assert sorted(p.name for p in (tmp_path / "aircraft").glob("*.png")) == ["737-D_pi_mlp.png", "737-D_pi_oracle.png"]
