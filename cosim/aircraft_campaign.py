@@ -64,9 +64,9 @@ def simulate_aircraft(spec: Any, *, controller: str = "pi", estimator: str = "ml
                       fmi_version=fmi_version, log=log)
     if oracle and controller != "stock" and estimator != "oracle":
         ref = run_rollout(scenario, controller=controller, estimator="oracle", fmi_version=fmi_version, log=log)
-        _add_gap(run.metrics, ref.metrics["stop_distance_m"])
+        _add_gap(run.metrics, ref.metrics["stopping_distance_m"])
     elif estimator == "oracle":
-        _add_gap(run.metrics, run.metrics["stop_distance_m"])
+        _add_gap(run.metrics, run.metrics["stopping_distance_m"])
     if out_dir is not None:
         write_run(run, Path(out_dir), estimator if normal_force else f"{estimator}-noFz")
     return run
@@ -74,7 +74,7 @@ def simulate_aircraft(spec: Any, *, controller: str = "pi", estimator: str = "ml
 
 def _add_gap(m: dict[str, Any], oracle_distance: float) -> None:
     m["oracle_distance_m"] = float(oracle_distance)
-    m["gap_to_oracle"] = m["stop_distance_m"] / oracle_distance - 1.0
+    m["gap_to_oracle"] = m["stopping_distance_m"] / oracle_distance - 1.0
 
 
 def write_run(run: AircraftRun, out_dir: Path, label: str) -> list[Path]:
@@ -135,7 +135,7 @@ def run_aircraft_campaign(names: Sequence[str] | None = None, *, out_dir: Path =
             for label, est, fz in VARIANTS:
                 runs[label] = run_rollout(scenario, controller=ctrl, estimator=est, normal_force=fz,
                                           fmi_version=fmi_version)
-            oracle_d = runs["oracle"].metrics["stop_distance_m"]
+            oracle_d = runs["oracle"].metrics["stopping_distance_m"]
             if "oracle_distance_m" not in stock_row:
                 _add_gap(stock_row, oracle_d)  # the stock brakes against the first controller's oracle
             for label, run in runs.items():
@@ -144,8 +144,8 @@ def run_aircraft_campaign(names: Sequence[str] | None = None, *, out_dir: Path =
                 if plots and label in ("mlp", "oracle"):
                     write_run(run, out_dir / "aircraft", label)
             if log:
-                log(f"{name} {ctrl}: " + ", ".join(f"{k} {r.metrics['stop_distance_m']:.1f} m" for k, r in runs.items())
-                    + f"; stock {stock.metrics['stop_distance_m']:.1f} m")
+                log(f"{name} {ctrl}: " + ", ".join(f"{k} {r.metrics['stopping_distance_m']:.1f} m" for k, r in runs.items())
+                    + f"; stock {stock.metrics['stopping_distance_m']:.1f} m")
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(out_dir / "aircraft_metrics.json") as tmp:
         Path(tmp).write_text(json.dumps(_json_safe(rows), indent=1, sort_keys=True) + "\n", encoding="utf-8")
@@ -160,9 +160,9 @@ def aircraft_table(rows: Sequence[dict[str, Any]]) -> str:
              " normal load L / R [kN] |", "|---|---|---|---:|---:|---:|---:|---|"]
     for r in rows:
         gap = r.get("gap_to_oracle")
-        rmse = [x for x in r["slip_opt_rmse"] if isinstance(x, float) and math.isfinite(x)]
+        rmse = [x for x in r["rmse_slip_opt"] if isinstance(x, float) and math.isfinite(x)]
         loads = " / ".join(f"{lo / 1e3:.0f}-{hi / 1e3:.0f}" for lo, hi in r["normal_load_range_n"])
-        lines.append(f"| {r['scenario']} | {r['controller']} | {r['variant']} | {r['stop_distance_m']:.1f} |"
-                     f" {r['stop_time_s']:.2f} | {'' if gap is None else f'{gap:+.2%}'} |"
+        lines.append(f"| {r['scenario']} | {r['controller']} | {r['variant']} | {r['stopping_distance_m']:.1f} |"
+                     f" {r['braking_time_s']:.2f} | {'' if gap is None else f'{gap:+.2%}'} |"
                      f" {(max(rmse) if rmse else float('nan')):.4f} | {loads} |")
     return "\n".join(lines) + "\n"

@@ -545,7 +545,8 @@ def _to_run(data: np.ndarray, gear_names: list[str], scenario: Any, controller: 
     metrics = rollout_metrics(data[:, 0], signals, len(gear_names), n_w)
     metrics.update({"scenario": scenario.name, "aircraft": scenario.aircraft.model, "controller": controller,
                     "estimator": estimator, "fmi_version": fmi_version, "normal_force_connected": bool(normal_force),
-                    "stopped": bool(stopped), "gears": list(gear_names)})
+                    "stopped": bool(stopped), "gears": list(gear_names), "v0": float(scenario.v0),
+                    "steps": int(len(data) - 1)})
     return AircraftRun(data[:, 0], signals, metrics, list(gear_names))
 
 
@@ -554,7 +555,7 @@ def rollout_metrics(t: np.ndarray, signals: Mapping[str, np.ndarray], n_gears: i
     """Stopping time and distance (at the last recorded point), RMSE of the set-point against the true optimal
     slip while the axle runs above ``min_speed`` (the estimators' own threshold), the normal-load range per gear
     (N, the gear's load = braked_wheels x the per-wheel signal)."""
-    out: dict[str, Any] = {"stop_time_s": float(t[-1]), "stop_distance_m": float(signals["distance"][-1])}
+    out: dict[str, Any] = {"braking_time_s": float(t[-1]), "stopping_distance_m": float(signals["distance"][-1])}
     rmse = []
     loads = []
     for g in range(n_gears):
@@ -563,6 +564,6 @@ def rollout_metrics(t: np.ndarray, signals: Mapping[str, np.ndarray], n_gears: i
         rmse.append(float(np.sqrt(np.mean((ref[sel] - true[sel]) ** 2))) if sel.any() else math.nan)
         fz = signals[f"normal_force[{g}]"] * braked_wheels
         loads.append([float(fz.min()), float(fz.max())])
-    out["slip_opt_rmse"] = rmse
+    out["rmse_slip_opt"] = rmse
     out["normal_load_range_n"] = loads
     return out

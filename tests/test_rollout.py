@@ -109,7 +109,7 @@ def test_fixed_target_and_stock_references(fmus):
     fixed = short("737-S", fmus, 2.0, controller="pi", estimator="fixed")
     assert np.all(fixed.signals["slip_ref[0]"] == 0.10)
     stock = run_rollout(load_scenario("737-D"), controller="stock", max_time=2.0)
-    assert math.isnan(stock.metrics["slip_opt_rmse"][0]) and stock.metrics["controller"] == "stock"
+    assert math.isnan(stock.metrics["rmse_slip_opt"][0]) and stock.metrics["controller"] == "stock"
     lo, hi = stock.metrics["normal_load_range_n"][0]
     assert 0 < lo < hi
 
@@ -148,7 +148,7 @@ def test_simulate_command_runs_an_aircraft_scenario(fmus, tmp_path, capsys):
     m = json.loads(capsys.readouterr().out)
     assert m["stopped"] and m["aircraft"] == "A320" and m["estimator"] == "rls"
     assert m["oracle_distance_m"] > 0 and m["gap_to_oracle"] == pytest.approx(
-        m["stop_distance_m"] / m["oracle_distance_m"] - 1)
+        m["stopping_distance_m"] / m["oracle_distance_m"] - 1)
     assert sorted(p.suffix for p in tmp_path.iterdir()) == [".json", ".png"]
     assert main(["simulate", "A320-D", "--controller", "none"]) != 0  # no open loop for an aircraft
 
@@ -164,7 +164,7 @@ def test_aircraft_campaign_writes_the_table_json_and_plots(fmus, tmp_path):
     oracle = next(r for r in rows if r["variant"] == "oracle")
     assert oracle["gap_to_oracle"] == 0.0
     for r in rows:
-        assert r["gap_to_oracle"] == pytest.approx(r["stop_distance_m"] / oracle["stop_distance_m"] - 1)
+        assert r["gap_to_oracle"] == pytest.approx(r["stopping_distance_m"] / oracle["stopping_distance_m"] - 1)
     table = (tmp_path / "aircraft_table.md").read_text()
     assert table.count("| 737-D |") == len(rows)
     assert len(json.loads((tmp_path / "aircraft_metrics.json").read_text())) == len(rows)
