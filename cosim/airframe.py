@@ -37,6 +37,9 @@ FT = 0.3048
 KG_PER_LB = 0.45359237
 #: Throttle with the reversers deployed (reverse thrust on): the engines spool up to part power.
 REVERSE_THROTTLE = 0.6
+#: Share of the engine's thrust the deployed reversers turn backwards (cascade reversers: about half);
+#: JSBSim's thruster scales its thrust by cos(reverser angle).
+REVERSE_EFFICIENCY = 0.5
 #: Latitude of the runway (deg): there JSBSim's gravity (WGS84, with the Earth's rotation) is the standard
 #: 9.80665 m/s2 of ``inertia/weight-lbs`` within 0.01 % (at the equator it is 0.27 % less).
 RUNWAY_LATITUDE = 45.0
@@ -304,7 +307,7 @@ class Airframe:
         fdm.run_ic()
         if cfg.reverse_thrust:
             for i in range(n_eng):
-                fdm[f"propulsion/engine[{i}]/reverser-angle-rad"] = math.pi
+                fdm[f"propulsion/engine[{i}]/reverser-angle-rad"] = math.acos(-REVERSE_EFFICIENCY)
                 fdm[f"fcs/throttle-cmd-norm[{i}]"] = REVERSE_THROTTLE
         if self.brakes == "stock":
             fdm["fcs/left-brake-cmd-norm"] = pedal

@@ -104,3 +104,13 @@ def test_a_constant_force_at_rest_does_not_push_the_aircraft_backwards():
             a.step([5e4, 5e4])
             speeds.append(a.speed)
         assert max(speeds[5000:]) < 0.02
+
+
+def test_reverse_thrust_decelerates():
+    speeds = []
+    for reverse in (False, True):
+        with af.Airframe(af.AirframeConfig(model="A320", touchdown_speed=60.0, reverse_thrust=reverse)) as a:
+            for _ in range(3000):
+                a.step([0.0, 0.0])
+            speeds.append(a.speed)
+    assert speeds[1] < speeds[0] - 1.0  # a few m/s in 3 s: about half the engines' part-power thrust backwards
