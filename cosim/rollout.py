@@ -243,11 +243,13 @@ class _NativeGears:
 
 def run_rollout(scenario: Any, *, controller: str = "pi", estimator: str | Path = "mlp", normal_force: bool = True,
                 fmi_version: int = 2, fmus: Mapping[str, Path] | None = None, cache_dir: Path | None = None,
-                controller_params: Mapping[str, float] | None = None, max_time: float | None = None,
+                controller_params: Mapping[str, float] | None = None,
+                estimator_params: Mapping[str, float] | None = None, max_time: float | None = None,
                 log: Any = None, backend: str = "auto") -> AircraftRun:
     """Run aircraft scenario ``scenario`` (with an ``[aircraft]`` table) to its stop speed (see the module
     docstring). ``controller``: pi, smc or stock (JSBSim's brakes); ``estimator``: mlp, rls, oracle, fixed
     or the path of an estimator FMU; ``normal_force``: connect the gear's normal force to the estimator;
+    ``controller_params`` / ``estimator_params``: start values over the defaults (gains, ``derivative_tau``);
     ``max_time`` (s) ends the run early (tests); ``backend``: ``native`` (the FMU calls of a step in the
     master's C kernel), ``python`` (ctypes calls from Python; the same results) or ``auto`` (native when the
     kernel builds). Raises FMUCallError on a failed FMU call."""
@@ -306,7 +308,7 @@ def run_rollout(scenario: Any, *, controller: str = "pi", estimator: str | Path 
             e = _Instance(f"estimator{k}", est_path, messages, log) if est_path is not None else None
             for inst, start in ((w, wheel_start), (c, ctrl_start),
                                 (e, {"mass": fz_static / G, "inertia": table.wheel_inertia,
-                                     "radius": table.wheel_radius, "g": G})):
+                                     "radius": table.wheel_radius, "g": G, **dict(estimator_params or {})})):
                 if inst is None:
                     continue
                 insts.append(inst)
