@@ -276,7 +276,9 @@ def run_rollout(scenario: Any, *, controller: str = "pi", estimator: str | Path 
     if controller == "stock":
         return _stock_rollout(scenario, cfg, kmax, stop_speed, t_start)
 
-    need = ["wheel", "slip_controller"]
+    wheel_model = registry.WHEELS[registry.DEFAULT_WHEEL].fmu_model
+    ctrl_model = registry.controller(controller).fmu_model
+    need = [wheel_model, ctrl_model]
     est_model = registry.estimator_fmus().get(est)
     if est_model:
         need.append(est_model)
@@ -303,8 +305,8 @@ def run_rollout(scenario: Any, *, controller: str = "pi", estimator: str | Path 
                            "seed": table.seed + k, "friction_model": family,
                            "v_ground": state.v_ground, "normal_force": state.normal_force / n_w}
             wheel_start.update({n: float(p) for n, p in zip(_FRICTION[family], seg.params)})
-            w = _Instance(f"wheel{k}", paths["wheel"], messages, log)
-            c = _Instance(f"controller{k}", paths["slip_controller"], messages, log)
+            w = _Instance(f"wheel{k}", paths[wheel_model], messages, log)
+            c = _Instance(f"controller{k}", paths[ctrl_model], messages, log)
             e = _Instance(f"estimator{k}", est_path, messages, log) if est_path is not None else None
             for inst, start in ((w, wheel_start), (c, ctrl_start),
                                 (e, {"mass": fz_static / G, "inertia": table.wheel_inertia,
