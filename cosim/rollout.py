@@ -39,7 +39,7 @@ import numpy as np
 from optislip.common import components as registry
 from optislip.common.friction import get_surface
 from optislip.cosim.airframe import Airframe, AirframeConfig
-from optislip.cosim.master import FMUCallError, _Instance
+from optislip.cosim.master import FMUCallError, RunNotStoppedError, _Instance
 
 __all__ = ["FIXED_SLIP_TARGET", "AircraftRun", "run_rollout", "rollout_metrics", "airframe_config",
            "static_wheel_load", "GEAR_SIGNALS"]
@@ -454,6 +454,10 @@ def run_rollout(scenario: Any, *, controller: str = "pi", estimator: str | Path 
     if not np.isfinite(data).all():
         bad = np.argwhere(~np.isfinite(data))[0]
         raise FMUCallError(f"a recorded signal is not finite at t = {data[bad[0], 0]:.6g} s (column {bad[1]})")
+    if not stopped and max_time is None:
+        raise RunNotStoppedError(f"scenario {scenario.name!r} ({controller}, {est}): the aircraft was still at"
+                                 f" {run.signals['speed'][-1]:.2f} m/s > stop_speed {stop_speed:g} m/s at t_max ="
+                                 f" {scenario.t_max:g} s; raise t_max", None)
     return run
 
 

@@ -169,3 +169,13 @@ def test_aircraft_campaign_writes_the_table_json_and_plots(fmus, tmp_path):
     assert table.count("| 737-D |") == len(rows)
     assert len(json.loads((tmp_path / "aircraft_metrics.json").read_text())) == len(rows)
     assert sorted(p.name for p in (tmp_path / "aircraft").glob("*.png")) == ["737-D_pi_mlp.png", "737-D_pi_oracle.png"]
+
+
+def test_a_rollout_that_does_not_stop_by_t_max_is_an_error(fmus):
+    from optislip.cosim.master import RunNotStoppedError
+
+    data = {"name": "short", "t_max": 1.0, "aircraft": {"model": "737"}, "segments": [{"surface": "snow"}]}
+    with pytest.raises(RunNotStoppedError, match="t_max"):
+        run_rollout(scenario_from_dict(data), controller="pi", estimator="oracle", fmus=fmus[2])
+    with pytest.raises(ScenarioError, match="step: an aircraft rollout"):
+        scenario_from_dict(dict(data, step=0.05))

@@ -405,6 +405,9 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<dict>", default_
                                 f" out, got {_show(top['v0'])}")
             else:
                 aircraft = replace(aircraft, touchdown_speed=top["v0"])
+            if not 1e-4 <= top.get("step", 1e-3) <= 0.02:
+                problems.append(f"step: an aircraft rollout needs 1e-4 <= step <= 0.02 s (JSBSim's gear), got"
+                                f" {_show(top['step'])}")
     if "right_segments" in data:
         raw_right = data["right_segments"]
         if "aircraft" not in data:
