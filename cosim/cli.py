@@ -286,6 +286,11 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     if args.scenarios == "aircraft" or all(n in aircraft_scenario_names() for n in names):
         from optislip.cosim.aircraft_campaign import run_aircraft_campaign
 
+        given = [o for o, v in (("--coupling", args.coupling), ("--scheduler", args.scheduler),
+                                ("--dashboard", args.dashboard or None)) if v is not None]
+        if given:  # one fixed loop steps every FMU of a rollout (the estimate reaches the controller a step late)
+            raise UsageError(f"{', '.join(given)}: not for aircraft rollouts (one fixed-step loop per rollout, "
+                             "docs/aircraft.md); run them without")
         run_aircraft_campaign(None if args.scenarios == "aircraft" else names, out_dir=Path(args.out),
                               fmi_version=args.fmi, log=_console_log(args))
         return 0
@@ -297,7 +302,7 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
         fmi_version=args.fmi,
         log=_console_log(args),
         dashboard=args.dashboard,
-        coupling=args.coupling,
+        coupling=args.coupling or "gauss-seidel",
         **timeout,
     )
     return 0
@@ -407,9 +412,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --scheduler local: open the Dask dashboard on 127.0.0.1 (no authentication)")
     p.add_argument("--out", default="results", help="output folder (default results/)")
     p.add_argument("--fmi", type=_fmi_version, default=2, metavar="{2,3}", help=f"FMI version of the FMUs: {FMI_HELP} (default 2)")
-    p.add_argument("--coupling", choices=["gauss-seidel", "jacobi"], default="gauss-seidel",
+    p.add_argument("--coupling", choices=["gauss-seidel", "jacobi"], default=None,
                    help="master coupling scheme: gauss-seidel, or jacobi (every input one step late, as libcosim and "
-                        "most third-party masters) (default gauss-seidel)")
+                        "most third-party masters) (default gauss-seidel; not for aircraft rollouts)")
     p.set_defaults(func=_cmd_campaign)
 
     p = add("ssp", help="write an SSP 1.0 package of the closed-loop system")

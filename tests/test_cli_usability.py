@@ -147,3 +147,12 @@ def test_readme_command_table_lists_every_option():
                 assert action.option_strings[0] in rows[name], (name, action.option_strings)
             else:
                 assert action.dest.upper() in rows[name], (name, action.dest)
+
+
+@pytest.mark.parametrize("extra", [["--coupling", "jacobi"], ["--coupling", "gauss-seidel"], ["--scheduler", "local"]])
+def test_aircraft_campaign_refuses_options_it_cannot_honour(tmp_path, extra):
+    """A rollout is one fixed-step loop: a coupling scheme or a Dask scheduler given for it is refused, not ignored."""
+    r = optislip("campaign", "--scenarios", "737-D", "--out", str(tmp_path / "o"), *extra, cwd=tmp_path)
+    assert r.returncode == 2
+    assert f"{extra[0]}: not for aircraft rollouts" in r.stderr
+    assert not (tmp_path / "o").exists()

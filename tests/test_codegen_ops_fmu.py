@@ -16,13 +16,12 @@ import pytest
 from optislip.cosim import export
 from optislip.estimator import codegen
 from test_codegen import ort_run
-from test_slip_estimator_fmu import FmuDriver, signals_for_pairs, unzip
+from test_slip_estimator_fmu import WIDE, FmuDriver, signals_for_pairs, unzip
 
 pytestmark = [pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler"),
               pytest.mark.slow]  # six FMU builds
 
 P = 30
-WIDE = {"slip_opt_min": 0.0, "slip_opt_max": 1.0}  # no clamping: parity sees the raw network output
 
 
 def _modules() -> dict:

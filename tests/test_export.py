@@ -16,13 +16,12 @@ from optislip.cosim import export
 from optislip.estimator import codegen
 
 from test_codegen import _conv_model, _lstm_model, ort_run, torch_mlp  # noqa: E402
-from test_slip_estimator_fmu import (ENVELOPE, FmuDriver, random_paper_mlp, signals_for_pairs,  # noqa: E402
+from test_slip_estimator_fmu import (ENVELOPE, WIDE, FmuDriver, random_paper_mlp, signals_for_pairs,  # noqa: E402
                                      unzip)
 
 pytestmark = [pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler"),
               pytest.mark.slow]  # > 10 s (pytest --durations)
 
-WIDE = {"slip_opt_min": 0.0, "slip_opt_max": 1.0}
 
 
 @pytest.fixture(scope="module")
