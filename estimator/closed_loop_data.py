@@ -336,7 +336,7 @@ class BatchEstimator:
 
     def __init__(self, model_path: str | Path, B: int, vehicle: Vehicle, step: float, *,
                  min_speed: float | None = None, default_min_speed: float = 3.0, fallback: float = 0.1,
-                 lo: float = 0.02, hi: float = 0.4):
+                 lo: float = 0.02, hi: float = 0.4, fmu: dict[str, float] | None = None):
         from .onnx_model import OnnxSlipModel
 
         self.model = OnnxSlipModel(model_path)
@@ -348,8 +348,10 @@ class BatchEstimator:
         self.min_speed, self.fallback, self.lo, self.hi = min_speed, fallback, lo, hi
         # hold and low-pass as the FMU would with the model's own declared start values (a model that declares
         # none ran without them when its stage was trained: its windows stay the recorded ones)
-        self.hold = float(self.model.start_values.get("hold_slip_spread", 0.0))
-        self.tau = float(self.model.start_values.get("output_tau", 0.0))
+        # ``fmu``: start values to run the policy with instead (the FMU defaults it will be deployed with)
+        own = {**self.model.start_values, **(fmu or {})}
+        self.hold = float(own.get("hold_slip_spread", 0.0))
+        self.tau = float(own.get("output_tau", 0.0))
         self.lam64 = np.zeros((B, self.P))     # the window's slips in double precision (the FMU's spread test)
         self.have_hat = np.zeros(B, bool)
         meta = Path(model_path).with_suffix(".json")
@@ -466,6 +468,7 @@ def _segment_index(rw: Runway, t: float, x: float, idx: int) -> int:
 
 def simulate_runs(rng: np.random.Generator, cfg: ClosedLoopConfig, controller: str, n: int,
                   vehicle: Vehicle, *, policy: str | Path | None = None, policy_share: float = 0.0,
+                  policy_fmu: dict[str, float] | None = None,
                   policy_rng: np.random.Generator | None = None) -> dict[str, Any]:
     """Simulate ``n`` random runs with one controller and vehicle; returns the batch output of
     :func:`simulate_batch` plus ``v_meas``, ``omega_meas`` (noisy), ``segment`` (T, B) and the runways.
@@ -550,7 +553,7 @@ def simulate_runs(rng: np.random.Generator, cfg: ClosedLoopConfig, controller: s
         pw = prng.standard_normal((T_alloc, n))
         psv = prng.uniform(*cfg.speed_noise_std, n) * (prng.random(n) < cfg.noise_share)
         psw = prng.uniform(*cfg.wheel_speed_noise_std, n) * (prng.random(n) < cfg.noise_share)
-        est = BatchEstimator(policy, n, vehicle, cfg.step, default_min_speed=cfg.min_speed,
+        est = BatchEstimator(policy, n, vehicle, cfg.step, default_min_speed=cfg.min_speed, fmu=policy_fmu,
                              fallback=cfg.fallback_slip_opt)
         mirror = ControllerMirror(controller, np.broadcast_to(tb, (n,)), cfg.step)
         pst = {"k": 0, "tw": np.zeros(n), "log": [], "hat_prev": np.full(n, cfg.fallback_slip_opt)}
@@ -692,7 +695,7 @@ def random_vehicle(rng: np.random.Generator, cfg: ClosedLoopConfig) -> Vehicle:
 
 def build_closed_loop_windows(cfg: ClosedLoopConfig = ClosedLoopConfig(), *,
                               log: Callable[[str], None] | None = None, policy: str | Path | None = None,
-                              policy_share: float = 0.0) -> WindowSet:
+                              policy_share: float = 0.0, policy_fmu: dict[str, float] | None = None) -> WindowSet:
     """All windows of ``cfg.runs`` random runs (batches of ``cfg.batch``), deterministic for ``cfg.seed``
     (and the policy model). ``curve`` of each window is its run index. ``policy``/``policy_share``: see
     :func:`simulate_runs`."""
@@ -711,6 +714,7 @@ def build_closed_loop_windows(cfg: ClosedLoopConfig = ClosedLoopConfig(), *,
         controller = names[int(rng.choice(3, p=np.asarray(cfg.controller_shares)))]
         vehicle = random_vehicle(rng, cfg)
         out = simulate_runs(rng, cfg, controller, n, vehicle, policy=policy, policy_share=policy_share,
+                            policy_fmu=policy_fmu,
                             policy_rng=np.random.default_rng([cfg.seed, i, 7919]))
         ws = windows_from_runs(out, cfg, vehicle, rng, curve_offset=done)
         parts.append(ws)

@@ -52,11 +52,14 @@ def window_cache_dir() -> Path:
 
 def cached_closed_loop_windows(cfg: ClosedLoopConfig, log: Callable[[str], None] | None = None, *,
                                policy: str | Path | None = None, policy_share: float = 0.0,
+                               policy_fmu: dict[str, float] | None = None,
                                cache_dir: str | Path | None = None) -> WindowSet:
     """:func:`build_closed_loop_windows`, cached under ``cache_dir`` (None: :func:`window_cache_dir`) by a
     hash of the config, the policy model and ``GENERATOR_VERSION`` (bump it whenever the generator's output
     changes)."""
     pol = "" if policy is None else sha256_file(policy) + f"/{policy_share}"
+    if policy is not None and policy_fmu:   # the policy's FMU parameters in the loop (absent: its own)
+        pol += "/" + json.dumps(policy_fmu, sort_keys=True)
     fields_ = asdict(cfg)
     defaults = asdict(ClosedLoopConfig())
     for name in LATER_FIELDS:   # added later: at their defaults they keep the keys of earlier caches
@@ -71,7 +74,7 @@ def cached_closed_loop_windows(cfg: ClosedLoopConfig, log: Callable[[str], None]
             if log:
                 log(f"closed-loop windows from cache {path}")
             return WindowSet(z["x"], z["y"], z["curve"])
-    ws = build_closed_loop_windows(cfg, log=log, policy=policy, policy_share=policy_share)
+    ws = build_closed_loop_windows(cfg, log=log, policy=policy, policy_share=policy_share, policy_fmu=policy_fmu)
     root.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=root, suffix=".npz")
     os.close(fd)
@@ -91,6 +94,7 @@ def on_policy_window_set(cfg: dict[str, Any], i: int, policy: str | Path, log: C
     tm = (tm[i] if isinstance(tm, list) else tm) if tm is not None else cfg["closed_loop"].t_max
     ws = cached_closed_loop_windows(replace(cfg["closed_loop"], seed=dg["seed"] + i, runs=dg["runs"],
                                             t_max=float(tm)),
-                                    log, policy=policy, policy_share=dg["share"], cache_dir=cache_dir)
+                                    log, policy=policy, policy_share=dg["share"], cache_dir=cache_dir,
+                                    policy_fmu=dg.get("policy_fmu"))
     log(f"on-policy windows (policy {policy}): {len(ws)}")
     return ws

@@ -15,7 +15,9 @@ default.toml`` (tables below) and writes the ONNX model and its metadata JSON:
   loss (squared error times ``undershoot_weight`` where the estimate is below the label), the weight of the
   closed-loop windows against the paper windows, seed, threads; ``init``: a trained model to start from (its
   weights and normalisation; from a plain MLP, a slope front-end's own weights start at zero);
-* ``[dagger]``: on-policy windows, one set per policy model (:mod:`estimator.data_sources`);
+* ``[dagger]``: on-policy windows, one set per policy model (:mod:`estimator.data_sources`); ``policy_fmu``:
+  estimator-FMU parameters the policies run with in the loop (``output_tau``, ``hold_slip_spread``; absent: each
+  policy's own declared ones, as the recorded stages were made);
 * ``[fmu]``: start values of estimator-FMU parameters the model declares (ONNX metadata properties).
 
 The data come from :mod:`estimator.data_sources`, the epochs from the one training loop
@@ -56,7 +58,8 @@ _TRAIN_KEYS = {"seed": int, "optimizer": str, "lr": float, "epochs": int, "batch
                "undershoot_weight": float, "closed_loop_weight": float, "weight_decay": float, "threads": int,
                "validation_seed": int, "validation_runs": int, "init": str}
 _TOP_KEYS = {"paper", "closed_loop", "model", "training", "dagger", "fmu"}
-_DAGGER_KEYS = ("policy", "runs", "share", "seed", "t_max")
+_DAGGER_KEYS = ("policy", "runs", "share", "seed", "t_max", "policy_fmu")
+POLICY_FMU_KEYS = ("output_tau", "hold_slip_spread")   # estimator-FMU parameters a policy can be run with
 
 
 def _path_beside(config: Path) -> Callable[[str], str]:
@@ -165,6 +168,12 @@ def improved_config_from_raw(raw: dict[str, Any], source: str, model_path: Calla
                 problems.append(f"dagger.{k}: unknown key (known: {', '.join(_DAGGER_KEYS)})")
         if not (isinstance(dagger["runs"], int) and dagger["runs"] >= 1):
             problems.append(f"dagger.runs = {dagger['runs']!r}: expected an integer >= 1")
+        pf = dagger.get("policy_fmu")
+        if pf is not None and not (isinstance(pf, dict) and all(
+                k in POLICY_FMU_KEYS and isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                and v >= 0 for k, v in pf.items())):
+            problems.append(f"dagger.policy_fmu = {pf!r}: expected a table of {', '.join(POLICY_FMU_KEYS)} = a number "
+                            ">= 0 (the estimator-FMU parameters the policies run with in the loop)")
         if not (isinstance(dagger["share"], (int, float)) and 0 < dagger["share"] <= 1):
             problems.append(f"dagger.share = {dagger['share']!r}: expected a share in (0, 1]")
         pol = dagger["policy"]

@@ -110,3 +110,26 @@ def test_foreign_config_errors_are_named():
         ClosedLoopConfig.from_dict({"delay_share": 1.5})
     with pytest.raises(ValueError, match="actuator_tau"):
         ClosedLoopConfig.from_dict({"actuator_tau": [0.05, 0.01]})
+
+
+def test_policies_run_with_the_given_fmu_parameters(tmp_path):
+    """``dagger.policy_fmu``: the in-loop estimator runs with those start values (here the FMU's low-pass), which
+    changes its set-points; without it a policy runs with its own declared ones (none: raw network output)."""
+    from optislip.estimator.closed_loop_data import BatchEstimator
+    from optislip.estimator.improved import improved_config_from_raw
+    from optislip.models import DEFAULT_MODEL
+
+    cfg = replace(SMALL, window=50, min_window_pairs=10, runs=4, batch=4, t_max=0.3, dense_span=80, noise_share=1.0,
+                  wheel_speed_noise_std=(0.02, 0.05))
+    veh = Vehicle()
+    runs = {}
+    for name, pf in (("own", None), ("lowpass", {"output_tau": 0.005})):
+        runs[name] = simulate_runs(np.random.default_rng(3), cfg, "pi", 4, veh, policy=DEFAULT_MODEL, policy_share=1.0,
+                                   policy_rng=np.random.default_rng(1), policy_fmu=pf)
+    a, b = runs["own"]["slip_ref"], runs["lowpass"]["slip_ref"]
+    assert not np.allclose(a, b)
+    assert np.std(np.diff(b[100:], axis=0)) < np.std(np.diff(a[100:], axis=0))
+    assert BatchEstimator(DEFAULT_MODEL, 1, veh, 1e-3, fmu={"output_tau": 0.005}).tau == 0.005
+    assert BatchEstimator(DEFAULT_MODEL, 1, veh, 1e-3).tau == 0.0
+    with pytest.raises(ValueError, match=r"dagger\.policy_fmu = \{'mass': 1\.0\}: expected a table of output_tau"):
+        improved_config_from_raw({"dagger": {"policy": [str(DEFAULT_MODEL)], "policy_fmu": {"mass": 1.0}}}, "x")
