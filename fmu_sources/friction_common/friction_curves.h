@@ -78,11 +78,17 @@ static inline const char *friction_table_set_build(const FrictionTableSet *ts, i
     return friction_table_problem(t, k, ts->points[k - 1], ts->slip[k - 1], ts->mu[k - 1], msg, size);
 }
 
-/* Every given table is valid, and model 2 has one: NULL, or the first problem in msg (for initialization; a
- * table is checked even when the model runs a formula: it is what the importer asked for). */
-static inline const char *friction_tables_problem(const FrictionTableSet *ts, int model, char *msg, size_t size) {
+/* The friction parameters of a plant at initialization: the model number is 0..2, every given table is valid
+ * (checked even when the model runs a formula: it is what the importer asked for) and model 2 has one: NULL, or
+ * the first problem in msg. */
+static inline const char *friction_parameters_problem(const FrictionTableSet *ts, int model, char *msg, size_t size) {
     FrictionTable t;
     int k, given = 0;
+    if (model < 0 || model > 2) {
+        snprintf(msg, size, "parameter friction_model = %d: expected 0 (Burckhardt), 1 (Magic Formula) or 2 "
+                 "(tabulated)", model);
+        return msg;
+    }
     for (k = 1; k <= FRICTION_TABLES; k++) {
         if (ts->points[k - 1] == 0) continue;
         given++;

@@ -54,15 +54,10 @@ ModelStatus model_initialize(ModelInstance *inst) {
                         v->inertia, v->radius, v->min_speed);
         return MODEL_ERROR;
     }
-    if (v->friction_model < 0 || v->friction_model > 2) {
-        model_log_error(inst, "wheel: parameter friction_model = %d: expected 0 (Burckhardt), 1 (Magic Formula) or 2 "
-                        "(tabulated)", (int)v->friction_model);
-        return MODEL_ERROR;
-    }
     {
         const FrictionTableSet ts = FRICTION_TABLE_SET(v);
         char problem[512];
-        if (friction_tables_problem(&ts, v->friction_model, problem, sizeof problem)) {
+        if (friction_parameters_problem(&ts, (int)v->friction_model, problem, sizeof problem)) {
             model_log_error(inst, "wheel: %s", problem);
             return MODEL_ERROR;
         }
@@ -168,7 +163,8 @@ const char *model_state_problem(const Variables *v, const ModelState *s) {
     /* no index or size in the state; a restored curve with mu < 0 (or a broken table) could be integrated without
      * a recalculation, and a negative torque or wheel speed would leave the documented ranges */
     if (v->friction_model < 0 || v->friction_model > 2) return "friction_model outside 0..2";
-    if (friction_tables_problem(&ts, v->friction_model, problem, sizeof problem)) return "a friction table is invalid";
+    if (friction_parameters_problem(&ts, (int)v->friction_model, problem, sizeof problem))
+        return "a friction table is invalid";
     if (current_friction(v, &f, problem, sizeof problem)) return "table_index names no given table";
     if (f.model != 2 && friction_negative_problem(f.model, f.p, problem, sizeof problem)) {
         return "friction inputs give mu < 0 on 0 <= slip <= 1";
