@@ -134,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
         s.setupExperiment(startTime=0.0)
         s.enterInitializationMode()
         s.setReal([vr["sample_period"]], [sample_period])
+        if "hold_slip_spread" in vr:   # constant inputs make a static window: the network would not be run
+            s.setReal([vr["hold_slip_spread"]], [0.0])
         s.exitInitializationMode()
         s.setReal([vr["v_meas"], vr["omega_meas"], vr["brake_torque"]], [50.0, 50.0 * 0.9 / 0.3, 3000.0])
         return s
@@ -141,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     h = 1e-3
     candidates: dict[str, tuple] = {}  # name -> (function of the call index, calls per round)
     slaves = []
-    for name, period in (("sample", h), ("idle", 1e6)):
+    for name, period in (("sample", h), ("idle", 10.0)):   # the longest sample_period (model.toml)
         s = instance(period)
         slaves.append(s)
         f = s.dll.fmi2DoStep
