@@ -197,7 +197,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     _toml_file(args.config, "--config")
     _out_file(args.out)
-    train(config=args.config, recipe=args.recipe, out=args.out, work=args.work, log=lambda s: print(s, flush=True))
+    train(config=args.config, recipe=args.recipe, out=args.out, work=args.work, log=lambda s: print(s, flush=True),
+          domain=args.domain)
     return 0
 
 
@@ -331,6 +332,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None,
                    help="output ONNX path (a config: default models/paper_mlp.onnx, or "
                         "models/candidates/improved.onnx for an improved config; a recipe: a copy of its result)")
+    p.add_argument("--domain", default=None,
+                   help="a domain file (docs/domain.md) the recipe trains on: 'finetune' fine-tunes the shipped "
+                        "model on it, 'default' trains from scratch on it; a report (shipped vs trained, on the "
+                        "domain's held-out curves and scenarios) is written beside the model")
     p.set_defaults(func=_cmd_train)
 
     p = add("evaluate", help="Table I: RMSE of a model on the dataset splits")

@@ -23,6 +23,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
@@ -77,6 +78,26 @@ def _sha256(path: Path) -> str:
 
 
 # ------------------------------------------------------------------------------------------- metadata
+
+
+#: Most characters of a domain summary carried into the FMU (manifest, documentation, annotation).
+DOMAIN_SUMMARY_MAX = 2000
+
+
+def domain_provenance(props: Mapping[str, str], onnx_path: Path) -> dict[str, str] | None:
+    """The training domain a model declares (metadata props ``domain_sha256``, ``domain_summary``; written by
+    ``estimator.improved`` for ``optislip train --domain``), or None. The SHA-256 must be 64 lower-case hex
+    digits (ValueError otherwise); the summary is untrusted text: capped here, escaped by each target."""
+    sha = props.get("domain_sha256")
+    if sha is None:
+        if "domain_summary" in props:
+            raise ValueError(f"ONNX model {escape.safe_label(onnx_path.name)!r} declares domain_summary without "
+                             "domain_sha256")
+        return None
+    if not re.fullmatch(r"[0-9a-f]{64}", sha):
+        raise ValueError(f"ONNX model {escape.safe_label(onnx_path.name)!r} declares domain_sha256 = "
+                         f"{escape.safe_label(sha, 72)!r}: expected 64 lower-case hexadecimal digits")
+    return {"sha256": sha, "summary": str(props.get("domain_summary", ""))[:DOMAIN_SUMMARY_MAX]}
 
 
 def read_estimator_metadata(onnx_path: str | os.PathLike, metadata_path: str | os.PathLike | None = None,
@@ -278,7 +299,11 @@ def _documentation(identifier: str, fmi_version: int, manifest: dict, model: Any
                       ("RMSE (from the training run)", json.dumps(ts.get("rmse")))]
     else:
         prov_rows.append(("training", "no metadata JSON was found beside the ONNX file"))
-    prov = "\n".join(f"<tr><th>{esc(k)}</th><td><code>{esc(str(v))}</code></td></tr>" for k, v in prov_rows)
+    if manifest.get("training_domain"):
+        prov_rows += [("training domain file SHA-256", manifest["training_domain"]["sha256"]),
+                      ("training domain", manifest["training_domain"]["summary"])]
+    prov = "\n".join(f"<tr><th>{esc(k)}</th><td><code>{esc(str(v), DOMAIN_SUMMARY_MAX)}</code></td></tr>"
+                      for k, v in prov_rows)
     P = manifest["window_pairs"]
     Pmin = manifest.get("min_window_pairs", P)
     env_rows = manifest.get("training_envelope") or []
@@ -462,6 +487,7 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
     props = {p.key: p.value for p in proto.metadata_props}  # "window", "layout", ...
     window, envelope, min_pairs = _window_and_envelope(program, meta, onnx_path, props)
     start_values = declared_start_values(props, onnx_path)
+    domain = domain_provenance(props, onnx_path)
     network_h = codegen.emit_c(program, prefix="network")
     _log(log, f"export: {'; '.join(program.summary())}; P = {window}, {program.c_type}, "
               f"{program.n_parameters} parameters, envelope {'from metadata' if envelope else 'physical only'}")
@@ -493,6 +519,7 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
                     "parameters": program.n_parameters, "opset": program.opset,
                     "producer": escape.safe_label(program.producer), "generator": "optislip estimator.codegen"},
         "optislip_version": optislip_version(),
+        "training_domain": domain,
     }
     manifest["training_envelope"] = training_envelope_rows(meta)
     docs = {"index.html": _documentation(identifier, fmi_version, manifest, model, program)}
@@ -504,10 +531,12 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
     annotation = (f'<Estimator onnxSha256={attr(sha)} windowPairs="{int(window)}" minWindowPairs="{int(min_pairs)}" '
                   f'inputWidth="{int(program.n_inputs)}" layout="lambda_1,mu_1,...,lambda_P,mu_P oldest first" '
                   f'precision={attr(program.c_type)} manifest="resources/{MANIFEST_NAME}" '
-                  f'optislipVersion={attr(optislip_version())}/>')
+                  f'optislipVersion={attr(optislip_version())}'
+                  + (f' domainSha256={attr(domain["sha256"])} domainSummary={attr(domain["summary"])}' if domain else "")
+                  + '/>')
     description = f"{model.description}. ONNX model {source_name}, SHA-256 {sha}, P = {window}" + (
         f", estimates from {min_pairs} pairs on (partial windows padded with their oldest pair)." if min_pairs < window
-        else ".")
+        else ".") + (f" Trained on the domain file with SHA-256 {domain['sha256']}." if domain else "")
     path = build.build_fmu(model_dir, out_path, fmi_version, identifier=identifier,
                            generated_sources={"network.h": network_h, "estimator_config.h": config_h},
                            resources=resources, documentation=docs, annotations={"optislip": annotation},

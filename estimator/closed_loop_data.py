@@ -260,11 +260,15 @@ class Runway:
         self.lam_star = np.array([float(c.peak()[0]) for c in self.curves])
 
 
-def random_runway(rng: np.random.Generator, cfg: ClosedLoopConfig) -> Runway:
-    """1..max_segments segments of one friction family with random time or distance ends."""
+def random_runway(rng: np.random.Generator, cfg: ClosedLoopConfig, surfaces: Any = None) -> Runway:
+    """1..max_segments segments of one friction family with random time or distance ends; ``surfaces``: an
+    object whose ``draw(rng)`` gives each segment's curve instead (a domain's, ``estimator.domain_data``)."""
     n = int(rng.integers(1, cfg.max_segments + 1))
-    mf = rng.random() < cfg.mf_share
-    curves = [random_magic_formula(rng, cfg) if mf else random_burckhardt(rng, cfg) for _ in range(n)]
+    if surfaces is not None:
+        curves = [surfaces.draw(rng) for _ in range(n)]
+    else:
+        mf = rng.random() < cfg.mf_share
+        curves = [random_magic_formula(rng, cfg) if mf else random_burckhardt(rng, cfg) for _ in range(n)]
     kinds, ends = [], []
     t_end, x_end = 0.0, 0.0
     for i in range(n - 1):
@@ -448,15 +452,16 @@ def _segment_index(rw: Runway, t: float, x: float, idx: int) -> int:
 
 def simulate_runs(rng: np.random.Generator, cfg: ClosedLoopConfig, controller: str, n: int,
                   vehicle: Vehicle, *, policy: str | Path | None = None, policy_share: float = 0.0,
-                  policy_rng: np.random.Generator | None = None) -> dict[str, Any]:
+                  policy_rng: np.random.Generator | None = None, surfaces: Any = None) -> dict[str, Any]:
     """Simulate ``n`` random runs with one controller and vehicle; returns the batch output of
     :func:`simulate_batch` plus ``v_meas``, ``omega_meas`` (noisy), ``segment`` (T, B) and the runways.
 
     ``policy``: an estimator ONNX model; in closed loop, a share ``policy_share`` of the runs then takes its
     set-point from that estimator in the loop (:class:`BatchEstimator` on the noisy measurements, as the FMU),
     so the windows are the ones the estimator itself induces (on-policy data, DAgger-style); its random draws
-    come from ``policy_rng`` so that the other runs are the same as without a policy."""
-    runways = [random_runway(rng, cfg) for _ in range(n)]
+    come from ``policy_rng`` so that the other runs are the same as without a policy. ``surfaces``: see
+    :func:`random_runway`."""
+    runways = [random_runway(rng, cfg, surfaces) for _ in range(n)]
     seg = np.zeros(n, dtype=np.int64)
     models = np.array([rw.curves[0].model for rw in runways])
     max_seg = max(len(rw.curves) for rw in runways)
@@ -674,10 +679,10 @@ def random_vehicle(rng: np.random.Generator, cfg: ClosedLoopConfig) -> Vehicle:
 
 def build_closed_loop_windows(cfg: ClosedLoopConfig = ClosedLoopConfig(), *,
                               log: Callable[[str], None] | None = None, policy: str | Path | None = None,
-                              policy_share: float = 0.0) -> WindowSet:
+                              policy_share: float = 0.0, surfaces: Any = None) -> WindowSet:
     """All windows of ``cfg.runs`` random runs (batches of ``cfg.batch``), deterministic for ``cfg.seed``
-    (and the policy model). ``curve`` of each window is its run index. ``policy``/``policy_share``: see
-    :func:`simulate_runs`."""
+    (and the policy model). ``curve`` of each window is its run index. ``policy``/``policy_share``,
+    ``surfaces``: see :func:`simulate_runs`."""
     import time
 
     seqs = np.random.SeedSequence(cfg.seed).spawn(max(1, math.ceil(cfg.runs / cfg.batch)))
@@ -693,7 +698,7 @@ def build_closed_loop_windows(cfg: ClosedLoopConfig = ClosedLoopConfig(), *,
         controller = names[int(rng.choice(3, p=np.asarray(cfg.controller_shares)))]
         vehicle = random_vehicle(rng, cfg)
         out = simulate_runs(rng, cfg, controller, n, vehicle, policy=policy, policy_share=policy_share,
-                            policy_rng=np.random.default_rng([cfg.seed, i, 7919]))
+                            policy_rng=np.random.default_rng([cfg.seed, i, 7919]), surfaces=surfaces)
         ws = windows_from_runs(out, cfg, vehicle, rng, curve_offset=done)
         parts.append(ws)
         done += n

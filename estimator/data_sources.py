@@ -31,14 +31,33 @@ LATER_FIELDS = ("min_window_pairs", "aircraft_vehicle_share", "aircraft_mass", "
 def build_training_data(cfg: dict[str, Any], log: Callable[[str], None] = print,
                         cache_dir: str | Path | None = None) -> dict[str, Any]:
     """The paper dataset (its splits) and the closed-loop windows (train, and validation from another seed);
-    ``cache_dir``: where the window sets are cached (None: :func:`window_cache_dir`)."""
+    ``cache_dir``: where the window sets are cached (None: :func:`window_cache_dir`).
+
+    With a training domain (``cfg["domain_source"]``, :class:`estimator.domain_data.TrainingDomain`) and no
+    ``[domain]`` table, every closed-loop window comes from the domain's plants; with a ``[domain]`` table the
+    config's own windows stay and ``domain.runs`` (validation: ``domain.validation_runs``) runs on the
+    domain's plants are added."""
     t0 = time.perf_counter()
     paper = build_dataset(cfg["paper"], log=log)
     cl_cfg: ClosedLoopConfig = cfg["closed_loop"]
     tr = cfg["training"]
-    cl_train = cached_closed_loop_windows(cl_cfg, log=log, cache_dir=cache_dir)
-    cl_val = cached_closed_loop_windows(replace(cl_cfg, seed=tr["validation_seed"], runs=tr["validation_runs"]),
-                                        log=None, cache_dir=cache_dir)
+    td, table = cfg.get("domain_source"), cfg.get("domain")
+    own = td is None or table is not None
+    val_cfg = replace(cl_cfg, seed=tr["validation_seed"], runs=tr["validation_runs"])
+    train_parts, val_parts = [], []
+    if own:
+        train_parts.append(cached_closed_loop_windows(cl_cfg, log=log, cache_dir=cache_dir))
+        val_parts.append(cached_closed_loop_windows(val_cfg, log=None, cache_dir=cache_dir))
+    if td is not None:
+        d_train = td.closed_loop(cl_cfg if table is None else replace(cl_cfg, seed=table["seed"], runs=table["runs"]))
+        d_val = td.closed_loop(val_cfg if table is None else replace(val_cfg, runs=table["validation_runs"]))
+        train_parts.append(cached_closed_loop_windows(d_train, log=log, cache_dir=cache_dir, surfaces=td.sampler))
+        val_parts.append(cached_closed_loop_windows(d_val, log=None, cache_dir=cache_dir, surfaces=td.sampler))
+        log(f"domain {td.domain.name} ({td.sha256[:16]}): closed-loop train {len(train_parts[-1])} windows, "
+            f"validation {len(val_parts[-1])}")
+    width = 2 * cl_cfg.window
+    cl_train, cl_val = (parts[0] if len(parts) == 1 else WindowSet.concat(parts, width)
+                        for parts in (train_parts, val_parts))
     log(f"training data: paper train {len(paper.splits['train'])} windows, closed-loop train {len(cl_train)}, "
         f"closed-loop validation {len(cl_val)} ({time.perf_counter() - t0:.0f} s)")
     return {"paper": paper, "cl_train": cl_train, "cl_val": cl_val}
@@ -52,11 +71,13 @@ def window_cache_dir() -> Path:
 
 def cached_closed_loop_windows(cfg: ClosedLoopConfig, log: Callable[[str], None] | None = None, *,
                                policy: str | Path | None = None, policy_share: float = 0.0,
-                               cache_dir: str | Path | None = None) -> WindowSet:
+                               cache_dir: str | Path | None = None, surfaces: Any = None) -> WindowSet:
     """:func:`build_closed_loop_windows`, cached under ``cache_dir`` (None: :func:`window_cache_dir`) by a
-    hash of the config, the policy model and ``GENERATOR_VERSION`` (bump it whenever the generator's output
-    changes)."""
+    hash of the config, the policy model, the surface sampler's ``digest()`` (a domain's, with its file's
+    SHA-256) and ``GENERATOR_VERSION`` (bump it whenever the generator's output changes)."""
     pol = "" if policy is None else sha256_file(policy) + f"/{policy_share}"
+    if surfaces is not None:   # absent: the key of every earlier config stays as it was
+        pol += "/surfaces:" + surfaces.digest()
     fields_ = asdict(cfg)
     defaults = asdict(ClosedLoopConfig())
     for name in LATER_FIELDS:   # added later: at their defaults they keep the keys of earlier caches
@@ -71,7 +92,7 @@ def cached_closed_loop_windows(cfg: ClosedLoopConfig, log: Callable[[str], None]
             if log:
                 log(f"closed-loop windows from cache {path}")
             return WindowSet(z["x"], z["y"], z["curve"])
-    ws = build_closed_loop_windows(cfg, log=log, policy=policy, policy_share=policy_share)
+    ws = build_closed_loop_windows(cfg, log=log, policy=policy, policy_share=policy_share, surfaces=surfaces)
     root.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=root, suffix=".npz")
     os.close(fd)

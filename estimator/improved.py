@@ -16,7 +16,10 @@ default.toml`` (tables below) and writes the ONNX model and its metadata JSON:
   closed-loop windows against the paper windows, seed, threads; ``init``: a trained model to start from (its
   weights and normalisation; from a plain MLP, a slope front-end's own weights start at zero);
 * ``[dagger]``: on-policy windows, one set per policy model (:mod:`estimator.data_sources`);
-* ``[fmu]``: start values of estimator-FMU parameters the model declares (ONNX metadata properties).
+* ``[fmu]``: start values of estimator-FMU parameters the model declares (ONNX metadata properties);
+* ``[domain]``: ``runs``, ``seed``, ``validation_runs`` of closed-loop runs on a user's domain's plants added to
+  the config's own (``optislip train --domain FILE``, :mod:`estimator.domain_data`); needs a domain. With a
+  domain and no such table, every closed-loop and on-policy window comes from the domain's plants.
 
 The data come from :mod:`estimator.data_sources`, the epochs from the one training loop
 :func:`estimator.fit.fit`, the ONNX forms and export checks from :mod:`estimator.mlp`. The exported graph
@@ -55,7 +58,8 @@ _MODEL_KEYS = {"hidden": list, "activation": str, "features": str, "slope_eps": 
 _TRAIN_KEYS = {"seed": int, "optimizer": str, "lr": float, "epochs": int, "batch_size": int,
                "undershoot_weight": float, "closed_loop_weight": float, "weight_decay": float, "threads": int,
                "validation_seed": int, "validation_runs": int, "init": str}
-_TOP_KEYS = {"paper", "closed_loop", "model", "training", "dagger", "fmu"}
+_TOP_KEYS = {"paper", "closed_loop", "model", "training", "dagger", "fmu", "domain"}
+_DOMAIN_KEYS = {"runs": 256, "seed": 11, "validation_runs": 64}
 _DAGGER_KEYS = ("policy", "runs", "share", "seed", "t_max")
 
 
@@ -82,11 +86,14 @@ def load_improved_config(path: str | Path | None = None) -> dict[str, Any]:
 
 
 def improved_config_from_raw(raw: dict[str, Any], source: str, model_path: Callable[[str], str] = str, *,
-                             check_files: bool = True) -> dict[str, Any]:
+                             check_files: bool = True, domain: Any = None) -> dict[str, Any]:
     """Validate the tables of an improved-estimator config (``raw``, as read from TOML; ``source`` names it in
     messages); ``model_path`` turns a ``training.init`` / ``dagger.policy`` entry into a file path (a recipe
     maps stage names to its work dir); ``check_files`` False skips the check that those files exist (a recipe
-    validates its later stages before their models are trained). One ``ValueError`` lists every problem."""
+    validates its later stages before their models are trained); ``domain``: the
+    :class:`estimator.domain_data.TrainingDomain` to train on (None: none; a ``[domain]`` table then needs
+    ``check_files`` False, as when a recipe is validated before its domain is given). One ``ValueError`` lists
+    every problem."""
     path = source
     not_tables = [f"{k} = {v!r}: expected a table" for k, v in raw.items() if k in _TOP_KEYS and not isinstance(v, dict)]
     if not_tables:
@@ -195,11 +202,24 @@ def improved_config_from_raw(raw: dict[str, Any], source: str, model_path: Calla
     for k, v in fmu.items():
         if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)):
             problems.append(f"fmu.{k} = {v!r}: expected a finite number (an estimator FMU parameter's start value)")
+    dom = raw.get("domain")
+    if dom is not None:
+        for k in dom:
+            if k not in _DOMAIN_KEYS:
+                problems.append(f"domain.{k}: unknown key (known: {', '.join(_DOMAIN_KEYS)})")
+        dom = {**_DOMAIN_KEYS, **dom}
+        for k, low in (("runs", 1), ("seed", 0), ("validation_runs", 1)):
+            v = dom[k]
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= low):
+                problems.append(f"domain.{k} = {v!r}: expected an integer >= {low}")
+        if domain is None and check_files:
+            problems.append("[domain]: this config trains on a user's domain: give the domain file "
+                            "(optislip train --domain FILE)")
     if problems:
         raise ValueError(f"invalid improved-estimator configuration {str(path)!r}:\n  - " + "\n  - ".join(problems))
     return {"source": str(path), "paper_config": str(paper_cfg_path), "paper": pcfg, "closed_loop": cl,
             "model": model, "training": training, "dagger": dagger, "fmu": {k: float(v) for k, v in fmu.items()},
-            "raw": raw}
+            "domain": dom, "domain_source": domain, "raw": raw}
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -384,10 +404,13 @@ def train_improved(config_path: str | Path | dict[str, Any] | None = None,
 
         doc = (f"optislip improved optimal-slip MLP (issue 7), P = {P}, input x = (lam_1, mu_1, ..., lam_P, "
                "mu_P), normalised inside the graph" + (", window-slope features" if slope_features else ""))
+        td = cfg.get("domain_source")
+        domain_props = td.metadata() if td is not None else {}
         if slope_features:
             from .features import slope_net_onnx
 
             props = {START_PREFIX + k: repr(float(v)) for k, v in cfg["fmu"].items()}
+            props.update(domain_props)
             if cfg["closed_loop"].first_estimate_pairs < P:
                 props["min_window_pairs"] = str(int(cfg["closed_loop"].first_estimate_pairs))
             model = slope_net_onnx(net, P, cfg["model"]["activation"], doc=doc, metadata=props)
@@ -399,6 +422,9 @@ def train_improved(config_path: str | Path | dict[str, Any] | None = None,
                                         cfg["model"]["activation"], P, mean, std, doc=doc,
                                         min_window_pairs=cfg["closed_loop"].first_estimate_pairs,
                                         fmu_start_values=cfg["fmu"])
+            for k, v in domain_props.items():
+                entry = model.metadata_props.add()
+                entry.key, entry.value = k, v
             wrapped = _Wrapped().eval()
         onnx.save(model, str(tmp))
 
@@ -446,6 +472,8 @@ def train_improved(config_path: str | Path | dict[str, Any] | None = None,
         "dataset_curves": int(paper.curves.shape[0]),
         "metrics": {"rmse": rmse, "best_epoch": best_epoch, "epochs_run": len(history),
                     "train_seconds": train_seconds, "history": history},
+        "domain": None if td is None else {"sha256": td.sha256, "summary": td.summary(), "file": Path(td.path).name,
+                                           "table": cfg.get("domain")},
         "onnx_parity": {"max_abs_diff": parity, "tolerance": PARITY_TOLERANCE,
                         "windows": int(min(20000, len(cl_val))), "split": "closed_loop_validation"},
     }

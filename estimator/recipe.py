@@ -47,7 +47,7 @@ from .onnx_model import sha256_file
 RECIPE_DIR = CONFIG_DIR / "recipes"
 STAMP_FORMAT = "optislip-recipe-stage/1"   # bump when the stamp's meaning changes
 _NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")
-_STAGE_TABLES = ("paper", "closed_loop", "model", "training", "dagger", "fmu")
+_STAGE_TABLES = ("paper", "closed_loop", "model", "training", "dagger", "fmu", "domain")
 _TOP_KEYS = ("description", "result", "defaults", "stages")
 SHIPPED = "shipped"   # the reference to the package's shipped model (models/slip_mlp.onnx)
 
@@ -191,10 +191,11 @@ def _library_versions() -> dict[str, str]:
     return {"numpy": numpy.__version__, "torch": torch.__version__, "onnx": onnx.__version__}
 
 
-def stage_stamp(stage: Stage, model_of: Callable[[str], Path]) -> str:
+def stage_stamp(stage: Stage, model_of: Callable[[str], Path], domain: Any = None) -> str:
     """The hash of every input of ``stage``: its config with each referenced stage replaced by the SHA-256 of
     that stage's model (``model_of(name)``), the SHA-256 of the paper dataset config file's content, the window
-    generator, trainer and library versions."""
+    generator, trainer and library versions, and the training domain's digest (``domain``, a
+    :class:`estimator.domain_data.TrainingDomain`; none: the stamp of a recipe without a domain)."""
     from .data_sources import GENERATOR_VERSION
     from .improved import TRAINER_VERSION
 
@@ -209,18 +210,22 @@ def stage_stamp(stage: Stage, model_of: Callable[[str], Path]) -> str:
     doc = {"format": STAMP_FORMAT, "config": cfg, "generator": GENERATOR_VERSION, "trainer": TRAINER_VERSION,
            "paper_config_sha256": sha256_file(paper) if paper.is_file() else None,
            "versions": _library_versions()}
+    if domain is not None:
+        doc["domain"] = domain.digest
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
-def default_work_dir(recipe: Recipe) -> Path:
+def default_work_dir(recipe: Recipe, domain: Any = None) -> Path:
     """``<window cache>/../recipes/<recipe name>``: beside the window cache, outside the repository (a recipe
-    file whose name is not a stage-like name needs an explicit work dir)."""
+    file whose name is not a stage-like name needs an explicit work dir); with a training domain
+    ``<recipe name>_domain_<16 hex digits of its digest>`` (never the domain's own text)."""
     from .data_sources import window_cache_dir
 
     if not _NAME.fullmatch(recipe.name):
         raise RecipeError(f"recipe file name {recipe.name!r}: no default work dir for it (expected lower-case "
                           "letters, digits and '_'); give one (--work DIR)")
-    return window_cache_dir().parent / "recipes" / recipe.name
+    name = recipe.name if domain is None else f"{recipe.name}_domain_{domain.digest[:16]}"
+    return window_cache_dir().parent / "recipes" / name
 
 
 def _stage_done(onnx: Path, stamp_path: Path, stamp: str) -> bool:
@@ -233,14 +238,29 @@ def _stage_done(onnx: Path, stamp_path: Path, stamp: str) -> bool:
     return rec.get("stamp") == stamp and rec.get("onnx_sha256") == sha256_file(onnx)
 
 
+def check_domain_use(rec: Recipe, domain: Any) -> None:
+    """A recipe whose stages have a ``[domain]`` table needs a domain (``RecipeError`` otherwise)."""
+    needs = [s.name for s in rec.stages if "domain" in s.raw]
+    if needs and domain is None:
+        raise RecipeError(f"recipe {rec.name!r}: stages {', '.join(needs)} train on a user's domain (a [domain] "
+                          "table): give the domain file (optislip train --domain FILE)")
+
+
 def run_recipe(recipe: str | Path | Recipe, work_dir: str | Path | None = None, out_path: str | Path | None = None,
-               log: Callable[[str], None] = print, cache_dir: str | Path | None = None) -> Path:
+               log: Callable[[str], None] = print, cache_dir: str | Path | None = None, domain: Any = None) -> Path:
     """Train every stage of ``recipe`` in order into ``work_dir`` (None: :func:`default_work_dir`), skipping
     the stages already done with the same inputs; copy the result model and its JSON to ``out_path`` if given.
-    Window sets go to ``cache_dir`` (None: ``<work>/windows``). Returns the result model's path."""
+    Window sets go to ``cache_dir`` (None: ``<work>/windows``). ``domain``: a domain file or a loaded
+    :class:`estimator.domain_data.TrainingDomain` (its plants give the closed-loop and on-policy windows, see
+    :func:`estimator.data_sources.build_training_data`). Returns the result model's path."""
     from .improved import improved_config_from_raw, train_improved
 
     rec = recipe if isinstance(recipe, Recipe) else load_recipe(recipe)
+    if domain is not None and not hasattr(domain, "digest"):
+        from .domain_data import load_training_domain
+
+        domain = load_training_domain(domain)   # DomainError (every problem) before anything trains
+    check_domain_use(rec, domain)
     outer = log
 
     def log(line: str) -> None:   # every progress line carries the wall-clock time
@@ -248,7 +268,7 @@ def run_recipe(recipe: str | Path | Recipe, work_dir: str | Path | None = None, 
 
     if out_path is not None and Path(out_path).suffix != ".onnx":
         raise RecipeError(f"output path must end in .onnx, got {str(out_path)!r}")
-    work = Path(work_dir) if work_dir is not None else default_work_dir(rec)
+    work = Path(work_dir) if work_dir is not None else default_work_dir(rec, domain)
     stages_dir = work / "stages"
     stages_dir.mkdir(parents=True, exist_ok=True)
     windows = Path(cache_dir) if cache_dir is not None else work / "windows"
@@ -259,10 +279,12 @@ def run_recipe(recipe: str | Path | Recipe, work_dir: str | Path | None = None, 
     n = len(rec.stages)
     t_recipe = time.perf_counter()
     log(f"recipe {rec.name} ({rec.source}): {n} stages -> {rec.result}; work dir {work}")
+    if domain is not None:
+        log(f"domain {domain.domain.name}, SHA-256 {domain.sha256}: {domain.summary()}")
     for i, stage in enumerate(rec.stages, 1):
         tag = f"[stage {i}/{n} {stage.name}]"
         onnx, stamp_path = model_of(stage.name), stages_dir / f"{stage.name}.stamp.json"
-        stamp = stage_stamp(stage, model_of)
+        stamp = stage_stamp(stage, model_of, domain)
         if _stage_done(onnx, stamp_path, stamp):
             log(f"{tag} done before with the same inputs ({sha256_file(onnx)[:16]}): skipped")
             continue
@@ -270,7 +292,7 @@ def run_recipe(recipe: str | Path | Recipe, work_dir: str | Path | None = None, 
         t0 = time.perf_counter()
         log(f"{tag} training (after {stage.inputs() or 'nothing'})")
         cfg = improved_config_from_raw(stage.raw, f"{rec.source} stage {stage.name}",
-                                       model_path=lambda ref: str(model_of(ref)))
+                                       model_path=lambda ref: str(model_of(ref)), domain=domain)
 
         def stage_log(line: str, tag: str = tag) -> None:
             log(f"{tag} {line}")
