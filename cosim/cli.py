@@ -198,7 +198,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     _toml_file(args.config, "--config")
     _out_file(args.out)
     train(config=args.config, recipe=args.recipe, out=args.out, work=args.work, log=lambda s: print(s, flush=True),
-          domain=args.domain)
+          domain=args.domain, report=not args.no_report)
     return 0
 
 
@@ -336,6 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a domain file (docs/domain.md) the recipe trains on: 'finetune' fine-tunes the shipped "
                         "model on it, 'default' trains from scratch on it; a report (shipped vs trained, on the "
                         "domain's held-out curves and scenarios) is written beside the model")
+    p.add_argument("--no-report", action="store_true", help="with --domain: skip that report")
     p.set_defaults(func=_cmd_train)
 
     p = add("evaluate", help="Table I: RMSE of a model on the dataset splits")

@@ -106,12 +106,15 @@ def on_policy_window_set(cfg: dict[str, Any], i: int, policy: str | Path, log: C
     """The on-policy windows of policy ``i`` (the ``policy`` model): ``dagger.runs`` closed-loop runs,
     ``dagger.share`` of them with the set-point from that policy in the loop, seed ``dagger.seed + i`` (so
     adding a policy to the list keeps the earlier windows and their cache), horizon ``dagger.t_max`` (one
-    number or one per policy; default the closed-loop runs' ``t_max``)."""
+    number or one per policy; default the closed-loop runs' ``t_max``). With a training domain
+    (``cfg["domain_source"]``) the runs are on the domain's plants."""
     dg = cfg["dagger"]
     tm = dg.get("t_max")
     tm = (tm[i] if isinstance(tm, list) else tm) if tm is not None else cfg["closed_loop"].t_max
-    ws = cached_closed_loop_windows(replace(cfg["closed_loop"], seed=dg["seed"] + i, runs=dg["runs"],
-                                            t_max=float(tm)),
-                                    log, policy=policy, policy_share=dg["share"], cache_dir=cache_dir)
+    cl = replace(cfg["closed_loop"], seed=dg["seed"] + i, runs=dg["runs"], t_max=float(tm))
+    td = cfg.get("domain_source")
+    ws = cached_closed_loop_windows(cl if td is None else td.closed_loop(cl), log, policy=policy,
+                                    policy_share=dg["share"], cache_dir=cache_dir,
+                                    surfaces=None if td is None else td.sampler)
     log(f"on-policy windows (policy {policy}): {len(ws)}")
     return ws

@@ -31,7 +31,8 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
                   "optislip.estimator.evaluate", "optislip.estimator.train", "optislip.estimator.improved",
                   "optislip.estimator.mlp", "optislip.estimator.fit", "optislip.estimator.data_sources",
                   "optislip.estimator.ensemble", "optislip.estimator.closed_loop_check",
-                  "optislip.estimator.extras", "optislip.estimator.recipe", "optislip.estimator.train_command")),
+                  "optislip.estimator.extras", "optislip.estimator.recipe", "optislip.estimator.train_command",
+                  "optislip.estimator.domain_data", "optislip.estimator.domain_report")),
     ("cosim", ("optislip.cosim", "optislip.cosim.*")),
     ("cli", ("optislip.cosim.cli",)),
 )

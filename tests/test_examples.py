@@ -4,6 +4,7 @@ optislip imported) and prints what it promises; the closed loop equals ``optisli
 from __future__ import annotations
 
 import ast
+import math
 import os
 import re
 import subprocess
@@ -78,3 +79,61 @@ def test_simulate_fmu_steps_the_estimator_at_its_sample_period(fmi2_fmus, tmp_pa
     assert int(points) == round(float(t_end) / 1e-3) + 1  # one output row per 1 ms sample period
     assert true == pytest.approx(0.1308, abs=1e-4)  # wet asphalt's peak
     assert valid and abs(est - true) < 0.02
+
+
+DOMAIN_EXAMPLE_RECIPE = """
+description = "the example's pipeline in seconds: a tiny model from scratch on the domain"
+[defaults.paper]
+config = "{paper}"
+[defaults.closed_loop]
+window = 10
+runs = 4
+batch = 4
+t_max = 0.4
+stride = 20
+[defaults.model]
+hidden = [8]
+[defaults.training]
+epochs = 2
+batch_size = 32
+validation_runs = 2
+[[stages]]
+name = "tiny"
+[stages.domain]
+runs = 4
+validation_runs = 2
+"""
+
+
+def test_the_domain_example_goes_from_the_domain_file_to_an_fmu_and_a_closed_loop_run(tmp_path):
+    """The worked example (examples/domain/finetune_example.py) end to end with a tiny recipe (the shipped
+    finetune recipe takes minutes): model, FMU with the domain's SHA-256, a closed-loop run with that FMU."""
+    import hashlib
+    import json
+    import zipfile
+
+    pytest.importorskip("torch")
+    script = EXAMPLES / "domain" / "finetune_example.py"
+    tree = ast.parse(script.read_text())
+    names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+    assert not [n for n in names if n.split(".")[0] == "optislip"]
+    assert "Usage: python finetune_example.py" in ast.get_docstring(tree)
+    (tmp_path / "paper.toml").write_text("[dataset]\nseed = 3\npoints = 200\nwindow = 10\nstride = 20\n"
+                                         "n_diag = 12\nn_hyp = 12\n")
+    recipe = tmp_path / "tiny_example.toml"
+    recipe.write_text(DOMAIN_EXAMPLE_RECIPE.format(paper=tmp_path / "paper.toml"))
+    domain = tmp_path / "domain.toml"
+    domain.write_text('name = "tiny"\ncontrollers = ["pi"]\nspeed = [8.0, 10.0]\n[[surfaces]]\nname = "soft"\n'
+                      'magic_formula = { B = 5.0, C = 1.7, D = 0.8, E = 0.0 }\n[sampling]\nsamples_per_surface = 2\n'
+                      'relative_spread = 0.05\n[vehicle]\nmass = [300.0, 400.0]\ninertia = [0.8, 1.0]\n'
+                      'radius = [0.3, 0.32]\n[sensor]\nspeed_noise = 0.01\nomega_noise = 0.02\n')
+    out = tmp_path / "out"
+    text = run_example("domain/finetune_example.py", [domain, out, "--recipe", recipe, "--no-report"], tmp_path)
+    m = re.search(r"closed loop with finetuned.fmu: stopping distance (\S+) m, oracle (\S+) m \(gap (\S+) %\)\n$",
+                  text)
+    assert m, text
+    assert float(m.group(1)) > 0 and float(m.group(2)) > 0 and math.isfinite(float(m.group(3)))
+    with zipfile.ZipFile(out / "finetuned.fmu") as z:
+        assert hashlib.sha256(domain.read_bytes()).hexdigest() in z.read("modelDescription.xml").decode()
+    meta = json.loads((out / "finetuned.json").read_text())
+    assert meta["domain"]["summary"].startswith("domain tiny: 1 surfaces: soft (magic_formula")
