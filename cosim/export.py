@@ -532,7 +532,8 @@ def export_estimator_fmu(onnx_path: str | os.PathLike, out_path: str | os.PathLi
                   f'inputWidth="{int(program.n_inputs)}" layout="lambda_1,mu_1,...,lambda_P,mu_P oldest first" '
                   f'precision={attr(program.c_type)} manifest="resources/{MANIFEST_NAME}" '
                   f'optislipVersion={attr(optislip_version())}'
-                  + (f' domainSha256={attr(domain["sha256"])} domainSummary={attr(domain["summary"])}' if domain else "")
+                  + (f' domainSha256={attr(domain["sha256"])} domainSummary={attr(domain["summary"])}'
+                     if domain else "")
                   + '/>')
     description = f"{model.description}. ONNX model {source_name}, SHA-256 {sha}, P = {window}" + (
         f", estimates from {min_pairs} pairs on (partial windows padded with their oldest pair)." if min_pairs < window

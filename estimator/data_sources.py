@@ -55,6 +55,12 @@ def build_training_data(cfg: dict[str, Any], log: Callable[[str], None] = print,
         val_parts.append(cached_closed_loop_windows(d_val, log=None, cache_dir=cache_dir, surfaces=td.sampler))
         log(f"domain {td.domain.name} ({td.sha256[:16]}): closed-loop train {len(train_parts[-1])} windows, "
             f"validation {len(val_parts[-1])}")
+        if table is not None and table["sweep_curves"] > 0:   # Table I-style windows of the domain's curves
+            from .domain_data import sweep_windows
+
+            sweeps = sweep_windows(td, cl_cfg.window, table["seed"], table["sweep_curves"])
+            train_parts += list(sweeps.values())
+            log(f"domain {td.domain.name}: {sum(len(w) for w in sweeps.values())} sweep windows")
     width = 2 * cl_cfg.window
     cl_train, cl_val = (parts[0] if len(parts) == 1 else WindowSet.concat(parts, width)
                         for parts in (train_parts, val_parts))
@@ -107,14 +113,21 @@ def on_policy_window_set(cfg: dict[str, Any], i: int, policy: str | Path, log: C
     ``dagger.share`` of them with the set-point from that policy in the loop, seed ``dagger.seed + i`` (so
     adding a policy to the list keeps the earlier windows and their cache), horizon ``dagger.t_max`` (one
     number or one per policy; default the closed-loop runs' ``t_max``). With a training domain
-    (``cfg["domain_source"]``) the runs are on the domain's plants."""
+    (``cfg["domain_source"]``) and no ``[domain]`` table the runs are on the domain's plants; with a
+    ``[domain]`` table they stay on the config's own and ``domain.policy_runs`` runs on the domain's plants
+    are added."""
     dg = cfg["dagger"]
     tm = dg.get("t_max")
     tm = (tm[i] if isinstance(tm, list) else tm) if tm is not None else cfg["closed_loop"].t_max
     cl = replace(cfg["closed_loop"], seed=dg["seed"] + i, runs=dg["runs"], t_max=float(tm))
-    td = cfg.get("domain_source")
-    ws = cached_closed_loop_windows(cl if td is None else td.closed_loop(cl), log, policy=policy,
-                                    policy_share=dg["share"], cache_dir=cache_dir,
-                                    surfaces=None if td is None else td.sampler)
+    td, table = cfg.get("domain_source"), cfg.get("domain")
+    parts = []
+    if td is None or table is not None:
+        parts.append(cached_closed_loop_windows(cl, log, policy=policy, policy_share=dg["share"], cache_dir=cache_dir))
+    if td is not None and (table is None or table["policy_runs"] > 0):
+        d_cl = td.closed_loop(cl if table is None else replace(cl, runs=table["policy_runs"]))
+        parts.append(cached_closed_loop_windows(d_cl, log, policy=policy, policy_share=dg["share"],
+                                                cache_dir=cache_dir, surfaces=td.sampler))
+    ws = parts[0] if len(parts) == 1 else WindowSet.concat(parts, 2 * cl.window)
     log(f"on-policy windows (policy {policy}): {len(ws)}")
     return ws

@@ -32,10 +32,12 @@ from optislip.common.friction import Burckhardt, MagicFormula
 from optislip.common.friction_check import negative_friction_problems
 
 from .closed_loop_data import ClosedLoopConfig
+from .dataset import WindowSet, windows_from_sequence
 
 Curve = Union[Burckhardt, MagicFormula]
 _CONTROLLER_ORDER = ("none", "pi", "smc")   # the order of ClosedLoopConfig.controller_shares
 MAX_REDRAWS = 100
+SWEEP_POINTS, SWEEP_NOISE, SWEEP_STRIDE = 1000, 0.005, 8   # the paper's discretisation (configs/paper.toml)
 
 
 def _params(curve: Curve) -> list[float]:
@@ -122,6 +124,22 @@ class TrainingDomain:
     def metadata(self) -> dict[str, str]:
         """The ONNX metadata properties of a model trained on this domain."""
         return {"domain_sha256": self.sha256, "domain_summary": self.summary()}
+
+
+def sweep_windows(td: TrainingDomain, window: int, seed: int,
+                  per_surface: int) -> dict[str, WindowSet]:
+    """Table I-style windows of curves drawn with the domain's own sampling (at most ``per_surface`` per
+    surface, seeded by ``seed``), discretised as the paper's (1000 slips, AWGN 0.005 on mu, stride 8), each
+    labelled with its curve's lambda*; by surface name."""
+    rng = np.random.default_rng([seed, 1])
+    dom = replace(td.domain, samples_per_surface=min(td.domain.samples_per_surface, per_surface))
+    grid = np.linspace(0.0, 1.0, SWEEP_POINTS)
+    parts: dict[str, list[WindowSet]] = {}
+    for i, (name, curve) in enumerate(dom.sample_surfaces(rng)):
+        mu = np.asarray(curve.mu(grid), float) + SWEEP_NOISE * rng.standard_normal(grid.size)
+        parts.setdefault(name, []).append(windows_from_sequence(grid, mu, float(curve.peak()[0]), window,
+                                                                SWEEP_STRIDE, i))
+    return {name: WindowSet.concat(p, 2 * window) for name, p in parts.items()}
 
 
 def load_training_domain(path: str | Path) -> TrainingDomain:

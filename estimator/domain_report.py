@@ -29,27 +29,18 @@ from optislip.common.vehicle import Vehicle
 
 from .closed_loop_check import closed_loop_eval
 from .closed_loop_data import steady_peak_torque
-from .dataset import WindowSet, windows_from_sequence
-from .domain_data import TrainingDomain
+from .dataset import WindowSet
+from .domain_data import TrainingDomain, sweep_windows
 from .onnx_model import OnnxSlipModel
 
 HELD_OUT_SEED = 90_017        # never a training seed of a shipped recipe
 MAX_HELD_OUT_PER_SURFACE = 20
-SWEEP_POINTS, SWEEP_NOISE, SWEEP_STRIDE = 1000, 0.005, 8   # the paper's discretisation (estimator/configs/paper.toml)
 
 
 def held_out_windows(td: TrainingDomain, window: int, seed: int = HELD_OUT_SEED,
                      per_surface: int = MAX_HELD_OUT_PER_SURFACE) -> dict[str, WindowSet]:
     """Sweep windows of held-out curves of each surface (at most ``per_surface`` draws), by surface name."""
-    rng = np.random.default_rng([seed, 1])
-    dom = replace(td.domain, samples_per_surface=min(td.domain.samples_per_surface, per_surface))
-    grid = np.linspace(0.0, 1.0, SWEEP_POINTS)
-    parts: dict[str, list[WindowSet]] = {}
-    for i, (name, curve) in enumerate(dom.sample_surfaces(rng)):
-        mu = np.asarray(curve.mu(grid), float) + SWEEP_NOISE * rng.standard_normal(grid.size)
-        parts.setdefault(name, []).append(windows_from_sequence(grid, mu, float(curve.peak()[0]), window,
-                                                                SWEEP_STRIDE, i))
-    return {name: WindowSet.concat(p, 2 * window) for name, p in parts.items()}
+    return sweep_windows(td, window, seed, per_surface)
 
 
 @dataclass(frozen=True)
@@ -127,11 +118,19 @@ def score_model(model: str | Path, td: TrainingDomain, windows: dict[str, Window
 
 
 def _paper_test_rmse(models: dict[str, Path]) -> dict[str, float]:
-    from .config import load_config
+    """Table I test RMSE of each model on the paper dataset its metadata records (``optislip evaluate``'s)."""
     from .dataset import build_dataset
+    from .evaluate import _config_for
 
-    test = build_dataset(load_config(None)).splits["test"]
-    return {k: _rmse(OnnxSlipModel(p).predict(test.x), test.y) for k, p in models.items()}
+    tests: dict[str, WindowSet] = {}
+    out = {}
+    for k, p in models.items():
+        cfg, _ = _config_for(p, None)
+        key = json.dumps(cfg, sort_keys=True, default=str)
+        if key not in tests:
+            tests[key] = build_dataset(cfg).splits["test"]
+        out[k] = _rmse(OnnxSlipModel(p).predict(tests[key].x), tests[key].y)
+    return out
 
 
 def report_markdown(doc: dict[str, Any]) -> str:

@@ -18,8 +18,10 @@ default.toml`` (tables below) and writes the ONNX model and its metadata JSON:
 * ``[dagger]``: on-policy windows, one set per policy model (:mod:`estimator.data_sources`);
 * ``[fmu]``: start values of estimator-FMU parameters the model declares (ONNX metadata properties);
 * ``[domain]``: ``runs``, ``seed``, ``validation_runs`` of closed-loop runs on a user's domain's plants added to
-  the config's own (``optislip train --domain FILE``, :mod:`estimator.domain_data`); needs a domain. With a
-  domain and no such table, every closed-loop and on-policy window comes from the domain's plants.
+  the config's own, ``policy_runs`` on-policy runs per ``[dagger]`` policy on them, ``sweep_curves`` Table I-style
+  curves per surface of the domain's sampling (seed ``seed``) (``optislip train
+  --domain FILE``, :mod:`estimator.domain_data`); needs a domain. With a domain and no such table, every
+  closed-loop and on-policy window comes from the domain's plants.
 
 The data come from :mod:`estimator.data_sources`, the epochs from the one training loop
 :func:`estimator.fit.fit`, the ONNX forms and export checks from :mod:`estimator.mlp`. The exported graph
@@ -59,7 +61,7 @@ _TRAIN_KEYS = {"seed": int, "optimizer": str, "lr": float, "epochs": int, "batch
                "undershoot_weight": float, "closed_loop_weight": float, "weight_decay": float, "threads": int,
                "validation_seed": int, "validation_runs": int, "init": str}
 _TOP_KEYS = {"paper", "closed_loop", "model", "training", "dagger", "fmu", "domain"}
-_DOMAIN_KEYS = {"runs": 256, "seed": 11, "validation_runs": 64}
+_DOMAIN_KEYS = {"runs": 256, "seed": 11, "validation_runs": 64, "policy_runs": 0, "sweep_curves": 0}
 _DAGGER_KEYS = ("policy", "runs", "share", "seed", "t_max")
 
 
@@ -208,7 +210,7 @@ def improved_config_from_raw(raw: dict[str, Any], source: str, model_path: Calla
             if k not in _DOMAIN_KEYS:
                 problems.append(f"domain.{k}: unknown key (known: {', '.join(_DOMAIN_KEYS)})")
         dom = {**_DOMAIN_KEYS, **dom}
-        for k, low in (("runs", 1), ("seed", 0), ("validation_runs", 1)):
+        for k, low in (("runs", 1), ("seed", 0), ("validation_runs", 1), ("policy_runs", 0), ("sweep_curves", 0)):
             v = dom[k]
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= low):
                 problems.append(f"domain.{k} = {v!r}: expected an integer >= {low}")

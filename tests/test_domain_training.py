@@ -76,6 +76,7 @@ training = {{ init = "a", epochs = 1 }}
 [stages.domain]
 runs = 8
 validation_runs = 4
+policy_runs = 8
 {domain_extra}
 [stages.dagger]
 policy = ["a"]
@@ -236,7 +237,7 @@ def test_a_domain_recipe_trains_records_the_domain_and_the_stamp_follows_it(tmp_
     meta = json.loads(out.with_suffix(".json").read_text())
     assert meta["domain"]["sha256"] == td.sha256 and meta["domain"]["table"]["runs"] == 8
     # stage a has no [domain] table: with a domain all its closed-loop windows are the domain's; stage b keeps
-    # its own (default plants) and adds the domain's; on-policy runs are on the domain's plants
+    # its own (default plants) and adds the domain's, also for its on-policy runs (domain.policy_runs)
     def masses(stage, after, before):
         sel = [ln for ln in lines if stage in ln]
         i = next(k for k, ln in enumerate(sel) if after in ln)
@@ -244,11 +245,15 @@ def test_a_domain_recipe_trains_records_the_domain_and_the_stamp_follows_it(tmp_
         return [(ln.split(": ")[1].split(",")[0], float(ln.split("M = ")[1].split(" kg")[0]))
                 for ln in sel[i:j] if "closed-loop batch" in ln]
     assert any("domain tiny" in ln and "[stage 1/2 a]" in ln for ln in lines)
-    for stage, after, before in (("[stage 1/2 a]", "dataset:", "domain tiny"),
-                                 ("[stage 2/2 b]", "training data:", "on-policy windows")):
-        found = masses(stage, after, before)
-        assert found and all(c in ("pi", "smc") and 300 <= m <= 400 for c, m in found), found
-    assert not all(300 <= m <= 400 for _, m in masses("[stage 2/2 b]", "dataset:", "domain tiny"))
+    def on_domain(c, m):
+        return c in ("pi", "smc") and 300 <= m <= 400   # the default plants carry 600..4000 kg
+
+    found = masses("[stage 1/2 a]", "dataset:", "domain tiny")
+    assert found and all(on_domain(c, m) for c, m in found), found
+    own = masses("[stage 2/2 b]", "dataset:", "domain tiny")
+    assert [on_domain(c, m) for c, m in own] == [False] * (len(own) - 1) + [True], own
+    policy = masses("[stage 2/2 b]", "training data:", "on-policy windows")
+    assert [on_domain(c, m) for c, m in policy] == [False, True], policy
     # the same recipe on another domain retrains both stages; the same domain again skips both
     lines.clear()
     run_recipe(recipe, work_dir=tmp_path / "w", log=lines.append, domain=dom)

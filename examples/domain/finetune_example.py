@@ -56,8 +56,9 @@ def main(argv: list[str]) -> int:
     scenario = out / "scenario.toml"
     scenario.write_text(scenario_toml(domain))
     m = json.loads(optislip("simulate", str(scenario), "--estimator", str(fmu), "--controller", "pi", "--json"))
+    gap = 100 * (m["stopping_distance_m"] / m["oracle_distance_m"] - 1)
     print(f"closed loop with {fmu.name}: stopping distance {m['stopping_distance_m']:.2f} m, oracle "
-          f"{m['oracle_distance_m']:.2f} m (gap {100 * (m['stopping_distance_m'] / m['oracle_distance_m'] - 1):+.2f} %)")
+          f"{m['oracle_distance_m']:.2f} m (gap {gap:+.2f} %)")
     return 0
 
 
