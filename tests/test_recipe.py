@@ -272,7 +272,7 @@ def test_unknown_recipe_names_are_refused(name):
 
 
 def test_the_shipped_recipes_load_and_the_default_chain_is_the_models_history():
-    assert recipe_names() == ["default", "quick"]
+    assert recipe_names() == ["default", "finetune", "quick"]
     default = load_recipe("default")
     assert [s.name for s in default.stages] == ["v4b", "v5", "v6", "v7", "v8", "slope_v1", "v11", "v13"]
     assert default.result == "v13"
@@ -281,6 +281,8 @@ def test_the_shipped_recipes_load_and_the_default_chain_is_the_models_history():
     assert by["v11"].raw["training"]["init"] == "v8"
     quick = load_recipe("quick")
     assert [s.name for s in quick.stages] == ["quick"]
+    finetune = load_recipe("finetune")   # the shipped model fine-tuned on a domain (tests/test_domain_training.py)
+    assert [s.inputs() for s in finetune.stages] == [["shipped"]] and "domain" in finetune.stages[0].raw
 
 
 def test_train_without_torch_ends_in_one_line_naming_the_extra(tmp_path):
