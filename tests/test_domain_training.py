@@ -77,6 +77,7 @@ training = {{ init = "a", epochs = 1 }}
 runs = 8
 validation_runs = 4
 policy_runs = 8
+sweep_curves = 2
 {domain_extra}
 [stages.dagger]
 policy = ["a"]
@@ -245,6 +246,8 @@ def test_a_domain_recipe_trains_records_the_domain_and_the_stamp_follows_it(tmp_
         return [(ln.split(": ")[1].split(",")[0], float(ln.split("M = ")[1].split(" kg")[0]))
                 for ln in sel[i:j] if "closed-loop batch" in ln]
     assert any("domain tiny" in ln and "[stage 1/2 a]" in ln for ln in lines)
+    # 2 curves per surface, 2 surfaces, (1000 - 10) // 8 + 1 windows each: stage b only
+    assert [ln.split("] ")[1] for ln in lines if "sweep windows" in ln] == [f"domain tiny: {4 * 124} sweep windows"]
     def on_domain(c, m):
         return c in ("pi", "smc") and 300 <= m <= 400   # the default plants carry 600..4000 kg
 
