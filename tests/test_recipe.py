@@ -266,7 +266,7 @@ def test_a_stage_referring_to_a_later_stage_is_refused(tmp_path):
 
 @pytest.mark.parametrize("name", ["nosuch", "../configs/paper", "/etc/passwd", "quick;rm -rf x"])
 def test_unknown_recipe_names_are_refused(name):
-    with pytest.raises(RecipeError, match=r"expected a shipped recipe name \(default, quick\) or the path of an "
+    with pytest.raises(RecipeError, match=r"expected a shipped recipe name \(default, finetune, quick\) or the path of an "
                                           r"existing \.toml recipe file"):
         load_recipe(name)
 
@@ -331,7 +331,7 @@ def test_the_recipes_ship_as_package_data_and_load_from_an_installed_tree(tmp_pa
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=dict(os.environ, PYTHONPATH=str(lib)),
                          capture_output=True, text=True, check=True, timeout=120).stdout.splitlines()
     assert out[0] == str(lib / "optislip" / "estimator" / "recipe.py")
-    assert out[1] == "['default', 'quick']"
+    assert out[1] == "['default', 'finetune', 'quick']"
     assert out[2] == "['v4b', 'v5', 'v6', 'v7', 'v8', 'slope_v1', 'v11', 'v13'] quick"
 
 
