@@ -6,6 +6,7 @@ Tiny configs (a 10-pair window, a few short runs, 8 hidden units): seconds each.
 
 import hashlib
 import json
+import os
 import subprocess
 import sys
 from dataclasses import replace
@@ -220,6 +221,9 @@ def test_a_domain_recipe_without_domain_and_a_bad_domain_table_are_refused_befor
 
 
 @pytest.mark.train
+@pytest.mark.skipif(os.environ.get("OPTISLIP_TRAIN_SLOW") != "1",
+                    reason="a domain recipe trained with its report (~80 s; tests/test_examples.py trains a tiny one "
+                           "end to end in every run); OPTISLIP_TRAIN_SLOW=1 runs it")
 def test_a_domain_recipe_trains_records_the_domain_and_the_stamp_follows_it(tmp_path):
     pytest.importorskip("torch")
     import onnx
