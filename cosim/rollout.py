@@ -293,7 +293,8 @@ def run_rollout(scenario: Any, *, controller: str = "pi", estimator: str | Path 
         fz_static = static_wheel_load(af, n_w)
         lanes = [scenario.segments, scenario.right_segments or scenario.segments]
         family = scenario.segments[0].friction.model
-        ctrl_start = {"mode": registry.controller(controller).mode, "brake_request": table.torque_max}
+        ctrl_start = {"mode": registry.controller(controller).mode, "brake_request": table.torque_max,
+                      "kp": table.kp, "ki": table.ki, "smc_eps": table.smc_eps}
         ctrl_start.update(controller_params or {})
         gears = []
         for k, state in enumerate(af.states):

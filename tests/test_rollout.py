@@ -124,14 +124,35 @@ def test_bad_choices_are_refused(fmus):
         run_rollout(load_scenario("D"), controller="pi")
 
 
+def test_the_aircraft_tables_controller_gains_reach_the_controller(fmus):
+    from optislip.cosim.scenarios.aircraft import builtin_aircraft_dict
+
+    data = builtin_aircraft_dict("737-D")
+    data["aircraft"].update(kp=10.0, ki=200.0, smc_eps=0.05)   # the quarter car's gains
+    car_gains = scenario_from_dict(data)
+    assert (car_gains.aircraft.kp, car_gains.aircraft.ki, car_gains.aircraft.smc_eps) == (10.0, 200.0, 0.05)
+    for controller, key in (("pi", "kp"), ("smc", "smc_eps")):
+        table = run_rollout(car_gains, controller=controller, estimator="oracle", fmus=fmus[2], max_time=1.0)
+        default = short("737-D", fmus, 1.0, controller=controller, estimator="oracle")
+        override = short("737-D", fmus, 1.0, controller=controller, estimator="oracle",
+                         controller_params={"kp": 10.0, "ki": 200.0, "smc_eps": 0.05})
+        assert np.array_equal(table.signals["brake_torque[0]"], override.signals["brake_torque[0]"])
+        assert not np.array_equal(table.signals["brake_torque[0]"], default.signals["brake_torque[0]"])
+        if controller == "smc":  # the wider boundary layer damps the onset: it rings far less after 0.6 s
+            late = default.t > 0.6
+            ring = {n: np.std(r.signals["slip[0]"][late] - r.signals["slip_opt_true[0]"][late])
+                    for n, r in (("default", default), ("car", table))}
+            assert ring["default"] < 0.1 * ring["car"], ring
+
+
 def test_aircraft_table_problems_are_listed_together():
     with pytest.raises(ScenarioError) as err:
         scenario_from_dict({"aircraft": {"model": "../737", "wheel_radius": -1, "reverse_thrust": "yes",
-                                         "seed": 1.5}, "segments": [{"surface": "snow"}],
+                                         "seed": 1.5, "kp": -3.0, "smc_eps": 0.0}, "segments": [{"surface": "snow"}],
                             "right_segments": [{"burckhardt": [1, 2]}]})
     text = str(err.value)
     for key in ("aircraft.model", "aircraft.wheel_radius", "aircraft.reverse_thrust", "aircraft.seed",
-                "right_segments[0]"):
+                "aircraft.kp", "aircraft.smc_eps", "right_segments[0]"):
         assert key in text
     with pytest.raises(ScenarioError, match="right_segments: only for an aircraft"):
         scenario_from_dict({"segments": [{"surface": "snow"}], "right_segments": [{"surface": "snow"}]})

@@ -16,6 +16,9 @@ aircraft scenarios. A file looks like::
     actuator_tau = 0.02        # s, brake actuator lag
     torque_rate_max = 6.0e5    # N m / s (0: no rate limit)
     torque_max = 1.2e5         # N m per wheel (also the controller's brake request)
+    kp = 3.0                   # the slip controller's gains for this wheel (PI kp, ki; SMC boundary layer)
+    ki = 60.0
+    smc_eps = 0.2
     [[segments]]               # the runway by distance (until_distance), as any scenario
     surface = "dry_asphalt"
     [[right_segments]]         # optional: the right gear's runway (a split runway); default: segments
@@ -55,6 +58,13 @@ class AircraftTable:
     omega_noise_std: float = 0.0
     torque_noise_std: float = 0.0
     seed: int = 0
+    # The slip controller's gains for a wheel behind a brake actuator (docs/aircraft.md "Controller gains"). With
+    # the quarter car's (kp 10, ki 200, smc_eps 0.05) the SMC onset rings for about a second even at the true
+    # optimal slip, and both loops answer the estimate's sample-to-sample jitter fast enough that an estimator
+    # which follows the slip sustains a limit cycle; these leave the oracle's distance within 0.2 %.
+    kp: float = 3.0
+    ki: float = 60.0
+    smc_eps: float = 0.2
 
 
 #: Per bundled aircraft: its landing weight (kg), wheel radius (m), wheel inertia (kg m2), torque limit (N m).
@@ -68,7 +78,7 @@ _RANGES: dict[str, tuple[float, float]] = {
     "landing_weight": (1000.0, 1.0e6), "touchdown_speed": (1.5, 150.0), "flaps": (0.0, 1.0),
     "spoilers": (0.0, 1.0), "wheel_radius": (0.05, 3.0), "wheel_inertia": (1e-3, 1e4), "actuator_tau": (0.0, 10.0),
     "torque_rate_max": (0.0, 1e9), "torque_max": (1.0, 1e8), "omega_noise_std": (0.0, 100.0),
-    "torque_noise_std": (0.0, 1e6),
+    "torque_noise_std": (0.0, 1e6), "kp": (0.0, 1e3), "ki": (0.0, 1e5), "smc_eps": (1e-4, 10.0),
 }
 KEYS = tuple(f.name for f in fields(AircraftTable))
 
