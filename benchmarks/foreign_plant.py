@@ -187,8 +187,12 @@ class EstimatorFMU:
             self.s.instantiate(loggingOn=True, logMessage=lambda env, st, cat, msg: self.messages.append(msg.decode()))
             self.s.enterInitializationMode(startTime=0.0)
             self._set_real, self._get_real, self._get_int = self.s.setFloat64, self.s.getFloat64, self.s.getInt32
+        types = {v.name: v.type for v in self.md.modelVariables}
         for name, value in params.items():
-            self._set_real([self.vr[name]], [float(value)])
+            if types[name] == "Boolean":
+                self.s.setBoolean([self.vr[name]], [bool(value)])
+            else:
+                self._set_real([self.vr[name]], [float(value)])
         self.s.exitInitializationMode()
 
     def set(self, **values: float) -> None:
@@ -232,8 +236,12 @@ class EstimatorLibcosim:
         self.messages: list[str] = []
         self.ex = CosimExecution.from_step_size(step_size=int(round(STEP * 1e9)))
         self.idx = self.ex.add_local_slave(CosimLocalSlave(fmu_path=str(fmu), instance_name="est"))
+        types = {v.name: v.type for v in md.modelVariables}
         for name, value in params.items():
-            self.ex.real_initial_value(self.idx, self.vr[name], float(value))
+            if types[name] == "Boolean":
+                self.ex.boolean_initial_value(self.idx, self.vr[name], bool(value))
+            else:
+                self.ex.real_initial_value(self.idx, self.vr[name], float(value))
         self.manip = CosimManipulator.create_override()
         self.ex.add_manipulator(self.manip)
         self.obs = CosimObserver.create_last_value()
@@ -279,13 +287,15 @@ class RunOutcome:
 
 
 def run_case(case: GearCase, fmu: Optional[Path], *, coupling: str = "gauss-seidel", connect_normal_force: bool = True,
-             estimator_params: Optional[dict[str, float]] = None, t_max: float = 40.0) -> RunOutcome:
+             estimator_params: Optional[dict[str, float]] = None, t_max: float = 40.0,
+             torque_continuous: bool = True) -> RunOutcome:
     """One rollout: free rolling for FREE_ROLL s, then PI slip control at the estimate (``fmu``) or at the
     true lambda* (``fmu`` None). ``coupling``: ``gauss-seidel`` (the controller sees the estimate of this
     point), ``jacobi`` (of the previous point) or ``libcosim`` (the FMU stepped by libcosim; its estimate of
     a point is read after the step, so the controller sees the previous point's, as with ``jacobi``).
     ``estimator_params`` override the wheel's true mass, inertia and radius given to the FMU (to test wrong
-    parameters)."""
+    parameters). ``torque_continuous``: tell the FMU that ``brake_torque`` is a sampled continuous signal (the
+    actuator's state), as its documentation says to; False feeds it as a held torque."""
     if coupling not in ("gauss-seidel", "jacobi", "libcosim"):
         raise ValueError(f"coupling = {coupling!r}: expected 'gauss-seidel', 'jacobi' or 'libcosim'")
     rng = np.random.default_rng(case.seed)
@@ -297,6 +307,8 @@ def run_case(case: GearCase, fmu: Optional[Path], *, coupling: str = "gauss-seid
     est = None
     if fmu is not None:
         params = {"mass": m, "inertia": J, "radius": r}
+        if torque_continuous:  # the torque given is the actuator's state, sampled (docs/contracts.md)
+            params["brake_torque_continuous"] = True
         params.update(estimator_params or {})
         est = EstimatorLibcosim(fmu, params) if coupling == "libcosim" else EstimatorFMU(fmu, params)
     v, w, x_brake, t = case.v0, case.v0 / r, 0.0, 0.0
@@ -386,6 +398,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=14, help="random seed of the wheel family (default 14)")
     ap.add_argument("--fmu", type=Path, default=None, help="estimator FMU (default: the shipped model's)")
     ap.add_argument("--no-libcosim", action="store_true", help="skip the libcosim column (needs libcosimpy)")
+    ap.add_argument("--held-torque", action="store_true",
+                    help="give the FMU the actuator's torque as a held torque (brake_torque_continuous false)")
     args = ap.parse_args(argv)
     if args.cases < 1 or args.cases > 1000:
         ap.error(f"--cases {args.cases}: expected 1 .. 1000")
@@ -406,7 +420,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for k in range(args.cases):
         case = random_case(rng, k)
         ref = run_case(case, None)
-        runs = [run_case(case, fmu, coupling=c, connect_normal_force=fn) for _, c, fn in variants]
+        runs = [run_case(case, fmu, coupling=c, connect_normal_force=fn, torque_continuous=not args.held_torque)
+                for _, c, fn in variants]
         for (name, _, _), o in zip(variants, runs):
             gaps[name].append(100 * (o.distance / ref.distance - 1))
         lams = ",".join(f"{s.lambda_star():.2f}" for _, s in case.segments)

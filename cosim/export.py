@@ -335,6 +335,14 @@ no I/O while stepping. The C sources are in <code>sources/</code>; the ONNX file
 <li><code>omega_meas</code>: angular speed of the braked wheel &ge; 0, rad/s.</li>
 <li><code>brake_torque</code>: the brake torque T<sub>w</sub> &ge; 0 actually applied to the wheel, N.m,
 positive when braking, set at each communication point and held over the following step.</li>
+<li><code>brake_torque_continuous</code> (parameter, default false): set it to true when
+<code>brake_torque</code> is a sampled continuous signal &mdash; a measured brake torque, or the state of a brake
+actuator (most aircraft brakes) &mdash; rather than a command held over the step. The torque between two points is
+then the straight line between its values there, and the sample of a point is taken in its <code>doStep</code>
+(its estimate is read at the next point, whatever order the inputs are set in). Read as held, a torque that
+changes along the step is off by about (dT/dt)&middot;h/2 in every (slip, friction) pair, an error that moves
+with the slip and tilts the friction slope the network reads: behind a 20 ms actuator on snow it cost 3.6 % of
+stopping distance.</li>
 <li>Slip &lambda; = (v &minus; r&omega;)/v (0 = free rolling, 1 = locked wheel).</li>
 <li><code>normal_force</code>: the wheel's load on the ground N, in newtons. On an aircraft it runs between
 about 0.5 and 0.9 of the static load during a rollout; connect it when it is known (strut sensors, the

@@ -309,9 +309,12 @@ def run_rollout(scenario: Any, *, controller: str = "pi", estimator: str | Path 
             w = _Instance(f"wheel{k}", paths[wheel_model], messages, log)
             c = _Instance(f"controller{k}", paths[ctrl_model], messages, log)
             e = _Instance(f"estimator{k}", est_path, messages, log) if est_path is not None else None
-            for inst, start in ((w, wheel_start), (c, ctrl_start),
-                                (e, {"mass": fz_static / G, "inertia": table.wheel_inertia,
-                                     "radius": table.wheel_radius, "g": G, **dict(estimator_params or {})})):
+            est_start = {"mass": fz_static / G, "inertia": table.wheel_inertia, "radius": table.wheel_radius, "g": G}
+            if e is not None and "brake_torque_continuous" in e.vars:
+                # the estimator reads the wheel's applied torque, the brake actuator's state: a continuous signal
+                est_start["brake_torque_continuous"] = True
+            est_start.update(estimator_params or {})
+            for inst, start in ((w, wheel_start), (c, ctrl_start), (e, est_start)):
                 if inst is None:
                     continue
                 insts.append(inst)

@@ -14,7 +14,9 @@ by drag and thrust):
     d_k      = raw_k                         at the first difference after a (re)start
     d_k      = d_{k-1} + a (raw_k - d_{k-1}), a = dt / (tau + dt)  afterwards (tau = derivative_tau;
                                                                     tau = 0 gives d_k = raw_k)
-    Tbar_k   = (integral of the held brake_torque input over [t_{k-1}, t_k]) / (integrated time)
+    Tbar_k   = (integral of the brake_torque input over [t_{k-1}, t_k]) / (integrated time): held over each
+               step (brake_torque_continuous false), or the straight line between its values at consecutive
+               points (true: a sampled continuous signal, e.g. a measured torque behind an actuator)
     N_k      = normal_force_k if normal_force_k > 0 else M g       (0, the start value: input not connected)
     mu_k     = (J d_k + Tbar_k) / (r N_k)
 
@@ -22,7 +24,11 @@ Sampling schedule (:meth:`ModelInversion.communication_point`): samples are due 
 ``n * sample_period`` (n = 0, 1, 2, ...). At a communication point ``t`` a sample is taken iff
 ``t >= n_next * Ts - 1e-9 * Ts``; then ``n_next = floor(t / Ts + 1e-9) + 1`` (anchored, no drift; at most one
 sample per communication point, instants that fell between two points are skipped). The torque integral is
-advanced in :meth:`ModelInversion.do_step` with the input held over ``[t, t + h]``.
+advanced in :meth:`ModelInversion.do_step` with the input held over ``[t, t + h]``. With
+``brake_torque_continuous`` the torque of a point is known only at its doStep (an importer may set it after
+reading the outputs), so the sample of the point is taken there: :meth:`ModelInversion.communication_point`
+only records the inputs, and :meth:`ModelInversion.do_step` first adds the piece [t_prev_point, t] of the
+straight line, then takes the sample due at t.
 
 At a due sample, in this order:
 
@@ -135,8 +141,11 @@ class ModelInversion:
     """The estimator FMUs' sampling and model inversion (see the module docstring for every rule)."""
 
     def __init__(self, vehicle: Vehicle = Vehicle(), *, sample_period: float = 1e-3, min_speed: float = 3.0,
-                 derivative_tau: float = 0.0):
+                 derivative_tau: float = 0.0, brake_torque_continuous: bool = False):
         self.vehicle = vehicle
+        if not isinstance(brake_torque_continuous, (bool, np.bool_)):
+            raise ValueError(f"brake_torque_continuous must be true or false, got {brake_torque_continuous!r}")
+        self.brake_torque_continuous = bool(brake_torque_continuous)
         self.sample_period = _check_positive("sample_period", sample_period)
         self.min_speed = _check_positive("min_speed", min_speed, allow_zero=True)
         self.derivative_tau = _check_positive("derivative_tau", derivative_tau, allow_zero=True)
@@ -153,6 +162,11 @@ class ModelInversion:
         self._d = 0.0
         self._torque_int = 0.0
         self._torque_time = 0.0
+        self._have_tb_prev = False
+        self._tb_prev = 0.0
+        self._t_tb_prev = 0.0
+        self._point: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # t, v, omega, N of the point
+        self._t_now = 0.0
         self.n_invalid = 0
         self.step_warned = False
 
@@ -165,6 +179,10 @@ class ModelInversion:
                             normal_force: float = 0.0) -> Optional[InversionSample]:
         """Take the sample due at communication point ``t`` (inputs already set; ``normal_force`` 0: not
         connected); None if none is due."""
+        self._t_now = float(t)
+        self._point = (float(t), v_meas, omega_meas, normal_force)
+        if self.brake_torque_continuous:
+            return None  # sampled in do_step, once the point's torque is known
         if not self.due(t):
             return None
         self._next_index = math.floor(t / self.sample_period + SCHEDULE_EPS) + 1
@@ -174,15 +192,35 @@ class ModelInversion:
             tbar = 0.0  # nothing integrated yet: only possible at a first sample, where Tbar is not used
         return self._sample(t, v_meas, omega_meas, tbar, normal_force)
 
-    def do_step(self, h: float, brake_torque: float) -> None:
-        """Integrate the held ``brake_torque`` input over a communication step of length ``h``; warn once when
-        ``h`` exceeds ``sample_period``."""
+    def do_step(self, h: float, brake_torque: float) -> Optional[InversionSample]:
+        """The doStep of a communication step of length ``h`` from the last point: a held ``brake_torque`` is
+        integrated over it; a continuous one is the torque at the point, its line from the previous point is
+        integrated and the sample due at the point taken (returned; None otherwise). Warns once when ``h``
+        exceeds ``sample_period``."""
         if h > self.sample_period * (1.0 + SCHEDULE_EPS) and not self.step_warned:
             self.step_warned = True
             log.warning("communication step %g s is longer than sample_period = %g s: the estimate degrades "
                         "(status %d); step at most every sample_period", h, self.sample_period, STATUS_STEP_TOO_LONG)
-        self._torque_int += brake_torque * h
-        self._torque_time += h
+        t = self._t_now
+        self._t_now = t + h
+        if not self.brake_torque_continuous:
+            self._torque_int += brake_torque * h
+            self._torque_time += h
+            return None
+        if self._have_tb_prev and t > self._t_tb_prev:
+            self._torque_int += 0.5 * (self._tb_prev + brake_torque) * (t - self._t_tb_prev)
+            self._torque_time += t - self._t_tb_prev
+        self._tb_prev, self._t_tb_prev, self._have_tb_prev = brake_torque, t, True
+        sample = None
+        if self.due(t):
+            self._next_index = math.floor(t / self.sample_period + SCHEDULE_EPS) + 1
+            tbar = self._torque_int / self._torque_time if self._torque_time > 0.0 else 0.0
+            _, v, w, fn = self._point
+            sample = self._sample(t, v, w, tbar, fn)
+        if not self._have_prev:  # a restart: the torque line starts again here
+            self._tb_prev, self._t_tb_prev = brake_torque, t
+            self._have_tb_prev = isinstance(brake_torque, (int, float)) and math.isfinite(brake_torque)
+        return sample
 
     # -- one sample ------------------------------------------------------------------------------------------
     def push(self, t: float, v_meas: float, omega_meas: float, brake_torque_mean: float,
@@ -192,6 +230,7 @@ class ModelInversion:
 
     def _restart(self) -> None:
         self._have_prev = False
+        self._have_tb_prev = False
         self._have_d = False
         self._d = 0.0
         self._torque_int = 0.0
@@ -235,21 +274,27 @@ class ModelInversion:
 
 def invert_signals(t: np.ndarray, v_meas: np.ndarray, omega_meas: np.ndarray, brake_torque: np.ndarray, *,
                    vehicle: Vehicle = Vehicle(), sample_period: float = 1e-3, min_speed: float = 3.0,
-                   derivative_tau: float = 0.0, normal_force: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                   derivative_tau: float = 0.0, normal_force: np.ndarray | None = None,
+                   brake_torque_continuous: bool = False) -> dict[str, np.ndarray]:
     """Run the FMU-exact inversion over signals at communication points ``t`` (row k: inputs at t_k;
     ``normal_force``: the wheel load at t_k, None: not connected;
-    ``brake_torque[k]`` is the torque applied over [t_k, t_{k+1}]), e.g. an output of
+    ``brake_torque[k]`` is the torque applied over [t_k, t_{k+1}], or with ``brake_torque_continuous`` the
+    torque at t_k), e.g. an output of
     :func:`estimator.reference.simulate_reference`. Returns the pairs: ``t``, ``lam``, ``mu``, ``torque_mean``,
     ``omega_dot`` (one entry per pair)."""
     t = np.asarray(t, dtype=float)
-    inv = ModelInversion(vehicle, sample_period=sample_period, min_speed=min_speed, derivative_tau=derivative_tau)
+    inv = ModelInversion(vehicle, sample_period=sample_period, min_speed=min_speed, derivative_tau=derivative_tau,
+                         brake_torque_continuous=brake_torque_continuous)
     pairs: list[InversionSample] = []
     for k in range(t.size):
         fn = 0.0 if normal_force is None else float(normal_force[k])
         s = inv.communication_point(float(t[k]), float(v_meas[k]), float(omega_meas[k]), fn)
         if s is not None and s.is_pair:
             pairs.append(s)
-        if k + 1 < t.size:
-            inv.do_step(float(t[k + 1] - t[k]), float(brake_torque[k]))
+        if k + 1 < t.size or brake_torque_continuous:  # a continuous torque's last point is sampled in its doStep
+            h = float(t[k + 1] - t[k]) if k + 1 < t.size else sample_period
+            s = inv.do_step(h, float(brake_torque[k]))
+            if s is not None and s.is_pair:
+                pairs.append(s)
     return {name: np.array([getattr(p, name) for p in pairs], dtype=float)
             for name in ("t", "lam", "mu", "torque_mean", "omega_dot", "mu_torque")}

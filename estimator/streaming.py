@@ -54,7 +54,7 @@ class StreamingEstimator:
 
     def __init__(self, vehicle: Vehicle = Vehicle(), *, sample_period: float = 1e-3, min_speed: float = 3.0,
                  fallback_slip_opt: float = 0.1, slip_opt_min: float = 0.02, slip_opt_max: float = 0.4,
-                 derivative_tau: float = 0.0):
+                 derivative_tau: float = 0.0, brake_torque_continuous: bool = False):
         for name, value in (("fallback_slip_opt", fallback_slip_opt), ("slip_opt_min", slip_opt_min),
                             ("slip_opt_max", slip_opt_max)):
             if not isinstance(value, (int, float)) or not (0.0 <= value <= 1.0):
@@ -66,7 +66,8 @@ class StreamingEstimator:
         self.slip_opt_min = float(slip_opt_min)
         self.slip_opt_max = float(slip_opt_max)
         self.inversion = ModelInversion(vehicle, sample_period=sample_period, min_speed=min_speed,
-                                        derivative_tau=derivative_tau)
+                                        derivative_tau=derivative_tau,
+                                        brake_torque_continuous=brake_torque_continuous)
         self.reset()
 
     # -- state --------------------------------------------------------------------------------------------------
@@ -128,11 +129,14 @@ class StreamingEstimator:
         return self.slip_opt_hat
 
     def do_step(self, h: float, brake_torque: float) -> None:
-        """FMU-exact: the torque applied over the next ``h`` seconds."""
+        """FMU-exact: the torque applied over the next ``h`` seconds (held), or the torque at this point
+        (``brake_torque_continuous``: the point's sample is taken here)."""
         warned = self.inversion.step_warned
-        self.inversion.do_step(h, brake_torque)
+        s = self.inversion.do_step(h, brake_torque)
         if self.inversion.step_warned and not warned and self.valid:  # as the FMU: at the warning only
             self.status = inv.STATUS_STEP_TOO_LONG
+        if s is not None:
+            self._handle(s)
 
     def push(self, t: float, v_meas: float, omega_meas: float, brake_torque_mean: float,
              normal_force: float = 0.0) -> float:
@@ -173,8 +177,8 @@ class StreamingEstimator:
     def run_signals(self, t: np.ndarray, v_meas: np.ndarray, omega_meas: np.ndarray,
                     brake_torque: np.ndarray, normal_force: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """FMU-exact run over signals at communication points (``brake_torque[k]`` applied over
-        [t_k, t_{k+1}]; ``normal_force`` None: not connected); returns the outputs at each communication
-        point (arrays like ``t``)."""
+        [t_k, t_{k+1}], or the torque at t_k with ``brake_torque_continuous``; ``normal_force`` None: not
+        connected); returns the outputs at each communication point (arrays like ``t``)."""
         t = np.asarray(t, dtype=float)
         names = ("slip_opt_hat", "slip_meas", "mu_meas", "valid", "window_fill", "status")
         out = {n: np.empty(t.size, dtype=bool if n == "valid" else (np.int32 if n in ("window_fill", "status")

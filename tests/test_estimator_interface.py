@@ -1,6 +1,6 @@
 """The estimator FMU as a drop-in for other people's braking simulations (issue 14), checked from outside.
 
-normal_force input (connected / not connected), the status output and its enumeration, physical
+normal_force input (connected / not connected), a continuous (sampled) brake torque, the status output and its enumeration, physical
 plausibility checks that reveal wrong mass, radius and inertia within the first second of braking (on the
 foreign aircraft plant of benchmarks/foreign_plant.py, written apart from optislip's plant and master),
 wheel-lock hold, the one-time warning for communication steps longer than sample_period (also through
@@ -132,6 +132,90 @@ def test_rls_estimator_takes_normal_force_and_reports_status(built_fmus, tmp_pat
         d.close()
     np.testing.assert_allclose(res["fn"]["mu_meas"][1:] * 0.6, res["unset"]["mu_meas"][1:], rtol=1e-12)
     assert np.all(res["fn"]["status"] == inv.STATUS_ESTIMATING) and res["fn"]["valid"].all()
+
+
+# ---------------------------------------------------------------------------------------- brake_torque_continuous
+
+
+def ramp_torque_signals(n: int = 300, h: float = TS, mu0: float = 0.45):
+    """A torque that is a straight line in time (an actuator's state, sampled) and the wheel speed that the wheel
+    equation J domega/dt = r N mu0 - Tb gives for it: exact pairs have mu = mu0 at every sample."""
+    t = np.arange(n) * h
+    v = 50.0 - 5.0 * t
+    t0, t1 = VEH.radius * MG * mu0 + 7.0, 200.0        # N m (about the torque that holds the slip), N m / s
+    tb = t0 + t1 * t
+    w = v[0] * 0.92 / VEH.radius + (VEH.radius * MG * mu0 * t - t0 * t - 0.5 * t1 * t * t) / VEH.inertia
+    return t, v, w, tb, mu0, t1
+
+
+def run_torque_after_read(d, t, v, w, tb):
+    """The documented call order: set v and omega, read, set brake_torque, doStep."""
+    out = {"mu_meas": np.empty(t.size), "slip_opt_hat": np.empty(t.size), "status": np.empty(t.size, int)}
+    for k in range(t.size):
+        d.set(v_meas=float(v[k]), omega_meas=float(w[k]))
+        hat, _, mu, _, _ = d.outputs()
+        out["mu_meas"][k], out["slip_opt_hat"][k], out["status"][k] = mu, hat, d.status()
+        d.set(brake_torque=float(tb[k]))
+        if k + 1 < t.size:
+            d.step(float(t[k]), float(t[k + 1] - t[k]))
+    return out
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_continuous_brake_torque_is_a_line_between_points_and_gives_exact_pairs(drivers, version):
+    from optislip.estimator.streaming import MLPEstimator
+    from optislip.models import DEFAULT_MODEL
+
+    t, v, w, tb, mu0, t1 = ramp_torque_signals()
+    cont = drivers(version, {"brake_torque_continuous": True})
+    a = run_torque_after_read(cont, t, v, w, tb)
+    cont.close()
+    held = drivers(version)
+    b = run_torque_after_read(held, t, v, w, tb)
+    held.close()
+    late = np.arange(t.size) >= 3
+    # the straight line is exact for a torque that changes linearly; a held torque is T1 h / 2 short in every pair
+    np.testing.assert_allclose(a["mu_meas"][late], mu0, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(b["mu_meas"][late], mu0 - t1 * TS / 2 / (VEH.radius * MG), rtol=0, atol=1e-9)
+    # a point's sample is taken in its doStep: its pair is read at the next point, whatever the call order
+    both = drivers(version, {"brake_torque_continuous": True})
+    c = both.run(t, v, w, tb)   # brake_torque set with v and omega, before reading
+    both.close()
+    for key in ("mu_meas", "slip_opt_hat", "status"):
+        np.testing.assert_array_equal(a[key], c[key])
+    # the Python reference does the same
+    py = MLPEstimator(DEFAULT_MODEL, brake_torque_continuous=True).run_signals(t, v, w, tb)
+    np.testing.assert_allclose(c["mu_meas"], py["mu_meas"], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(c["status"], py["status"])
+    assert np.abs(c["slip_opt_hat"] - py["slip_opt_hat"]).max() <= 1e-5
+    with pytest.raises(ValueError, match="brake_torque_continuous"):
+        MLPEstimator(DEFAULT_MODEL, brake_torque_continuous="yes")
+
+
+def test_continuous_brake_torque_drops_an_unusable_torque_and_recovers(drivers):
+    t, v, w, tb, mu0, _ = ramp_torque_signals(200)
+    tb = tb.copy()
+    tb[120] = math.nan
+    d = drivers(2, {"brake_torque_continuous": True})
+    out = d.run(t, v, w, tb)
+    d.close()
+    assert np.all(np.isfinite(out["mu_meas"])) and np.all(np.isfinite(out["slip_opt_hat"]))
+    assert out["status"][121] == inv.STATUS_INPUT_NOT_USABLE and out["slip_opt_hat"][121] == FALLBACK
+    assert any("not usable" in m for st, m in d.messages if st == 1)
+    # the line restarts at the next usable torque: exact pairs again two points later
+    np.testing.assert_allclose(out["mu_meas"][124:], mu0, rtol=0, atol=1e-9)
+    assert out["status"][-1] in (inv.STATUS_ESTIMATING, inv.STATUS_FILLING)
+
+
+def test_rls_estimator_takes_a_continuous_brake_torque(built_fmus, tmp_path):
+    from test_slip_estimator_fmu import FmuDriver, unzip
+
+    fmu = built_fmus[("rls_estimator", 3)]
+    t, v, w, tb, mu0, _ = ramp_torque_signals(200)
+    d = FmuDriver(fmu, unzip(fmu, tmp_path / "rls"), {"brake_torque_continuous": True})
+    out = d.run(t, v, w, tb)
+    d.close()
+    np.testing.assert_allclose(out["mu_meas"][3:], mu0, rtol=0, atol=1e-9)
 
 
 # ---------------------------------------------------------------------------------------- wrong parameters

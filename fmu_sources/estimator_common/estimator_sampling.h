@@ -9,9 +9,17 @@
  * on top of invert_sample(), and gets model_calculate_outputs() and model_do_step() from here.
  *
  * The model's Variables need v_meas, omega_meas, brake_torque, normal_force, mass, inertia, radius, g,
- * sample_period, min_speed, derivative_tau, fallback_slip_opt, slip_opt_hat, slip_meas, mu_meas,
- * valid, status; its ModelState next_index, fresh_point, have_prev, t_prev, w_prev, have_d, d,
- * torque_int, torque_time, n_invalid, step_warned, log_status, log_t, log_suppressed.
+ * sample_period, min_speed, derivative_tau, brake_torque_continuous, fallback_slip_opt, slip_opt_hat, slip_meas,
+ * mu_meas, valid, status; its ModelState next_index, fresh_point, have_prev, t_prev, w_prev, have_d, d,
+ * torque_int, torque_time, tb_prev, t_tb_prev, have_tb_prev, n_invalid, step_warned, log_status, log_t,
+ * log_suppressed.
+ *
+ * brake_torque_continuous: a held torque (false) is integrated as a step function (the value set before doStep
+ * at t acts over [t, t + h]); a sampled continuous one (true: a measured torque, an actuator's state) as the
+ * straight line between its values at consecutive points. Behind an actuator the held reading is off by about
+ * dTb/dt h / 2 in every pair, and that error moves with the slip: it tilts a window's friction slope (on snow
+ * from -0.065 to +0.15). A continuous torque's last value is known only once doStep is called, so its samples
+ * are taken there.
  *
  * normal_force: the wheel's load on the ground (N). 0 (its start value) means "not connected": the
  * inversion then uses mass * g, the behaviour before the input existed.
@@ -67,6 +75,7 @@ static bool sample_due(const Variables *v, const ModelState *s, double t) {
 
 static void restart_inversion(ModelState *s) {
     s->have_prev = false;
+    s->have_tb_prev = false;
     s->have_d = false;
     s->d = 0.0;
     s->torque_int = 0.0;
@@ -91,6 +100,8 @@ static void reset_sampling(Variables *v, ModelState *s) {
     s->fresh_point = false;
     s->t_prev = 0.0;
     s->w_prev = 0.0;
+    s->tb_prev = 0.0;
+    s->t_tb_prev = 0.0;
     s->n_invalid = 0;
     s->step_warned = false;
     s->log_valid = -1;
@@ -204,6 +215,7 @@ ModelStatus model_calculate_outputs(ModelInstance *inst) {
         s->fresh_point = false;
         return MODEL_OK;
     }
+    if (model_variables(inst)->brake_torque_continuous) return MODEL_OK; /* sampled in doStep */
     if (sample_due(model_variables(inst), s, t)) return take_sample(inst, t);
     return MODEL_OK;
 }
@@ -222,10 +234,27 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
                           STATUS_STEP_TOO_LONG);
         if (v->valid) v->status = STATUS_STEP_TOO_LONG;
     }
-    if (sample_due(v, s, t)) status = take_sample(inst, t);
-    /* the mean torque between samples: the input is held over [t, t + h] */
-    s->torque_int += v->brake_torque * h;
-    s->torque_time += h;
+    if (v->brake_torque_continuous) {
+        /* the piece [t_tb_prev, t] of the torque's straight-line interpolation, then the sample at t */
+        if (s->have_tb_prev && t > s->t_tb_prev) {
+            s->torque_int += 0.5 * (s->tb_prev + v->brake_torque) * (t - s->t_tb_prev);
+            s->torque_time += t - s->t_tb_prev;
+        }
+        s->tb_prev = v->brake_torque;
+        s->t_tb_prev = t;
+        s->have_tb_prev = true;
+        if (sample_due(v, s, t)) status = take_sample(inst, t);
+        if (!s->have_prev) { /* a restart (unusable input): the torque line starts again here */
+            s->tb_prev = v->brake_torque;
+            s->t_tb_prev = t;
+            s->have_tb_prev = isfinite(v->brake_torque);
+        }
+    } else {
+        if (sample_due(v, s, t)) status = take_sample(inst, t);
+        /* the mean torque between samples: the input is held over [t, t + h] */
+        s->torque_int += v->brake_torque * h;
+        s->torque_time += h;
+    }
     s->fresh_point = true;
     return status;
 }
