@@ -10,6 +10,10 @@ steps the FMU itself: its outputs reach the loop one step late) around the estim
 true lambda* of the surface under the wheel (the oracle), and how often the estimate was valid.
 
     OPTISLIP_CACHE=... nice -n 10 python benchmarks/foreign_plant.py [--cases N] [--seed S] [--fmu PATH]
+        [--no-libcosim] [--held-torque] [--fixed-point]
+
+``--fixed-point`` prints instead what the estimate is while the controller holds the slip at f lambda*
+(:func:`fixed_point_map`): the map a closed loop iterates.
 
 The FMU is the shipped model's (``cosim.export.ensure_estimator_fmu``) unless ``--fmu`` names another one.
 :class:`GearCase`, :func:`random_case` and :func:`run_case` are also used by tests/test_estimator_interface.py.
@@ -288,14 +292,15 @@ class RunOutcome:
 
 def run_case(case: GearCase, fmu: Optional[Path], *, coupling: str = "gauss-seidel", connect_normal_force: bool = True,
              estimator_params: Optional[dict[str, float]] = None, t_max: float = 40.0,
-             torque_continuous: bool = True) -> RunOutcome:
+             torque_continuous: bool = True, held_ref: Optional[float] = None) -> RunOutcome:
     """One rollout: free rolling for FREE_ROLL s, then PI slip control at the estimate (``fmu``) or at the
     true lambda* (``fmu`` None). ``coupling``: ``gauss-seidel`` (the controller sees the estimate of this
     point), ``jacobi`` (of the previous point) or ``libcosim`` (the FMU stepped by libcosim; its estimate of
     a point is read after the step, so the controller sees the previous point's, as with ``jacobi``).
     ``estimator_params`` override the wheel's true mass, inertia and radius given to the FMU (to test wrong
     parameters). ``torque_continuous``: tell the FMU that ``brake_torque`` is a sampled continuous signal (the
-    actuator's state), as its documentation says to; False feeds it as a held torque."""
+    actuator's state), as its documentation says to; False feeds it as a held torque. ``held_ref``: the controller
+    tracks this fixed set-point instead (the estimate is still computed and recorded: :func:`fixed_point_map`)."""
     if coupling not in ("gauss-seidel", "jacobi", "libcosim"):
         raise ValueError(f"coupling = {coupling!r}: expected 'gauss-seidel', 'jacobi' or 'libcosim'")
     rng = np.random.default_rng(case.seed)
@@ -344,6 +349,8 @@ def run_case(case: GearCase, fmu: Optional[Path], *, coupling: str = "gauss-seid
             ts.append(t), hats.append(hat), sts.append(status), valids.append(valid)
         else:
             ref = surf.lambda_star()
+        if held_ref is not None:
+            ref = held_ref
         cmd = ctrl.command(ref, lam_meas, STEP) if braking else 0.0
         if est is not None:
             est.set(brake_torque=tb_applied)   # the torque applied over this step (the actuator's state now)
@@ -388,6 +395,21 @@ def run_case(case: GearCase, fmu: Optional[Path], *, coupling: str = "gauss-seid
                       messages=messages)
 
 
+def fixed_point_map(case: GearCase, fmu: Path, factors: Sequence[float] = (0.6, 0.8, 0.9, 1.0, 1.1, 1.25), *,
+                    t_max: float = 1.8) -> list[tuple[float, float, float]]:
+    """The estimator's answer while the controller holds the slip at ``f`` lambda* of the first surface, for each
+    ``f``: (f, mean estimate / lambda*, its standard deviation / lambda*) over the last second. A loop that feeds
+    the estimate back settles where the estimate equals the set-point; an estimator that knows lambda* gives 1
+    for every f, one that says "the peak is where the slip is" gives f."""
+    lam_star = case.segments[0][1].lambda_star()
+    out = []
+    for f in factors:
+        o = run_case(case, fmu, held_ref=f * lam_star, t_max=t_max)
+        m = (o.t > t_max - 1.0) & (o.t < t_max)
+        out.append((f, float(np.mean(o.slip_opt_hat[m])) / lam_star, float(np.std(o.slip_opt_hat[m])) / lam_star))
+    return out
+
+
 # ------------------------------------------------------------------------------------------ main
 
 
@@ -398,6 +420,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=14, help="random seed of the wheel family (default 14)")
     ap.add_argument("--fmu", type=Path, default=None, help="estimator FMU (default: the shipped model's)")
     ap.add_argument("--no-libcosim", action="store_true", help="skip the libcosim column (needs libcosimpy)")
+    ap.add_argument("--fixed-point", action="store_true",
+                    help="print each case's fixed-point map instead (the estimate with the slip held at f lambda*)")
     ap.add_argument("--held-torque", action="store_true",
                     help="give the FMU the actuator's torque as a held torque (brake_torque_continuous false)")
     args = ap.parse_args(argv)
@@ -414,6 +438,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.no_libcosim:
         variants.append(("libcosim+Fn", "libcosim", True))
     print(f"estimator FMU: {fmu}")
+    if args.fixed_point:
+        print("case   lam*   estimate / lam* (std) with the slip held at f lam*, f = 0.6 0.8 0.9 1.0 1.1 1.25")
+        for k in range(args.cases):
+            case = random_case(rng, k)
+            cells = " ".join(f"{f:.2f}->{m:.2f}({sd:.2f})" for f, m, sd in fixed_point_map(case, fmu))
+            print(f"{case.name:6s} {case.segments[0][1].lambda_star():.3f}  {cells}", flush=True)
+        return 0
     print("case   load_t  r_m   J     lam*(segments)        split  | d_true_m | "
           + " ".join(f"{n:>11s}" for n, _, _ in variants) + " | valid% (GS+Fn)")
     gaps: dict[str, list[float]] = {n: [] for n, _, _ in variants}
