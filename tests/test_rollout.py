@@ -145,6 +145,19 @@ def test_the_aircraft_tables_controller_gains_reach_the_controller(fmus):
             assert ring["default"] < 0.1 * ring["car"], ring
 
 
+def test_the_estimator_reads_the_wheels_torque_as_a_continuous_signal(fmus):
+    # the wheel's brake_torque output is the actuator's state: read as held over the step its error moves with
+    # the slip and, on snow's flat post-peak curve, the estimate climbs to several times lambda* (docs/aircraft.md)
+    runs = {held: short("737-S", fmus, 3.0, controller="pi", estimator="mlp",
+                        estimator_params={"brake_torque_continuous": False} if held else None)
+            for held in (False, True)}
+    late = runs[False].t > 1.0
+    lam_star = runs[False].signals["slip_opt_true[0]"][-1]
+    for g in (0, 1):
+        assert abs(np.mean(runs[False].signals[f"slip_ref[{g}]"][late]) - lam_star) < 0.01
+        assert np.mean(runs[True].signals[f"slip_ref[{g}]"][late]) > 2.0 * lam_star
+
+
 def test_aircraft_table_problems_are_listed_together():
     with pytest.raises(ScenarioError) as err:
         scenario_from_dict({"aircraft": {"model": "../737", "wheel_radius": -1, "reverse_thrust": "yes",
