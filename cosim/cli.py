@@ -284,6 +284,9 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     from optislip.cosim.scenarios.aircraft import aircraft_scenario_names
 
     names = args.scenarios.split(",")
+    if args.scenarios in ("paper", "aircraft") and Path(args.scenarios).is_dir():
+        print(f"optislip campaign: --scenarios {args.scenarios} runs the built-in {args.scenarios} scenarios, not the "
+              f"folder ./{args.scenarios} here; pass --scenarios ./{args.scenarios} for the folder", file=sys.stderr)
     if args.scenarios == "aircraft" or all(n in aircraft_scenario_names() for n in names):
         from optislip.cosim.aircraft_campaign import run_aircraft_campaign
 

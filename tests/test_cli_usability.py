@@ -156,3 +156,14 @@ def test_aircraft_campaign_refuses_options_it_cannot_honour(tmp_path, extra):
     assert r.returncode == 2
     assert f"{extra[0]}: not for aircraft rollouts" in r.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_a_folder_named_like_a_scenario_keyword_is_pointed_out(tmp_path):
+    """``--scenarios aircraft`` is the built-in set; a folder of that name in the working directory is named in a
+    note, with how to run it instead."""
+    (tmp_path / "aircraft").mkdir()
+    (tmp_path / "aircraft" / "mine.toml").write_text('name = "mine"\n[[segments]]\nsurface = "snow"\n')
+    r = optislip("campaign", "--scenarios", "aircraft", "--coupling", "jacobi", "--out", str(tmp_path / "o"),
+                 cwd=tmp_path)
+    assert r.returncode == 2  # refused for its --coupling, after the note
+    assert "not the folder ./aircraft here; pass --scenarios ./aircraft for the folder" in r.stderr
