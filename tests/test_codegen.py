@@ -154,6 +154,57 @@ def test_portable_and_avx2_paths_give_identical_results(tmp_path):
     assert np.max(np.abs(portable(x) - ort_run(path, x))) <= 1e-5
 
 
+def _skipping_model(rng) -> onnx.ModelProto:
+    """A front-end matrix whose tiles each read half the inputs, then two ReLU layers, then a 16-wide output
+    with a -0.0 bias over a column of zero weights (where leaving out the +0 terms would flip the sign)."""
+    w0 = np.zeros((40, 64), np.float32)
+    w0[:20, :32] = rng.normal(size=(20, 32)) * (rng.uniform(size=(20, 32)) < 0.5)
+    w0[20:, 32:] = rng.normal(size=(20, 32))
+    w2 = rng.normal(scale=0.3, size=(48, 16)).astype(np.float32)
+    w2[:, 5] = 0.0
+    b2 = rng.normal(size=16).astype(np.float32)
+    b2[5] = -0.0
+    nodes = [helper.make_node("Gemm", ["x", "W0", "B0"], ["h0"], name="front"),
+             helper.make_node("Relu", ["h0"], ["a0"], name="act0"),
+             helper.make_node("Gemm", ["a0", "W1", "B1"], ["h1"], name="fc1"),
+             helper.make_node("Relu", ["h1"], ["a1"], name="act1"),
+             helper.make_node("Gemm", ["a1", "W2", "B2"], ["y"], name="fc2")]
+    inits = {"W0": w0, "B0": rng.normal(scale=0.5, size=64).astype(np.float32),
+             "W1": rng.normal(scale=0.2, size=(64, 48)).astype(np.float32),
+             "B1": rng.normal(scale=0.5, size=48).astype(np.float32), "W2": w2, "B2": b2}
+    return make_graph(nodes, inits, in_shape=("N", 40), out_shape=["N", 16])
+
+
+def test_left_out_zero_terms_give_the_same_bits_as_every_term(tmp_path, monkeypatch):
+    """Dense steps leave out inputs a ReLU made exactly 0, and per tile the inputs whose weights there are all
+    0; the results must be the bits of visiting every input (signs of zero, infinities and NaN included), on
+    both code paths, and match onnxruntime."""
+    m = _skipping_model(np.random.default_rng(21))
+    text = codegen.generate_c(m)
+    assert "nz[64]" in text and "nz[48]" not in text  # fc1 skips ReLU zeros; fc2 (the -0.0 bias) does not
+    assert "network_r0[" in text and "isfinite(" in text  # the front-end visits half its inputs per tile
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-1, 1, (2000, 40)).astype(np.float32)
+    x[:100] = np.where(rng.uniform(size=(100, 40)) < 0.02, np.inf, x[:100])
+    x[100:200] = np.where(rng.uniform(size=(100, 40)) < 0.02, np.nan, x[100:200])
+    x[200:300] = np.where(rng.uniform(size=(100, 40)) < 0.02, -np.inf, x[200:300])
+    x[300:400] = -np.abs(x[300:400])  # many front-end outputs <= 0: whole ReLU layers of zeros
+    got = {}
+    for name, flags in (("fast", []), ("portable", ["-DNETWORK_NO_DISPATCH"])):
+        (tmp_path / name).mkdir()
+        got[name] = compile_networks(tmp_path / name, {"network": m}, extra_flags=flags)["network"](x)
+    monkeypatch.setattr(codegen, "_dense_modes", lambda p, tile: {j: "all" for j in range(len(p.steps))})
+    (tmp_path / "every").mkdir()
+    every = compile_networks(tmp_path / "every", {"network": m})["network"](x)
+    assert "nz[" not in codegen.generate_c(m)
+    for name, y in got.items():
+        np.testing.assert_array_equal(y.view(np.uint32), every.view(np.uint32), err_msg=name)
+    assert np.signbit(every[400:, 5]).sum() == 0  # the case the -0.0 guard is for did occur (+0 there)
+    finite = np.isfinite(x).all(axis=1)
+    assert np.isnan(every[~finite]).any()
+    assert np.max(np.abs(every[finite] - ort_run(m, x[finite]))) <= 1e-5
+
+
 def test_second_mlp_tanh_with_input_normalisation(tmp_path):
     """P = 30, three hidden layers of 64 Tanh, (x - mean) / std in the graph: the exporter is general."""
     rng = np.random.default_rng(3)

@@ -579,12 +579,13 @@ def test_hostile_names_on_every_new_layer_reach_the_c_only_as_comments(tmp_path)
 
 # ------------------------------------------------------------------------------------------- unchanged output
 
-#: SHA-256 of the shipped models' ONNX files and of the C generated for them before issue 16: the new
-#: operators must not change a byte of it (checked while the shipped file is the one measured).
+#: SHA-256 of the shipped models' ONNX files and of the C generated for them: new operators must not change a
+#: byte of it (checked while the shipped file is the one measured). Re-pinned once for issue 15's speed (dense
+#: steps leave out exactly-zero terms; tests/test_codegen.py checks that this gives the same bits).
 SHIPPED_C = {"slip_mlp.onnx": ("3627c16ee61279c66765e75d623a2889b688df87225a73cddfae6d0ac03b53b1",
-                               "3c495d8dbaa1a5901cdfa26a0c50a6a47ec001a9ec44637ee37eacb2d3825988"),
+                               "332be46ae44cde07cac6a204587433c86b9f7435cb701beb4bf4b43945d0c422"),
              "paper_mlp.onnx": ("e89c1c1118fec1d8187c428926d319500b913f2fa9956e34a11a53ec8040ccbb",
-                                "66e3b5af7bb08f5c32bf1b6522af665abb70bc65630153c1cdf34a6e3cf249b5")}
+                                "c7ba231d916de219e5c617e5a484bd219f48c6202a5df08dd67716aed3847a82")}
 
 
 @pytest.mark.parametrize("name", list(SHIPPED_C))
