@@ -358,7 +358,13 @@ def generate_variables_h(model: Model, identifier: str | None = None) -> str:
             f"{'true' if has_min else 'false'}, {'true' if has_max else 'false'}, "
             f"{float(v.get('min', 0.0))!r}, {float(v.get('max', 0.0))!r}, "
             f"{'true' if v.get('accept_invalid', False) else 'false'}}},")
-    lines += ["};", "", "static void variables_set_start(Variables *v) {"]
+    outputs = [i for i, v in enumerate(model.variables) if v["causality"] == "output" and v["type"] == "Float64"]
+    # the framework checks these after every calculation: a short list, not a walk over every parameter
+    lines += ["};", "", f"#define N_FLOAT64_OUTPUTS {len(outputs)}",
+              "/* variable_table indices of the Float64 outputs (one unused entry if there are none) */",
+              f"static const uint32_t float64_outputs[{max(1, len(outputs))}] = {{"
+              + ", ".join(f"{i}u" for i in outputs or [0]) + "};", "",
+              "static void variables_set_start(Variables *v) {"]
     for v in model.variables:
         if "start" in v:
             target = v["name"] if "array" not in v else f"{v['array']}[{v['index']}]"

@@ -215,11 +215,10 @@ int fw_enter_initialization_mode(ModelInstance *inst) {
 /* After every model calculation: a Float64 output that is NaN or infinite is an error, never an OK value
  * handed to the importer (the model left its valid range). The caller then moves to the error state. */
 static int check_outputs_finite(ModelInstance *inst, const char *function) {
-    size_t i;
-    for (i = 0; i < N_VARIABLES; i++) {
-        const VariableInfo *info = &variable_table[i];
+    int i; /* signed: N_FLOAT64_OUTPUTS may be 0 */
+    for (i = 0; i < N_FLOAT64_OUTPUTS; i++) {
+        const VariableInfo *info = &variable_table[float64_outputs[i]];
         double x;
-        if (info->causality != CA_OUTPUT || info->type != VT_FLOAT64) continue;
         memcpy(&x, (const char *)&inst->core.v + info->offset, sizeof x);
         if (!isfinite(x)) {
             fw_log(inst, FW_ERROR, "logStatusError",
