@@ -213,17 +213,23 @@ class _NativeGears:
         body = sets + [{"code": native.RECORD, "label": "record"}] + steps + gets
         self.body, self.body_labels = self._pack(native.Op, body)
         self.first, self.first_labels = self._pack(native.Op, first)
-        fn = ctypes.CFUNCTYPE(ctypes.c_int)(ctypes.cast(dll.optislip_run, ctypes.c_void_p).value)
-        fn.argtypes = None  # prototype-less: every argument below is a ctypes object of the exact C type
+        # one argument block per list: a call converts one pointer (12 arguments cost ~3 us a step)
+        fn = ctypes.CFUNCTYPE(ctypes.c_int)(ctypes.cast(dll.optislip_run_args, ctypes.c_void_p).value)
+        fn.argtypes = None  # prototype-less: the argument is a c_void_p holding the block's address
         self.k = ctypes.c_int64(0)
         self.fail_op = ctypes.c_int64(-1)
         self.fail_status = ctypes.c_int(0)
-        common = (ctypes.c_int(0), ctypes.c_void_p(ctypes.addressof(self.bus)), ctypes.c_int64(self.n_bus),
-                  ctypes.c_double(h), ctypes.c_void_p(self.rec.ctypes.data), ctypes.c_int64(rows),
-                  ctypes.pointer(self.k), ctypes.c_int64(rows), ctypes.pointer(self.fail_op),
-                  ctypes.pointer(self.fail_status))
-        self.run_body = functools.partial(fn, self.body, ctypes.c_int64(len(body)), *common)
-        self.run_first = functools.partial(fn, self.first, ctypes.c_int64(len(first)), *common)
+
+        def block(ops: Any, n_ops: int) -> Any:
+            args = native.RunArgs(ops=ctypes.addressof(ops), n_ops=n_ops, loop=0, bus=ctypes.addressof(self.bus),
+                                  n_bus=self.n_bus, h=h, rec=self.rec.ctypes.data, rec_rows=rows,
+                                  k_io=ctypes.addressof(self.k), kend=rows, fail_op=ctypes.addressof(self.fail_op),
+                                  fail_status=ctypes.addressof(self.fail_status))
+            self._keep.append(args)
+            return functools.partial(fn, ctypes.c_void_p(ctypes.addressof(args)))
+
+        self.run_body = block(self.body, len(body))
+        self.run_first = block(self.first, len(first))
 
     def _pack(self, op_type: Any, ops: list[dict[str, Any]]) -> tuple[Any, list[str]]:
         arr = (op_type * max(1, len(ops)))()

@@ -57,6 +57,26 @@ class Op(ctypes.Structure):
     ]
 
 
+class RunArgs(ctypes.Structure):
+    """The arguments of ``optislip_run`` in one block (the C struct ``optislip_args``, for
+    ``optislip_run_args``: one pointer per call instead of 12 ctypes conversions)."""
+
+    _fields_ = [
+        ("ops", ctypes.c_void_p),
+        ("n_ops", ctypes.c_int64),
+        ("loop", ctypes.c_int64),
+        ("bus", ctypes.c_void_p),
+        ("n_bus", ctypes.c_int64),
+        ("h", ctypes.c_double),
+        ("rec", ctypes.c_void_p),
+        ("rec_rows", ctypes.c_int64),
+        ("k_io", ctypes.c_void_p),
+        ("kend", ctypes.c_int64),
+        ("fail_op", ctypes.c_void_p),
+        ("fail_status", ctypes.c_void_p),
+    ]
+
+
 # --------------------------------------------------------------------------------------------------------
 # Building and loading the kernel (once per process)
 
@@ -140,6 +160,13 @@ def load_kernel() -> ctypes.CDLL:
             if dll.optislip_op_size() != ctypes.sizeof(Op):
                 raise NativeBackendError(
                     f"native backend: {path}: op size {dll.optislip_op_size()} != {ctypes.sizeof(Op)} (layout mismatch)")
+            dll.optislip_args_size.restype = ctypes.c_int64
+            dll.optislip_args_size.argtypes = []
+            if dll.optislip_args_size() != ctypes.sizeof(RunArgs):
+                raise NativeBackendError(f"native backend: {path}: argument block size {dll.optislip_args_size()} !="
+                                         f" {ctypes.sizeof(RunArgs)} (layout mismatch)")
+            dll.optislip_run_args.restype = ctypes.c_int
+            dll.optislip_run_args.argtypes = [ctypes.POINTER(RunArgs)]
             dll.optislip_run.restype = ctypes.c_int
             dll.optislip_run.argtypes = [
                 ctypes.POINTER(Op), ctypes.c_int64, ctypes.c_int, ctypes.c_void_p, ctypes.c_int64, ctypes.c_double,

@@ -190,3 +190,28 @@ int optislip_run(const optislip_op *ops, int64_t n_ops, int loop, double *bus, i
     *k_io = k;
     return RUN_END;
 }
+
+/* The arguments of optislip_run in one struct (layout mirrored by RunArgs in cosim/native.py): a caller that
+ * runs a short list once per step from Python (cosim/rollout.py) passes one pointer; ctypes converting the 12
+ * arguments of optislip_run costs ~3 us a call. */
+typedef struct {
+    const optislip_op *ops;
+    int64_t n_ops;
+    int64_t loop;
+    double *bus;
+    int64_t n_bus;
+    double h;
+    double *rec;
+    int64_t rec_rows;
+    int64_t *k_io;
+    int64_t kend;
+    int64_t *fail_op;
+    int *fail_status;
+} optislip_args;
+
+int64_t optislip_args_size(void) { return (int64_t)sizeof(optislip_args); }
+
+int optislip_run_args(const optislip_args *a) {
+    return optislip_run(a->ops, a->n_ops, (int)a->loop, a->bus, a->n_bus, a->h, a->rec, a->rec_rows, a->k_io, a->kend,
+                        a->fail_op, a->fail_status);
+}
