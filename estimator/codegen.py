@@ -1459,8 +1459,9 @@ def _tile_rows(s: Step, tile: int) -> list[np.ndarray] | None:
 
 def _dense_modes(p: NetworkProgram, tile: int) -> dict[int, str]:
     """How each tiled dense step visits its inputs: ``zeros`` (its input comes from a ReLU: the inputs that
-    are exactly 0 are left out, found at run time), ``rows`` (per tile, only the inputs with a nonzero weight
-    there, unless an input is not finite) or ``all``. Both skips are bit-exact (:func:`_skip_exact`)."""
+    are exactly 0 are left out, found at run time; weights laid out [in][out]), ``rows`` (per tile, only the
+    inputs with a nonzero weight there, unless an input is not finite) or ``all``. Both skips are bit-exact
+    (:func:`_skip_exact`)."""
     made_by = {s.dst: s.kind for s in p.steps}
     modes = {}
     for j, s in enumerate(p.steps):
@@ -1519,9 +1520,16 @@ def _emit(p: NetworkProgram, prefix: str, source_name: str, digest: str) -> str:
                     out.append(_c_array(f"{prefix}_b{j}", s.bias, T, is_double))
             else:
                 nt = -(-s.n_out // tile)
+                layout = (f"[{s.n_in} in][{nt * tile} out]" if modes[j] == "zeros" else
+                          f"[{nt} tiles][{s.n_in} in][{tile} out]")
                 out.append(f"/* step {j}: dense {s.n_in}->{s.n_out} ({escape.c_comment_text(s.node)}); weight laid out "
-                           f"[{nt} tiles][{s.n_in} in][{tile} out], zero-padded */\n")
-                out.append(_c_array(f"{prefix}_w{j}", _packed(s.weight, tile), T, is_double))
+                           f"{layout}, zero-padded */\n")
+                if modes[j] == "zeros":  # one input's weights to every output, contiguous
+                    padded = np.zeros((s.n_in, nt * tile), dtype=s.weight.dtype)
+                    padded[:, :s.n_out] = s.weight
+                    out.append(_c_array(f"{prefix}_w{j}", padded, T, is_double))
+                else:
+                    out.append(_c_array(f"{prefix}_w{j}", _packed(s.weight, tile), T, is_double))
                 bias = np.zeros(nt * tile, dtype=s.weight.dtype)
                 if s.bias is not None:
                     bias[:s.n_out] = s.bias
@@ -1644,15 +1652,36 @@ def _tile_loop(s: Step, j: int, x: str, y: str, prefix: str, tile: int, visit: s
             f"        for (i = 0; i < {tile}; ++i) {y}[j * {tile} + i] = acc[i];\n    }}\n")
 
 
+def _sparse_input_dense(s: Step, j: int, x: str, y: str, prefix: str, tile: int, *, vector: bool) -> str:
+    """A dense step after a ReLU: y = bias, then y += x[k] * row k for each input k that is not exactly 0, in
+    input order (rows of every output contiguous: whole rows stream from memory, y stays in L1)."""
+    T, w, b = f"{prefix}_real_t", f"{prefix}_w{j}", f"{prefix}_b{j}"
+    zero = "0.0" if s.weight.dtype == np.float64 else "0.0f"
+    n_pad = -(-s.n_out // tile) * tile
+    if vector:
+        vec, nv = f"{prefix}_vec_t", n_pad // (tile // 4)
+        bcast = ", ".join(["xk"] * (tile // 4))
+        body = (f"    {{\n        {vec} *yv = ({vec} *){y};\n        const {vec} *bv = (const {vec} *){b};\n"
+                f"        for (j = 0; j < {nv}; ++j) yv[j] = bv[j];\n"
+                "        for (m = 0; m < cnt; ++m) {\n"
+                f"            const {T} xk = {x}[nz[m]];\n            const {vec} xv = {{{bcast}}};\n"
+                f"            const {vec} *wk = (const {vec} *)({w} + (long)nz[m] * {n_pad});\n"
+                f"            for (j = 0; j < {nv}; ++j) yv[j] += xv * wk[j];\n        }}\n    }}\n")
+    else:
+        body = (f"    for (i = 0; i < {n_pad}; ++i) {y}[i] = {b}[i];\n"
+                "    for (m = 0; m < cnt; ++m) {\n"
+                f"        const {T} xk = {x}[nz[m]];\n"
+                f"        const {T} *wk = {w} + (long)nz[m] * {n_pad};\n"
+                f"        for (i = 0; i < {n_pad}; ++i) {y}[i] += xk * wk[i];\n    }}\n")
+    return (f"    {{\n    int nz[{s.n_in}], cnt = 0, m;\n"  # the nonzero inputs, listed without branches
+            f"    for (k = 0; k < {s.n_in}; ++k) {{ nz[cnt] = k; cnt += {x}[k] != {zero}; }}\n" + body + "    }\n")
+
+
 def _tiled_dense(s: Step, j: int, x: str, y: str, prefix: str, tile: int, mode: str, *, vector: bool) -> str:
-    """A tiled dense step in its mode (:func:`_dense_modes`)."""
+    """A dense step of more than a few outputs in its mode (:func:`_dense_modes`)."""
     every = f"for (k = 0; k < {s.n_in}; ++k) {{"
-    if mode == "zeros":  # the inputs a ReLU left nonzero, listed without branches
-        zero = "0.0" if s.weight.dtype == np.float64 else "0.0f"
-        return (f"    {{\n    int nz[{s.n_in}], cnt = 0, m;\n"
-                f"    for (k = 0; k < {s.n_in}; ++k) {{ nz[cnt] = k; cnt += {x}[k] != {zero}; }}\n"
-                + _tile_loop(s, j, x, y, prefix, tile, "for (m = 0; m < cnt; ++m) { k = nz[m];", vector=vector)
-                + "    }\n")
+    if mode == "zeros":
+        return _sparse_input_dense(s, j, x, y, prefix, tile, vector=vector)
     if mode == "rows":  # x * 0 is NaN for an infinite or NaN input: then every term is added, as before
         r, ro = f"{prefix}_r{j}", f"{prefix}_ro{j}"
         return (f"    {{\n    int finite = 1, m;\n"

@@ -583,9 +583,9 @@ def test_hostile_names_on_every_new_layer_reach_the_c_only_as_comments(tmp_path)
 #: byte of it (checked while the shipped file is the one measured). Re-pinned once for issue 15's speed (dense
 #: steps leave out exactly-zero terms; tests/test_codegen.py checks that this gives the same bits).
 SHIPPED_C = {"slip_mlp.onnx": ("3627c16ee61279c66765e75d623a2889b688df87225a73cddfae6d0ac03b53b1",
-                               "332be46ae44cde07cac6a204587433c86b9f7435cb701beb4bf4b43945d0c422"),
+                               "d9a9b79c62462c84dec101d858ba1818e607b035e9fe37aefaaf245ddb8b4902"),
              "paper_mlp.onnx": ("e89c1c1118fec1d8187c428926d319500b913f2fa9956e34a11a53ec8040ccbb",
-                                "c7ba231d916de219e5c617e5a484bd219f48c6202a5df08dd67716aed3847a82")}
+                                "5c7059d42dc2b108f3a11b0d72c733d9ff470ece16f149dc0e2bcda291fb1c6e")}
 
 
 @pytest.mark.parametrize("name", list(SHIPPED_C))

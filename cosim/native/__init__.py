@@ -163,8 +163,8 @@ def load_kernel() -> ctypes.CDLL:
             dll.optislip_args_size.restype = ctypes.c_int64
             dll.optislip_args_size.argtypes = []
             if dll.optislip_args_size() != ctypes.sizeof(RunArgs):
-                raise NativeBackendError(f"native backend: {path}: argument block size {dll.optislip_args_size()} !="
-                                         f" {ctypes.sizeof(RunArgs)} (layout mismatch)")
+                raise NativeBackendError(f"native backend: {path}: argument block size {dll.optislip_args_size()}"
+                                         f" != {ctypes.sizeof(RunArgs)} (layout mismatch)")
             dll.optislip_run_args.restype = ctypes.c_int
             dll.optislip_run_args.argtypes = [ctypes.POINTER(RunArgs)]
             dll.optislip_run.restype = ctypes.c_int
