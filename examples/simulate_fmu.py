@@ -12,7 +12,8 @@ from fmpy import read_model_description, simulate_fmu
 
 path = sys.argv[1]
 md = read_model_description(path)
-start = {v.name: float(v.start) for v in md.modelVariables if v.causality == "parameter" and v.start is not None}
+start = {v.name: float(v.start) for v in md.modelVariables
+         if v.causality == "parameter" and v.start is not None and v.type in ("Real", "Float64")}
 ts = start["sample_period"]  # the estimator samples every ts seconds (1 ms)
 
 # The input table: one row per sample period, a torque ramp on a Burckhardt wet-asphalt curve.
