@@ -9,6 +9,7 @@ import shutil
 import subprocess
 import sys
 import textwrap
+import time
 import tomllib
 import zipfile
 from pathlib import Path
@@ -177,6 +178,11 @@ def test_ensure_fmus_is_safe_with_two_processes(tmp_path):
     """)
     procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for _ in range(2)]
+    while any(p.poll() is None for p in procs):  # a reader meanwhile sees no FMU or a complete one
+        for fmu in cache.glob("fmi3/*.fmu"):
+            with zipfile.ZipFile(fmu) as zf:  # a half-written archive has no central directory: BadZipFile
+                assert zf.testzip() is None and "modelDescription.xml" in zf.namelist()
+        time.sleep(0.01)
     outs = [p.communicate(timeout=120) for p in procs]
     assert all(p.returncode == 0 for p in procs), [o[1] for o in outs]
     paths = {o[0].strip() for o in outs}
