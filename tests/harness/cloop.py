@@ -40,18 +40,19 @@ def five_fmu_system(fmus):
 
 
 def build_cloop_for(target: str, out_dir: str | Path) -> Path:
-    """cloop.c cross-compiled with ziglang for one ``cosim.platforms`` target (same flags as the FMUs'
-    ``-ffp-contract=off``, so the driver adds no fused rounding of its own)."""
+    """cloop.c cross-compiled with ziglang for one ``cosim.platforms`` target (the FMUs' ``-ffp-contract=off``,
+    so the driver adds no fused rounding of its own; their ``-O2`` and ``-s`` too, so that zig links the C
+    runtime it built for the FMUs instead of building a second one, minutes in a fresh environment)."""
     import sys
 
     from optislip.cosim.platforms import TARGETS
 
     t = TARGETS[target]
     exe = Path(out_dir) / f"cloop-{target}{'.exe' if t.system == 'windows' else ''}"
-    cmd = [sys.executable, "-m", "ziglang", "cc", "-target", t.zig_triple, "-std=c99", "-D_DEFAULT_SOURCE", "-O1",
+    cmd = [sys.executable, "-m", "ziglang", "cc", "-target", t.zig_triple, "-std=c99", "-D_DEFAULT_SOURCE", "-O2",
            "-Wall", "-Wextra", "-Werror", "-ffp-contract=off", str(HERE / "cloop.c"), "-o", str(exe)]
-    subprocess.run(cmd + ([] if t.system == "windows" else ["-ldl"]), check=True, capture_output=True, text=True,
-                   cwd=out_dir)
+    cmd += ["-s"] + ([] if t.system == "windows" else ["-ldl"])
+    subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=out_dir)
     return exe
 
 
