@@ -217,9 +217,6 @@ class ModelInversion:
             tbar = self._torque_int / self._torque_time if self._torque_time > 0.0 else 0.0
             _, v, w, fn = self._point
             sample = self._sample(t, v, w, tbar, fn)
-        if not self._have_prev:  # a restart: the torque line starts again here
-            self._tb_prev, self._t_tb_prev = brake_torque, t
-            self._have_tb_prev = isinstance(brake_torque, (int, float)) and math.isfinite(brake_torque)
         return sample
 
     # -- one sample ------------------------------------------------------------------------------------------

@@ -244,11 +244,6 @@ ModelStatus model_do_step(ModelInstance *inst, double t, double h) {
         s->t_tb_prev = t;
         s->have_tb_prev = true;
         if (sample_due(v, s, t)) status = take_sample(inst, t);
-        if (!s->have_prev) { /* a restart (unusable input): the torque line starts again here */
-            s->tb_prev = v->brake_torque;
-            s->t_tb_prev = t;
-            s->have_tb_prev = isfinite(v->brake_torque);
-        }
     } else {
         if (sample_due(v, s, t)) status = take_sample(inst, t);
         /* the mean torque between samples: the input is held over [t, t + h] */
