@@ -10,7 +10,12 @@ steps the FMU itself: its outputs reach the loop one step late) around the estim
 true lambda* of the surface under the wheel (the oracle), and how often the estimate was valid.
 
     OPTISLIP_CACHE=... nice -n 10 python benchmarks/foreign_plant.py [--cases N] [--seed S] [--fmu PATH]
-        [--no-libcosim] [--held-torque] [--fixed-point]
+        [--no-libcosim] [--held-torque] [--network-only] [--fixed-point]
+
+The FMU is configured as its documentation tells an integrator with such tyres to (docs/contracts.md): the
+wheel's mass, inertia and radius, ``brake_torque_continuous`` (the torque given is the actuator's state) and
+``peak_tracking`` (Magic-Formula tyres lie outside the network's training family); ``--network-only`` runs it
+without peak tracking (the network alone), ``--held-torque`` with the torque as a held one.
 
 ``--fixed-point`` prints instead what the estimate is while the controller holds the slip at f lambda*
 (:func:`fixed_point_map`): the map a closed loop iterates.
@@ -292,7 +297,8 @@ class RunOutcome:
 
 def run_case(case: GearCase, fmu: Optional[Path], *, coupling: str = "gauss-seidel", connect_normal_force: bool = True,
              estimator_params: Optional[dict[str, float]] = None, t_max: float = 40.0,
-             torque_continuous: bool = True, held_ref: Optional[float] = None) -> RunOutcome:
+             torque_continuous: bool = True, held_ref: Optional[float] = None,
+             peak_tracking: bool = False) -> RunOutcome:
     """One rollout: free rolling for FREE_ROLL s, then PI slip control at the estimate (``fmu``) or at the
     true lambda* (``fmu`` None). ``coupling``: ``gauss-seidel`` (the controller sees the estimate of this
     point), ``jacobi`` (of the previous point) or ``libcosim`` (the FMU stepped by libcosim; its estimate of
@@ -300,7 +306,8 @@ def run_case(case: GearCase, fmu: Optional[Path], *, coupling: str = "gauss-seid
     ``estimator_params`` override the wheel's true mass, inertia and radius given to the FMU (to test wrong
     parameters). ``torque_continuous``: tell the FMU that ``brake_torque`` is a sampled continuous signal (the
     actuator's state), as its documentation says to; False feeds it as a held torque. ``held_ref``: the controller
-    tracks this fixed set-point instead (the estimate is still computed and recorded: :func:`fixed_point_map`)."""
+    tracks this fixed set-point instead (the estimate is still computed and recorded: :func:`fixed_point_map`).
+    ``peak_tracking``: switch on the FMU's peak tracker (documented for tyres outside the training family)."""
     if coupling not in ("gauss-seidel", "jacobi", "libcosim"):
         raise ValueError(f"coupling = {coupling!r}: expected 'gauss-seidel', 'jacobi' or 'libcosim'")
     rng = np.random.default_rng(case.seed)
@@ -314,6 +321,8 @@ def run_case(case: GearCase, fmu: Optional[Path], *, coupling: str = "gauss-seid
         params = {"mass": m, "inertia": J, "radius": r}
         if torque_continuous:  # the torque given is the actuator's state, sampled (docs/contracts.md)
             params["brake_torque_continuous"] = True
+        if peak_tracking:
+            params["peak_tracking"] = True
         params.update(estimator_params or {})
         est = EstimatorLibcosim(fmu, params) if coupling == "libcosim" else EstimatorFMU(fmu, params)
     v, w, x_brake, t = case.v0, case.v0 / r, 0.0, 0.0
@@ -424,6 +433,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="print each case's fixed-point map instead (the estimate with the slip held at f lambda*)")
     ap.add_argument("--held-torque", action="store_true",
                     help="give the FMU the actuator's torque as a held torque (brake_torque_continuous false)")
+    ap.add_argument("--network-only", action="store_true",
+                    help="run the FMU without peak tracking (peak_tracking false: the network's estimate alone)")
     args = ap.parse_args(argv)
     if args.cases < 1 or args.cases > 1000:
         ap.error(f"--cases {args.cases}: expected 1 .. 1000")
@@ -437,7 +448,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 ("Jac-noFn", "jacobi", False)]
     if not args.no_libcosim:
         variants.append(("libcosim+Fn", "libcosim", True))
-    print(f"estimator FMU: {fmu}")
+    print(f"estimator FMU: {fmu}; peak_tracking {'off' if args.network_only else 'on'}, "
+          f"brake_torque_continuous {'off' if args.held_torque else 'on'}")
     if args.fixed_point:
         print("case   lam*   estimate / lam* (std) with the slip held at f lam*, f = 0.6 0.8 0.9 1.0 1.1 1.25")
         for k in range(args.cases):
@@ -451,8 +463,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for k in range(args.cases):
         case = random_case(rng, k)
         ref = run_case(case, None)
-        runs = [run_case(case, fmu, coupling=c, connect_normal_force=fn, torque_continuous=not args.held_torque)
-                for _, c, fn in variants]
+        runs = [run_case(case, fmu, coupling=c, connect_normal_force=fn, torque_continuous=not args.held_torque,
+                         peak_tracking=not args.network_only) for _, c, fn in variants]
         for (name, _, _), o in zip(variants, runs):
             gaps[name].append(100 * (o.distance / ref.distance - 1))
         lams = ",".join(f"{s.lambda_star():.2f}" for _, s in case.segments)

@@ -31,8 +31,8 @@ from typing import Any, Callable, Iterable, Mapping
 from optislip.common import escape
 from optislip.estimator import codegen
 from optislip.estimator.onnx_guard import parse_onnx_untrusted, read_onnx_bytes
-from optislip.estimator.inversion import (LOCK_SLIP, MU_BRAKING_MIN, MU_FREE, MU_MAX, MU_TORQUE_BRAKING, SLIP_NOISE,
-                                          STATUS_LOG_INTERVAL, STATUS_TEXT)
+from optislip.estimator.inversion import (LOCK_SLIP, MU_BRAKING_MIN, MU_FREE, MU_MAX, MU_TORQUE_BRAKING,
+                                          PLAUSIBILITY_PAIRS, SLIP_NOISE, STATUS_LOG_INTERVAL, STATUS_TEXT)
 from optislip.estimator.onnx_model import declared_start_values, min_window_pairs
 
 Log = Callable[[str], None] | None
@@ -399,10 +399,11 @@ f"at least {Pmin} pairs (<code>window_fill</code> &ge; {Pmin}: the model was tra
 "onset; until the window is full its missing old positions hold copies of its oldest pair)"};</li>
 <li>the latest sample had usable inputs (finite, v &ge; 0, &omega; &ge; 0, mean T<sub>w</sub> &ge; 0,
 <code>normal_force</code> &ge; 0);</li>
-<li>every pair of the window is physically plausible: &mu; &le; {MU_MAX} (no tyre reaches more), &mu; &ge;
-{MU_BRAKING_MIN} while braking (T&#772;<sub>w</sub>/(r N) &gt; {MU_TORQUE_BRAKING}), &lambda; &ge; &minus;{SLIP_NOISE}
-(an unpowered wheel never turns faster than the ground), and not &lambda; &gt; {SLIP_NOISE} with |&mu;| &lt;
-{MU_FREE} (a wheel that transmits no force rolls freely);</li>
+<li>every pair of the window is physically plausible, judged on the means of the pair and the
+{PLAUSIBILITY_PAIRS - 1} pairs before it (one pair's &mu; carries the differentiated wheel-speed noise): &mu; &le;
+{MU_MAX} (no tyre reaches more), &mu; &ge; {MU_BRAKING_MIN} while braking (T&#772;<sub>w</sub>/(r N) &gt;
+{MU_TORQUE_BRAKING}), &lambda; &ge; &minus;{SLIP_NOISE} (an unpowered wheel never turns faster than the ground),
+and not &lambda; &gt; {SLIP_NOISE} with |&mu;| &lt; {MU_FREE} (a wheel that transmits no force rolls freely);</li>
 <li>no parameter fault is latched: implausible pairs that persist (5 in a row, or more than about 1 in 11
 over a longer time) mean that <code>mass</code>, <code>inertia</code>, <code>radius</code> or
 <code>normal_force</code> does not describe the wheel; the reason is latched until reset, a warning is logged
@@ -421,6 +422,24 @@ per {STATUS_LOG_INTERVAL:g} s of simulated time (the number of changes not logge
 Unusable inputs (NaN, Inf, negative) never enter the window: the sample is dropped, a warning is logged
 (category logStatusWarning), the call returns Warning, and the inversion restarts from the next usable sample;
 the window itself is kept. The FMU never crashes on such inputs.</p>
+
+<h2>Peak tracking (<code>peak_tracking</code>)</h2>
+<p>Set <code>peak_tracking</code> to true when <code>slip_opt_hat</code> is the set-point of a slip controller
+and the tyres lie outside the training family below (Magic-Formula aircraft tyres above all). A controller that
+tracks the estimate holds the slip still, and a window of pairs at one slip cannot show where the peak of an
+unfamiliar curve lies: the network alone then settles at 0.6&ndash;0.9 of the optimal slip. With tracking, the
+output is a centre c times (1 + <code>probe_amplitude</code> sin(2&pi; <code>probe_frequency</code> t)), so the
+slip sweeps a few per cent either side of c; the pairs are fitted locally by a cubic (forgetting time constant
+<code>tracking_tau</code>), and c moves (at most 2 per second) to the fitted maximum. Until a first maximum is
+found c is at least <code>onset_slip</code> (a low set-point builds the brake torque slowly); after a surface
+change the fit restarts; when the slip runs away beyond twice c, or the wheel locks, c drops at once to 0.8 c (the
+set-point was past the peak, where a slip loop rings). On the foreign aircraft-plant bench of the project
+(<code>benchmarks/foreign_plant.py</code>) it brings the stopping distance from +4.3 % behind the same loop with the
+true optimal slip to within about 1 %; on curves like the training ones it costs a little (probing), so it is off
+by default. The probing sinusoid is part of <code>slip_opt_hat</code> by design. Tracking needs
+<code>normal_force</code> connected: while it is 0 (not connected) the network's estimate is output untracked and
+one warning is logged, because a load that varies during the rollout, read as <code>mass</code> &middot;
+<code>g</code>, looks like friction that moves with the slip.</p>
 
 <h2>Training envelope</h2>
 <p>The network was trained on simulated braking runs within these ranges (from the training metadata); outside

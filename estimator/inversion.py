@@ -54,7 +54,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -94,15 +94,25 @@ MU_BRAKING_MIN = -0.1       # below this while braking: the J domega/dt term or 
 MU_TORQUE_BRAKING = 0.02    # Tw / (r N) above this: braking
 SLIP_NOISE = 0.05           # |lambda| within this: measurement noise (training data reach -0.033)
 MU_FREE = 0.01              # |mu| below this: no friction force, the wheel rolls freely, lambda must be ~0
+PLAUSIBILITY_PAIRS = 10     # a pair is judged on its means with the window's latest PLAUSIBILITY_PAIRS - 1 pairs
 FAULT_HIT = 10              # fault score per bad pair (-1 per plausible pair, floor 0)
 FAULT_LATCH = 50            # score that latches the fault until reset: 5 bad pairs in a row, or > 1 in 11
 
 
-def classify_pair(lam: float, mu: float, mu_torque: float) -> int:
+def classify_pair(lam: float, mu: float, mu_torque: float, earlier: Sequence[tuple[float, float]] = ()) -> int:
     """The plausibility class of a pair: STATUS_ESTIMATING (plausible), STATUS_WHEEL_LOCKED,
-    STATUS_IMPLAUSIBLE_FRICTION or STATUS_SLIP_INCONSISTENT. ``mu_torque`` = Tbar / (r N) of the pair."""
+    STATUS_IMPLAUSIBLE_FRICTION or STATUS_SLIP_INCONSISTENT. ``mu_torque`` = Tbar / (r N) of the pair.
+    ``earlier``: the window's pairs, oldest first; the lock is judged on the pair, the rest on the means of the
+    pair and the latest ``PLAUSIBILITY_PAIRS - 1`` of them (one pair's mu carries J times the differentiated
+    wheel-speed noise; over 10 pairs that difference telescopes). Summed newest first, as the FMU."""
     if lam >= LOCK_SLIP:
         return STATUS_WHEEL_LOCKED
+    n = min(len(earlier), PLAUSIBILITY_PAIRS - 1)
+    for i in range(n):
+        lam += earlier[len(earlier) - 1 - i][0]
+        mu += earlier[len(earlier) - 1 - i][1]
+    lam /= n + 1
+    mu /= n + 1
     if mu > MU_MAX or (mu < MU_BRAKING_MIN and mu_torque > MU_TORQUE_BRAKING):
         return STATUS_IMPLAUSIBLE_FRICTION
     # an unpowered wheel never turns faster than the ground (lambda < 0 beyond noise), and a wheel that
@@ -124,6 +134,7 @@ class InversionSample:
     torque_mean: float = math.nan
     omega_dot: float = math.nan
     mu_torque: float = math.nan
+    normal_force: float = 0.0       # the normal_force input of a pair (0: not connected)
 
     @property
     def is_pair(self) -> bool:
@@ -266,7 +277,7 @@ class ModelInversion:
         self._torque_int = 0.0
         self._torque_time = 0.0
         return InversionSample("pair", t, lam=lam, mu=mu, torque_mean=tbar, omega_dot=self._d,
-                               mu_torque=tbar / (veh.radius * load))
+                               mu_torque=tbar / (veh.radius * load), normal_force=float(fn))
 
 
 def invert_signals(t: np.ndarray, v_meas: np.ndarray, omega_meas: np.ndarray, brake_torque: np.ndarray, *,

@@ -46,6 +46,7 @@ from .inversion import InversionSample, ModelInversion
 
 log = logging.getLogger(__name__)
 from .onnx_model import OnnxSlipModel, pad_partial_window
+from .peak_tracking import PeakTracker
 
 
 class StreamingEstimator:
@@ -144,13 +145,16 @@ class StreamingEstimator:
         self._handle(self.inversion.push(t, v_meas, omega_meas, brake_torque_mean, normal_force))
         return self.slip_opt_hat
 
-    def push_pair(self, lam: float, mu: float, t: float = 0.0, mu_torque: float | None = None) -> float:
+    def push_pair(self, lam: float, mu: float, t: float = 0.0, mu_torque: float | None = None,
+                  normal_force: float = 0.0) -> float:
         """One (lambda, mu) pair directly (no inversion); returns ``slip_opt_hat``. ``mu_torque`` (Tw / (r N),
-        for the plausibility checks) defaults to ``mu`` (wheel acceleration term negligible)."""
+        for the plausibility checks) defaults to ``mu`` (wheel acceleration term negligible); ``normal_force``: the
+        wheel's load the pair's mu was computed with (N; 0: not known, as the FMU's input not connected)."""
         lam, mu = float(lam), float(mu)
         if not (math.isfinite(lam) and math.isfinite(mu)):
             raise ValueError(f"push_pair needs finite lambda and mu, got {lam!r}, {mu!r}")
-        self._handle(InversionSample("pair", float(t), lam=lam, mu=mu, mu_torque=mu if mu_torque is None else float(mu_torque)))
+        self._handle(InversionSample("pair", float(t), lam=lam, mu=mu, mu_torque=mu if mu_torque is None else float(mu_torque),
+                                     normal_force=float(normal_force)))
         return self.slip_opt_hat
 
     def _handle(self, s: InversionSample) -> None:
@@ -220,7 +224,10 @@ class MLPEstimator(StreamingEstimator):
     """
 
     def __init__(self, model_path: str | Path | None = None, vehicle: Vehicle = Vehicle(), *,
-                 hold_slip_spread: float | None = None, output_tau: float | None = None, **kwargs):
+                 hold_slip_spread: float | None = None, output_tau: float | None = None,
+                 peak_tracking: bool | None = None, probe_amplitude: float | None = None,
+                 probe_frequency: float | None = None, tracking_tau: float | None = None,
+                 onset_slip: float | None = None, **kwargs):
         if model_path is None:
             from optislip.models import DEFAULT_MODEL
 
@@ -243,9 +250,25 @@ class MLPEstimator(StreamingEstimator):
         if not (math.isfinite(output_tau) and 0.0 <= output_tau <= 10.0):
             raise ValueError(f"output_tau must be a time constant in [0, 10] s, got {output_tau!r}")
         self.output_tau = float(output_tau)
+        tracking = {"probe_amplitude": probe_amplitude, "probe_frequency": probe_frequency,
+                    "tracking_tau": tracking_tau, "onset_slip": onset_slip}
+        for name, value in tracking.items():   # as the FMU: the model's declared start value, else model.toml's
+            if value is None:
+                tracking[name] = float(self.model.start_values.get(name, _fmu_start(name)))
+        if peak_tracking is None:
+            peak_tracking = bool(self.model.start_values.get("peak_tracking", _fmu_start("peak_tracking")))
+        if not isinstance(peak_tracking, (bool, np.bool_)):
+            raise ValueError(f"peak_tracking = {peak_tracking!r}: expected True or False")
+        self.peak_tracking = bool(peak_tracking)
+        self.tracker = PeakTracker(sample_period=kwargs.get("sample_period", 1e-3),
+                                   slip_opt_min=kwargs.get("slip_opt_min", 0.02),
+                                   slip_opt_max=kwargs.get("slip_opt_max", 0.4), **tracking)
         super().__init__(vehicle, **kwargs)
 
     def _reset_estimator(self) -> None:
+        self.tracker.reset()
+        self._load = 0.0
+        self._load_warned = False
         self._pairs: deque[tuple[float, float]] = deque(maxlen=self.window)
         self.valid, self.status = False, inv.STATUS_FILLING
         self._bad_left = 0          # pairs until the latest implausible pair has left the window
@@ -272,15 +295,41 @@ class MLPEstimator(StreamingEstimator):
         lams = [p[0] for p in self._pairs]
         return max(lams) - min(lams) < self.hold_slip_spread
 
+    def _handle(self, s: InversionSample) -> None:
+        self._load = s.normal_force
+        super()._handle(s)
+        if s.kind == "invalid":
+            self.tracker.interrupt()
+
     def _pair(self, lam: float, mu: float, t: float, mu_torque: float) -> None:
-        cls = inv.classify_pair(lam, mu, mu_torque)
-        if cls == inv.STATUS_WHEEL_LOCKED:  # no information on lambda*: hold, the window stays as it is
+        self._network_pair(lam, mu, t, mu_torque)
+        if self.peak_tracking and not self._locked:   # the FMU's order: the network, then the tracker
+            if self._load <= 0.0:   # not connected: a varying load would read as friction moving with the slip
+                if not self._load_warned:
+                    self._load_warned = True
+                    log.warning("t = %.6g s: peak_tracking needs the wheel's load: normal_force is not connected, "
+                                "so the network's estimate is output untracked", t)
+                self.tracker.interrupt()
+            elif self.valid:
+                self.slip_opt_hat = self.tracker.pair(lam, mu, self.slip_opt_hat, t)
+            else:
+                self.tracker.interrupt()
+
+    def _network_pair(self, lam: float, mu: float, t: float, mu_torque: float) -> None:
+        cls = inv.classify_pair(lam, mu, mu_torque, self._pairs)
+        self._locked = cls == inv.STATUS_WHEEL_LOCKED
+        if self._locked:  # no information on lambda*: hold, the window stays as it is
             if self.fault != inv.STATUS_ESTIMATING:
                 self.slip_opt_hat = self.fallback_slip_opt
                 self._set_validity(t, False, self.fault)
             else:
                 self.slip_opt_hat = self.fallback_slip_opt if self._last_hat is None else self._last_hat
                 self._set_validity(t, False, inv.STATUS_WHEEL_LOCKED)
+            if self.peak_tracking:
+                if self.tracker.have_c and self.fault == inv.STATUS_ESTIMATING:
+                    self.tracker.runaway()          # the tracked centre, backed off and unprobed (as the FMU)
+                    self.slip_opt_hat = self.tracker.c
+                self.tracker.lock()
             return
         if cls != inv.STATUS_ESTIMATING:
             self._bad_left, self._bad_status = self.window, cls

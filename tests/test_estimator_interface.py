@@ -265,6 +265,37 @@ def test_right_parameters_raise_no_fault_on_the_foreign_plant(shipped_fmus, conn
     assert not any("persist" in m for m in out.messages)
 
 
+def test_classify_pair_judges_the_means_of_the_latest_ten_pairs():
+    earlier = [(0.1, 0.5)] * 20
+    assert inv.classify_pair(0.1, 1.5, 0.5) == inv.STATUS_IMPLAUSIBLE_FRICTION      # one pair alone
+    assert inv.classify_pair(0.1, 1.5, 0.5, earlier) == inv.STATUS_ESTIMATING        # mean 0.6
+    assert inv.classify_pair(0.1, 9.0, 0.5, earlier) == inv.STATUS_IMPLAUSIBLE_FRICTION  # mean 1.35
+    assert inv.classify_pair(0.99, 0.5, 0.5, earlier) == inv.STATUS_WHEEL_LOCKED     # the lock: on the pair
+    # only the latest PLAUSIBILITY_PAIRS - 1 count: old pairs far out do not
+    assert inv.classify_pair(0.1, 0.5, 0.5, [(0.1, 50.0)] * 5 + earlier) == inv.STATUS_ESTIMATING
+    assert inv.PLAUSIBILITY_PAIRS == 10
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_a_noisy_encoder_does_not_make_single_pairs_implausible(drivers, version):
+    """Wheel-speed noise enters a pair's mu as J times its difference over one sample: single pairs cross
+    MU_MAX now and then. The FMU judges the means over 10 pairs (which telescope), as its Python reference."""
+    from optislip.estimator.streaming import MLPEstimator
+    from optislip.models import DEFAULT_MODEL
+
+    t, v, w, tw = braking_signals(1500)
+    w = w + np.random.default_rng(7).normal(0.0, 3.0, w.size)
+    d = drivers(version)
+    out = d.run(t, v, w, tw)
+    d.close()
+    py = MLPEstimator(DEFAULT_MODEL).run_signals(t, v, w, tw)
+    np.testing.assert_array_equal(out["status"], py["status"])
+    assert np.abs(out["slip_opt_hat"] - py["slip_opt_hat"]).max() <= 1e-5
+    assert np.count_nonzero(out["mu_meas"] > inv.MU_MAX) >= 5          # single pairs beyond any tyre
+    assert inv.STATUS_IMPLAUSIBLE_FRICTION not in set(out["status"].tolist())
+    assert out["valid"][100:].all()
+
+
 # ---------------------------------------------------------------------------------------- wheel lock
 
 

@@ -13,10 +13,13 @@
  * Plausibility (estimator/inversion.py classify_pair is the Python reference): a pair is
  *   locked        lambda >= LOCK_SLIP: every locked pair is (1, Tw/(r N)) whatever the surface, so it is not
  *                 entered; the last valid estimate is held;
- *   implausible   mu > MU_MAX (no tyre), or mu < MU_BRAKING_MIN while braking (mu_torque > MU_TORQUE_BRAKING):
+ * and, judged on the means (lambda_bar, mu_bar) of this pair and the PLAUSIBILITY_PAIRS - 1 window pairs before it
+ * (a single pair's mu carries J times the differentiated wheel-speed noise, which on a noisy encoder crosses
+ * MU_MAX or MU_FREE every few hundred pairs; over 10 pairs the difference telescopes and that noise drops 10x),
+ *   implausible   mu_bar > MU_MAX (no tyre), or mu_bar < MU_BRAKING_MIN while braking (mu_torque > MU_TORQUE_BRAKING):
  *                 wrong mass, inertia, radius or normal_force;
- *   inconsistent  lambda < -SLIP_NOISE (an unpowered wheel never turns faster than the ground), or
- *                 lambda > SLIP_NOISE while no friction force acts (|mu| < MU_FREE): radius wrong.
+ *   inconsistent  lambda_bar < -SLIP_NOISE (an unpowered wheel never turns faster than the ground), or
+ *                 lambda_bar > SLIP_NOISE while no friction force acts (|mu_bar| < MU_FREE): radius wrong.
  * A bad pair invalidates the estimate while it is in the window (as the old envelope check did). A fault score
  * (+FAULT_HIT per bad pair, -1 per plausible pair, floor 0) reaching FAULT_LATCH latches the reason (a
  * parameter error: 5 bad pairs in a row, or more than 1 in 11 for long) until reset: the output stays at the
@@ -34,6 +37,7 @@
 #include "network.h"
 #include "estimator_config.h"
 #include "estimator_sampling.h"
+#include "peak_tracking.h"
 
 
 #ifndef EST_MIN_WINDOW_PAIRS
@@ -49,6 +53,7 @@
 #define MU_TORQUE_BRAKING 0.02
 #define SLIP_NOISE 0.05
 #define MU_FREE 0.01
+#define PLAUSIBILITY_PAIRS 10 /* pairs (this one and the window's latest) whose means are judged */
 #define FAULT_HIT 10   /* fault score added per bad pair */
 #define FAULT_LATCH 50 /* score that latches the fault: 5 bad pairs in a row, or a bad rate above 1/11 */
 
@@ -84,6 +89,8 @@ void model_reset(ModelInstance *inst) {
     }
     v->slip_opt_hat = v->fallback_slip_opt;
     v->valid = false;
+    tracker_reset(s);
+    s->trk_load_warned = false;
 }
 
 ModelStatus model_initialize(ModelInstance *inst) {
@@ -94,9 +101,19 @@ ModelStatus model_initialize(ModelInstance *inst) {
     return MODEL_OK;
 }
 
-/* The plausibility class of a pair (STATUS_ESTIMATING: plausible); mu_torque = Tw / (r N) of the pair. */
-static int classify_pair(double lam, double mu, double mu_torque) {
+/* The plausibility class of a new pair (STATUS_ESTIMATING: plausible); mu_torque = Tw / (r N) of the pair. The
+ * lock is judged on the pair, the rest on its means with the window's latest PLAUSIBILITY_PAIRS - 1 pairs. */
+static int classify_pair(const ModelState *s, double lam, double mu, double mu_torque) {
+    const int earlier = s->fill < PLAUSIBILITY_PAIRS - 1 ? s->fill : PLAUSIBILITY_PAIRS - 1;
+    int i;
     if (lam >= LOCK_SLIP) return STATUS_WHEEL_LOCKED;
+    for (i = 0; i < earlier; i++) { /* before the ring is full head == fill, so this reads 0 .. fill-1 */
+        const int j = (s->head - 1 - i + EST_WINDOW_PAIRS) % EST_WINDOW_PAIRS;
+        lam += s->window_lam[j];
+        mu += s->window_mu[j];
+    }
+    lam /= (double)(earlier + 1);
+    mu /= (double)(earlier + 1);
     if (mu > MU_MAX || (mu < MU_BRAKING_MIN && mu_torque > MU_TORQUE_BRAKING)) return STATUS_IMPLAUSIBLE_FRICTION;
     /* an unpowered wheel never turns faster than the ground, and one that transmits no friction force
      * rolls freely: otherwise the radius (or a speed signal) is wrong */
@@ -161,6 +178,7 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
     double lam = 0.0, mu = 0.0;
     switch (invert_sample(inst, t, &lam, &mu)) {
     case SAMPLE_INVALID:
+        tracker_interrupt(s);
         return MODEL_WARNING;
     case SAMPLE_HELD:
     case SAMPLE_FIRST: /* slip_opt_hat and valid held: they change with the next pair */
@@ -169,9 +187,16 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
         break;
     }
     {
-        const int cls = classify_pair(lam, mu, s->mu_torque);
+        const int cls = classify_pair(s, lam, mu, s->mu_torque);
         if (cls == STATUS_WHEEL_LOCKED) { /* no information on lambda*: hold, keep the window as it is */
             v->slip_opt_hat = s->have_hat ? s->last_hat : v->fallback_slip_opt;
+            if (v->peak_tracking && s->trk_have_c) { /* the tracked centre, backed off and unprobed */
+                tracker_runaway(v, s);
+                v->slip_opt_hat = s->trk_c;
+            }
+            s->trk_have_last = false;
+            s->trk_n_acc = 0;
+            s->trk_acc_l = s->trk_acc_m = 0.0;
             set_validity(inst, t, false, s->fault != STATUS_ESTIMATING ? s->fault : STATUS_WHEEL_LOCKED);
             if (s->fault != STATUS_ESTIMATING) v->slip_opt_hat = v->fallback_slip_opt;
             return MODEL_OK;
@@ -205,6 +230,20 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
     } else {
         estimate(inst, t);
     }
+    if (v->peak_tracking) {
+        if (!(v->normal_force > 0.0)) { /* not connected: a varying load would read as friction moving with the slip */
+            if (!s->trk_load_warned) {
+                s->trk_load_warned = true;
+                model_log_warning(inst, "t = %.6g s: peak_tracking needs the wheel's load: normal_force is not "
+                                  "connected, so the network's estimate is output untracked", t);
+            }
+            tracker_interrupt(s);
+        } else if (v->valid) {
+            v->slip_opt_hat = tracker_pair(v, s, lam, mu, v->slip_opt_hat, t);
+        } else {
+            tracker_interrupt(s);
+        }
+    }
     return MODEL_OK;
 }
 
@@ -217,5 +256,9 @@ const char *model_state_problem(const Variables *v, const ModelState *s) {
     if (s->bad_run < 0 || s->bad_run > FAULT_LATCH + FAULT_HIT) return "fault score outside its range";
     if (s->fault < STATUS_ESTIMATING || s->fault > STATUS_HELD_STATIC) return "fault status outside the enumeration";
     if (s->bad_status < STATUS_ESTIMATING || s->bad_status > STATUS_HELD_STATIC) return "bad status outside the enumeration";
+    if (s->trk_n_acc < 0 || s->trk_n_acc >= TRACK_BLOCK) return "peak tracker block count outside 0..TRACK_BLOCK-1";
+    if (s->trk_bad < 0 || s->trk_bad >= TRACK_RESET_N) return "peak tracker misfit count outside 0..TRACK_RESET_N-1";
+    if (s->trk_have_anchor && !(s->trk_a > 0.0 && isfinite(s->trk_a))) return "peak tracker anchor not a positive slip";
+    if (s->trk_have_c && !isfinite(s->trk_c)) return "peak tracker centre not finite";
     return NULL;
 }

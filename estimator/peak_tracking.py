@@ -1,0 +1,279 @@
+"""Peak tracking: the Python reference of fmu_sources/estimator_common/peak_tracking.h (parameter ``peak_tracking``).
+
+A slip controller that tracks the estimate holds the slip still, and a window of pairs at one slip cannot tell
+where the peak of a curve the network was not trained on lies. The tracker makes the loop show the curve and
+reads the peak off it (docs/contracts.md "Peak tracking"):
+
+* probing: the output is ``c (1 + probe_amplitude sin(2 pi probe_frequency t))`` around a centre ``c``;
+* a local fit: pairs are averaged over blocks of :data:`BLOCK` (slip at the middle of each pair's interval, which
+  cancels the correlation between the slip's and the friction's wheel-speed noise) and fitted by a cubic in
+  ``u = lambda / a - 1`` (``a``: an anchor near ``c``) with exponential forgetting (``tracking_tau``) and a ridge on
+  the cubic term;
+* the centre moves (at most :data:`RATE` per second) to the fitted maximum, clipped to the slips the data cover; without a maximum towards the rising side; before a first maximum to
+  ``max(network, onset_slip)``; after a surface change (the fit stops predicting the friction) to
+  ``min(network, c)``; after a runaway past the peak (a point beyond :data:`RUNAWAY` x ``c``, or a locked wheel)
+  it drops by :data:`BACKOFF` at once (and the onset floor is given up).
+
+Every operation is in the C code's order, so the two agree to the last bit given the same inputs.
+"""
+
+from __future__ import annotations
+
+import math
+
+BLOCK = 10            # pairs averaged into one fitted point
+MIN_WEIGHT = 10.0     # fitted points (forgotten weight) before the fit is used
+MIN_SLIP = 0.005      # points below this slip (free rolling) are not fitted
+SPREAD_K = 1.5        # the fitted maximum is clipped to mean +- SPREAD_K sd of the fitted slips ...
+MARGIN = 0.02         # ... widened by this slip
+RATE = 2.0            # 1/s: the most the centre moves per second
+RESET_TOL = 0.1       # relative friction error of the fit that counts as a surface change ...
+RESET_N = 3           # ... in this many consecutive points
+RIDGE = 1e-3          # ridge on the cubic coefficient, per unit weight
+ANCHOR_TOL = 0.2      # re-anchor when the centre moves this far (relative) from the anchor
+RUNAWAY = 2.0         # a point beyond this x the centre: the wheel runs away past the peak ...
+BACKOFF = 0.8         # ... so the centre drops by this factor, once per runaway
+
+_BINOM = ((1, 0, 0, 0), (1, 1, 0, 0), (1, 2, 1, 0), (1, 3, 3, 1))
+
+
+def _solve4(A: list[list[float]], y: list[float]) -> list[float] | None:
+    """A x = y for 4x4 A (Gaussian elimination, partial pivoting; A and y are overwritten); None if singular."""
+    for col in range(4):
+        piv = col
+        for row in range(col + 1, 4):
+            if abs(A[row][col]) > abs(A[piv][col]):
+                piv = row
+        if not abs(A[piv][col]) > 1e-300:
+            return None
+        if piv != col:
+            A[col], A[piv] = A[piv], A[col]
+            y[col], y[piv] = y[piv], y[col]
+        for row in range(col + 1, 4):
+            f = A[row][col] / A[col][col]
+            for k in range(col, 4):
+                A[row][k] -= f * A[col][k]
+            y[row] -= f * y[col]
+    x = [0.0] * 4
+    for row in range(3, -1, -1):
+        acc = y[row]
+        for k in range(row + 1, 4):
+            acc -= A[row][k] * x[k]
+        x[row] = acc / A[row][row]
+    return x
+
+
+class PeakTracker:
+    """The tracker of one estimator instance. ``sample_period`` (s), ``probe_amplitude`` (relative),
+    ``probe_frequency`` (Hz), ``tracking_tau`` (s), ``onset_slip`` and the output clamp ``slip_opt_min`` /
+    ``slip_opt_max``: the FMU parameters of the same names."""
+
+    def __init__(self, *, sample_period: float = 1e-3, probe_amplitude: float = 0.05, probe_frequency: float = 3.0,
+                 tracking_tau: float = 0.5, onset_slip: float = 0.15, slip_opt_min: float = 0.02,
+                 slip_opt_max: float = 0.4):
+        checks = (("sample_period", sample_period, 0.0, math.inf, False), ("probe_amplitude", probe_amplitude, 0.0, 0.3, True),
+                  ("probe_frequency", probe_frequency, 0.0, 100.0, True), ("tracking_tau", tracking_tau, 0.01, 100.0, True),
+                  ("onset_slip", onset_slip, 0.0, 1.0, True))
+        for name, value, lo, hi, closed in checks:
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi
+                    and (closed or value > lo)):
+                raise ValueError(f"{name} = {value!r}: expected a number in {'[' if closed else '('}{lo}, {hi}]")
+        self.sample_period, self.probe_amplitude, self.probe_frequency = float(sample_period), float(probe_amplitude), float(probe_frequency)
+        self.tracking_tau, self.onset_slip = float(tracking_tau), float(onset_slip)
+        self.slip_opt_min, self.slip_opt_max = float(slip_opt_min), float(slip_opt_max)
+        self.reset()
+
+    # -- state -------------------------------------------------------------------------------------------
+    def _clear_fit(self) -> None:
+        self.M = [0.0] * 16
+        self.b = [0.0] * 4
+        self.w = self.m1 = self.m2 = 0.0
+        self.have_coef = False
+
+    def interrupt(self) -> None:
+        """After an output that was not valid: forget the previous pair's slip and the block being summed."""
+        self.have_c = False
+        self.have_last = False
+        self.n_acc = 0
+        self.acc_l = self.acc_m = 0.0
+
+    def reset(self) -> None:
+        """The state after initialisation."""
+        self._clear_fit()
+        self.interrupt()
+        self.coef = [0.0] * 4
+        self.a = 0.0
+        self.have_anchor = False
+        self.c = 0.0
+        self.fitted = False
+        self.after_reset = False
+        self.bad = 0
+        self.lam_last = 0.0
+        self.mode = 0           # 0: no fit used, 1: fitted maximum, 2: fit without a maximum (towards the rise)
+        self.runaway_flag = False
+
+    def runaway(self) -> None:
+        """The wheel runs away past the peak (or locks): back the centre off once per episode, restart the fit."""
+        if self.runaway_flag or not self.have_c:
+            return
+        self.runaway_flag = True
+        self.fitted = True          # the onset is over: onset_slip was too high for this surface
+        self.c = self.slip_opt_min if self.c * BACKOFF < self.slip_opt_min else self.c * BACKOFF
+        self._clear_fit()
+        self.bad = 0
+        self.after_reset = True
+
+    def lock(self) -> None:
+        """A locked pair: back off (as :meth:`runaway`); the block being summed and the last slip are dropped."""
+        if self.have_c:
+            self.runaway()
+        self.have_last = False
+        self.n_acc = 0
+        self.acc_l = self.acc_m = 0.0
+
+    # -- the fit ------------------------------------------------------------------------------------------
+    def _reanchor(self, a_new: float) -> None:
+        if not self.have_anchor:
+            self.a, self.have_anchor = a_new, True
+            return
+        al = self.a / a_new
+        be = al - 1.0
+        T = [[_BINOM[n][k] * math.pow(al, float(k)) * math.pow(be, float(n - k)) if k <= n else 0.0 for k in range(4)]
+             for n in range(4)]
+        TM = [[0.0] * 4 for _ in range(4)]
+        for n in range(4):
+            for j in range(4):
+                acc = 0.0
+                for k in range(4):
+                    acc += T[n][k] * self.M[4 * k + j]
+                TM[n][j] = acc
+        M2, b2 = [0.0] * 16, [0.0] * 4
+        for n in range(4):
+            acc = 0.0
+            for j in range(4):
+                m = 0.0
+                for k in range(4):
+                    m += TM[n][k] * T[j][k]
+                M2[4 * n + j] = m
+            for k in range(4):
+                acc += T[n][k] * self.b[k]
+            b2[n] = acc
+        self.M, self.b = M2, b2
+        self.m2 = al * al * self.m2 + 2.0 * al * be * self.m1 + be * be * self.w
+        self.m1 = al * self.m1 + be * self.w
+        self.a = a_new
+
+    def _predict(self, u: float) -> float:
+        c = self.coef
+        return c[0] + u * (c[1] + u * (c[2] + u * c[3]))
+
+    def _clip(self, lam: float) -> float:
+        if lam < self.slip_opt_min:
+            return self.slip_opt_min
+        if lam > self.slip_opt_max:
+            return self.slip_opt_max
+        return lam
+
+    def _block(self, l: float, m: float, hat: float) -> None:
+        g = math.exp(-self.sample_period * BLOCK / self.tracking_tau)
+        if not self.have_anchor:
+            self._reanchor(hat if hat > self.onset_slip else self.onset_slip)
+        if self.have_c and l > RUNAWAY * self.c:
+            self.runaway()
+            return
+        if self.have_c and l < 0.5 * (1.0 + RUNAWAY) * self.c:
+            self.runaway_flag = False
+        if self.have_coef and l >= MIN_SLIP:
+            pred = self._predict(l / self.a - 1.0)
+            scale = abs(pred) if abs(pred) > 0.1 else 0.1
+            self.bad = self.bad + 1 if abs(m - pred) > RESET_TOL * scale else 0
+            if self.bad >= RESET_N:
+                self._clear_fit()
+                self.bad = 0
+                self.after_reset = True
+        self.M = [x * g for x in self.M]
+        self.b = [x * g for x in self.b]
+        self.w *= g
+        self.m1 *= g
+        self.m2 *= g
+        if l >= MIN_SLIP:
+            u = l / self.a - 1.0
+            phi = (1.0, u, u * u, u * u * u)
+            for i in range(4):
+                for j in range(4):
+                    self.M[4 * i + j] += phi[i] * phi[j]
+                self.b[i] += phi[i] * m
+            self.w += 1.0
+            self.m1 += u
+            self.m2 += u * u
+        if not self.fitted:
+            target = hat if hat > self.onset_slip else self.onset_slip
+        elif self.after_reset and self.have_c:
+            target = hat if hat < self.c else self.c
+        else:
+            target = hat
+        self.mode = 0
+        if self.w >= MIN_WEIGHT:
+            mean = self.m1 / self.w
+            var = self.m2 / self.w - mean * mean
+            sd = math.sqrt(var) if var > 0.0 else 0.0
+            lo = mean - SPREAD_K * sd - MARGIN / self.a
+            hi = mean + SPREAD_K * sd + MARGIN / self.a
+            A = [[self.M[4 * i + j] for j in range(4)] for i in range(4)]
+            for i in range(4):
+                A[i][i] += 1e-12 * self.w
+            A[3][3] += RIDGE * self.w
+            x = _solve4(A, list(self.b))
+            if x is not None:
+                c1, c2, c3 = x[1], x[2], x[3]
+                self.coef = list(x)
+                self.have_coef = True
+                best, have_max = 0.0, False
+                if abs(c3) > 1e-12:
+                    disc = 4.0 * c2 * c2 - 12.0 * c3 * c1
+                    if disc >= 0.0:
+                        sq = math.sqrt(disc)
+                        for r in ((-2.0 * c2 + sq) / (6.0 * c3), (-2.0 * c2 - sq) / (6.0 * c3)):
+                            if 2.0 * c2 + 6.0 * c3 * r < 0.0 and (not have_max or abs(r - mean) < abs(best - mean)):
+                                best, have_max = r, True
+                elif c2 < -1e-12:
+                    best, have_max = -c1 / (2.0 * c2), True
+                if have_max:
+                    best = lo if best < lo else best
+                    best = hi if best > hi else best
+                    target = self.a * (1.0 + best)
+                    self.mode = 1
+                    self.fitted = True
+                    self.after_reset = False
+                else:
+                    slope = c1 + 2.0 * c2 * mean + 3.0 * c3 * mean * mean
+                    edge = self.a * (1.0 + (hi if slope > 0.0 else lo))
+                    target = (edge if edge > target else target) if slope > 0.0 else (edge if edge < target else target)
+                    self.mode = 2
+        target = self._clip(target)
+        if not self.have_c:
+            self.c, self.have_c = target, True
+        else:
+            step = RATE * self.sample_period * BLOCK
+            d = target - self.c
+            d = step if d > step else d
+            d = -step if d < -step else d
+            self.c += d
+        if abs(self.c / self.a - 1.0) > ANCHOR_TOL:
+            self._reanchor(self.c)
+
+    def pair(self, lam: float, mu: float, hat: float, t: float) -> float:
+        """A valid pair (lam, mu) of the sample at time ``t`` with the network's estimate ``hat``: the output."""
+        lam_mid = 0.5 * (lam + self.lam_last) if self.have_last else lam
+        self.lam_last = lam
+        self.have_last = True
+        self.acc_l += lam_mid
+        self.acc_m += mu
+        self.n_acc += 1
+        if self.n_acc >= BLOCK or not self.have_c:
+            l, m = self.acc_l / self.n_acc, self.acc_m / self.n_acc
+            self.n_acc = 0
+            self.acc_l = self.acc_m = 0.0
+            self._block(l, m, hat)
+        return self._clip(self.c * (1.0 + self.probe_amplitude * math.sin(2.0 * 3.14159265358979323846
+                                                                          * self.probe_frequency * t)))

@@ -1,0 +1,217 @@
+"""Peak tracking (parameter ``peak_tracking``, issue 14): the tracker behind the network, checked two ways.
+
+* The C FMU (FMI 2 and 3) against its Python reference (estimator/peak_tracking.py through
+  estimator.streaming.MLPEstimator) on signals that sweep the slip, lock the wheel and drop an unusable sample.
+* The tracker's behaviour from outside: the probing sinusoid, the fitted maximum of known curves, the backoff
+  after a runaway, the reset after a surface change, re-anchoring that leaves the fit unchanged, parameter
+  errors that name the value; and, on the foreign aircraft plant of benchmarks/foreign_plant.py (written apart
+  from optislip's plant and master), the peak of a Magic-Formula tyre that the network alone misses.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from optislip.common.vehicle import Vehicle
+from optislip.estimator import inversion as inv
+from optislip.estimator import peak_tracking as pt
+from optislip.estimator.peak_tracking import PeakTracker
+
+VEH = Vehicle()
+MG = VEH.mass * VEH.g
+TS = 1e-3
+needs_cc = pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+
+
+def feed(trk: PeakTracker, curve, slips, t0: float = 0.0, hat: float = 0.1) -> list[float]:
+    """Pairs (slip, curve(slip)) one sample period apart; returns the outputs."""
+    return [trk.pair(float(lam), float(curve(lam)), hat, t0 + k * TS) for k, lam in enumerate(slips)]
+
+
+def parabola(peak: float, top: float = 0.8, k: float = 20.0):
+    return lambda lam: top - k * (lam - peak) ** 2
+
+
+# ---------------------------------------------------------------------------------------- the Python reference
+
+
+def test_the_output_is_the_centre_times_the_probing_sinusoid():
+    trk = PeakTracker(probe_amplitude=0.07, probe_frequency=4.0)
+    lam = 0.2 + 0.01 * np.sin(2 * np.pi * 4.0 * np.arange(2000) * TS)
+    outs = feed(trk, parabola(0.2), lam)
+    # within a block the centre stands still: the output is exactly c (1 + A sin(2 pi f t)) there
+    k = 1995
+    expect = trk.c * (1.0 + 0.07 * math.sin(2.0 * math.pi * 4.0 * k * TS))
+    assert outs[k] == pytest.approx(expect, rel=0, abs=1e-15)
+    zero = PeakTracker(probe_amplitude=0.0)
+    outs0 = feed(zero, parabola(0.2), lam)
+    assert outs0[-1] == zero.c
+
+
+@pytest.mark.parametrize("peak", [0.06, 0.17, 0.3])
+def test_the_centre_converges_to_the_maximum_of_the_curve_under_the_wheel(peak):
+    """Pairs around the centre (as a slip loop that follows the probing output would give) on a curve with its
+    maximum at ``peak``: the centre settles there, from the onset floor and the network's poor guess."""
+    trk = PeakTracker()
+    curve = parabola(peak, k=8.0 / peak)
+    lam = 0.1
+    for k in range(6000):
+        out = trk.pair(lam, curve(lam), 0.1, k * TS)
+        lam = out        # the loop follows the set-point at once
+    assert trk.mode == 1 and trk.fitted
+    assert trk.c == pytest.approx(peak, rel=0.03)
+
+
+def test_a_runaway_backs_the_centre_off_once_and_restarts_the_fit():
+    trk = PeakTracker()
+    lam = 0.2 + 0.01 * np.sin(2 * np.pi * 3.0 * np.arange(1500) * TS)
+    feed(trk, parabola(0.2), lam)
+    assert trk.w > pt.MIN_WEIGHT and not trk.runaway_flag
+    backoffs = []
+    for k in range(4 * pt.BLOCK):                # far beyond 2 c: the wheel runs away (then stays there)
+        before = trk.c
+        trk.pair(0.6, parabola(0.2)(0.6), 0.1, 1.5 + k * TS)
+        if trk.c < 0.9 * before:                # (a mixed block may first move it a little)
+            backoffs.append((before, trk.c))
+    assert len(backoffs) == 1, backoffs          # once per episode
+    before, after = backoffs[0]
+    assert after == pytest.approx(pt.BACKOFF * before, rel=1e-12)
+    assert trk.runaway_flag and trk.after_reset and trk.fitted and trk.w == 0.0
+    trk.lock()                                   # a lock in the same episode: no second backoff
+    assert trk.c == after
+
+
+def test_a_surface_change_resets_the_fit_and_the_centre_finds_the_new_peak():
+    trk = PeakTracker()
+    lam = 0.2
+    for k in range(3000):
+        lam = trk.pair(lam, parabola(0.2, top=0.9)(lam), 0.2, k * TS)
+    assert trk.c == pytest.approx(0.2, rel=0.03)
+    new = parabola(0.1, top=0.4, k=60.0)                        # wet: lower friction, peak at 0.1
+    resets = 0
+    for k in range(3000, 9000):
+        was = trk.after_reset
+        lam = trk.pair(lam, new(lam), 0.1, k * TS)
+        resets += trk.after_reset and not was
+    assert resets >= 1
+    assert trk.c == pytest.approx(0.1, rel=0.05)
+
+
+def test_re_anchoring_leaves_the_fit_unchanged():
+    trk = PeakTracker()
+    feed(trk, parabola(0.2), 0.2 + 0.02 * np.sin(2 * np.pi * 3.0 * np.arange(800) * TS))
+    a0 = trk.a
+    before = [trk._predict(lam / a0 - 1.0) for lam in (0.18, 0.2, 0.22)]
+    M0 = list(trk.M)
+    trk._reanchor(0.25)
+    # the normal equations of the same data in the new coordinate give the same polynomial in lambda
+    A = [[trk.M[4 * i + j] + (pt.RIDGE * trk.w if i == j == 3 else 0.0) + 1e-12 * trk.w * (i == j) for j in range(4)]
+         for i in range(4)]
+    trk.coef = pt._solve4(A, list(trk.b))
+    after = [trk._predict(lam / 0.25 - 1.0) for lam in (0.18, 0.2, 0.22)]
+    np.testing.assert_allclose(after, before, rtol=0, atol=2e-4)   # the ridge acts on a different cubic term
+    assert trk.M != M0
+
+
+@pytest.mark.parametrize("name, value", [("probe_amplitude", 0.5), ("probe_frequency", -1.0),
+                                         ("tracking_tau", 0.0), ("onset_slip", math.nan)])
+def test_bad_tracking_parameters_are_refused_naming_them(name, value):
+    with pytest.raises(ValueError, match=name):
+        PeakTracker(**{name: value})
+
+
+# ---------------------------------------------------------------------------------------- the FMU
+
+
+def sweep_signals(n: int = 3000):
+    """The slip ramps through a peak region with a 7 Hz ripple; a locked stretch and one unusable sample."""
+    t = np.arange(n) * TS
+    v = 30.0 - 5.0 * t
+    lam = np.clip(0.02 + 0.1 * t, 0.0, 0.3) + 0.005 * np.sin(2 * np.pi * 7.0 * t)
+    w = v * (1.0 - lam) / VEH.radius
+    w[n // 2:n // 2 + 100] = 0.0
+    w[2 * n // 3] = np.nan
+    tw = 0.6 * VEH.radius * MG * (1.0 - np.exp(-t / 0.1)) + 200.0 * np.cos(2 * np.pi * 2.0 * t)
+    return t, v, w, tw
+
+
+@needs_cc
+@pytest.mark.slow
+@pytest.mark.parametrize("version", [2, 3])
+def test_the_fmu_tracks_as_its_python_reference(version, tmp_path):
+    from test_slip_estimator_fmu import FmuDriver, unzip
+
+    from optislip.cosim.export import ensure_estimator_fmu
+    from optislip.estimator.streaming import MLPEstimator
+
+    fmu = ensure_estimator_fmu(fmi_version=version)
+    t, v, w, tw = sweep_signals()
+    fn = MG * (0.8 + 0.1 * np.cos(2 * np.pi * 0.5 * t))        # the wheel's load, connected
+    d = FmuDriver(fmu, unzip(fmu, tmp_path), {"peak_tracking": True})
+    out = d.run(t, v, w, tw, fn)
+    d.close()
+    py = MLPEstimator(peak_tracking=True).run_signals(t, v, w, tw, fn)
+    np.testing.assert_array_equal(out["status"], py["status"])
+    assert {inv.STATUS_WHEEL_LOCKED, inv.STATUS_INPUT_NOT_USABLE} <= set(out["status"].tolist())
+    assert np.abs(out["slip_opt_hat"] - py["slip_opt_hat"]).max() <= 1e-5
+    # tracking changes the output (the same run without it is the network alone)
+    plain = MLPEstimator(peak_tracking=False).run_signals(t, v, w, tw, fn)
+    assert np.abs(plain["slip_opt_hat"] - py["slip_opt_hat"]).max() > 0.01
+
+
+@needs_cc
+@pytest.mark.slow
+@pytest.mark.parametrize("version", [2, 3])
+def test_without_normal_force_tracking_stands_aside_and_says_so(version, tmp_path, caplog):
+    """A load that varies but is read as m g scales mu with the loop's own motion: the tracker needs
+    normal_force, and without it outputs the network's estimate untracked, with one warning."""
+    from test_slip_estimator_fmu import FmuDriver, unzip
+
+    from optislip.cosim.export import ensure_estimator_fmu
+    from optislip.estimator.streaming import MLPEstimator
+
+    fmu = ensure_estimator_fmu(fmi_version=version)
+    t, v, w, tw = sweep_signals(1200)
+    d = FmuDriver(fmu, unzip(fmu, tmp_path), {"peak_tracking": True})
+    out = d.run(t, v, w, tw)
+    d.close()
+    plain = MLPEstimator(peak_tracking=False).run_signals(t, v, w, tw)
+    assert np.abs(out["slip_opt_hat"] - plain["slip_opt_hat"]).max() <= 1e-5
+    warned = [m for _, m in d.messages if "peak_tracking needs the wheel's load" in m]
+    assert len(warned) == 1, d.messages
+    with caplog.at_level("WARNING", logger="optislip.estimator.streaming"):
+        py = MLPEstimator(peak_tracking=True).run_signals(t, v, w, tw)
+    assert np.abs(py["slip_opt_hat"] - plain["slip_opt_hat"]).max() <= 1e-12
+    assert sum("peak_tracking needs the wheel's load" in r.getMessage() for r in caplog.records) == 1
+
+
+def _mf_case(fp):
+    """One main-gear wheel on a dry Magic-Formula runway whose peak (0.3) lies where the network alone settles
+    far below it; little sensor noise, so the run is about the estimate."""
+    surf = fp.surface_with_peak(0.3, 0.8)
+    return fp.GearCase(name="mf-dry", load_t=15.0, radius=0.45, inertia=30.0, segments=((0.0, surf),),
+                       omega_noise=0.01, omega_quantum=0.0, v0=60.0, seed=3)
+
+
+@needs_cc
+@pytest.mark.slow
+def test_tracking_finds_the_peak_the_network_misses_on_a_foreign_plant():
+    from test_estimator_interface import _foreign_plant
+
+    from optislip.cosim.export import ensure_estimator_fmu
+
+    fp = _foreign_plant()
+    case = _mf_case(fp)
+    lam_star = case.segments[0][1].lambda_star()
+    fmu = ensure_estimator_fmu()
+    t_max = fp.FREE_ROLL + 3.0
+    runs = {on: fp.run_case(case, fmu, peak_tracking=on, t_max=t_max) for on in (False, True)}  # load connected
+    late = {on: o.slip_opt_hat[o.t > t_max - 1.0].mean() / lam_star for on, o in runs.items()}
+    assert late[False] < 0.85, late           # the network alone: well below the peak
+    assert abs(late[True] - 1.0) < 0.08, late  # tracked: at the peak
+    # braking at the peak sheds more speed: less distance in the same time
+    assert runs[True].distance < runs[False].distance
