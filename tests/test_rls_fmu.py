@@ -54,10 +54,12 @@ def test_model_toml_defaults_are_the_python_constants():
         assert sv[name] == value, name
     np.testing.assert_allclose([sv["theta0_1"], sv["theta0_2"], sv["theta0_3"]], rls.THETA0, rtol=0, atol=1e-12)
     assert sv["dither"] is False
-    # the common estimator interface is the same as slip_estimator's (less the MLP's own output low-pass and
-    # static-window hold, docs/contracts.md)
+    # the common estimator interface is the same as slip_estimator's (less the MLP's own output low-pass,
+    # static-window hold and peak tracking, docs/contracts.md)
+    own = ("output_tau", "hold_slip_spread", "peak_tracking", "probe_amplitude", "probe_frequency", "tracking_tau",
+           "onset_slip")
     est = {v["name"]: (v["vr"], v["causality"], v.get("unit")) for v in __import__("fmu_sources").variable_table(
-        "slip_estimator") if v["name"] not in ("output_tau", "hold_slip_spread")}
+        "slip_estimator") if v["name"] not in own}
     mine = {v["name"]: (v["vr"], v["causality"], v.get("unit")) for v in __import__("fmu_sources").variable_table(
         "rls_estimator")}
     assert all(mine[name] == spec for name, spec in est.items())
