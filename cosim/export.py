@@ -399,8 +399,9 @@ f"at least {Pmin} pairs (<code>window_fill</code> &ge; {Pmin}: the model was tra
 "onset; until the window is full its missing old positions hold copies of its oldest pair)"};</li>
 <li>the latest sample had usable inputs (finite, v &ge; 0, &omega; &ge; 0, mean T<sub>w</sub> &ge; 0,
 <code>normal_force</code> &ge; 0);</li>
-<li>every pair of the window is physically plausible, judged on the means of the pair and the
-{PLAUSIBILITY_PAIRS - 1} pairs before it (one pair's &mu; carries the differentiated wheel-speed noise): &mu; &le;
+<li>every pair of the window is physically plausible, judged on the medians over the pair and the
+{PLAUSIBILITY_PAIRS - 1} pairs before it (one pair's &mu; carries the differentiated wheel-speed noise, and a
+single glitch gives one huge value; a wrong parameter moves every pair): &mu; &le;
 {MU_MAX} (no tyre reaches more), &mu; &ge; {MU_BRAKING_MIN} while braking (T&#772;<sub>w</sub>/(r N) &gt;
 {MU_TORQUE_BRAKING}), &lambda; &ge; &minus;{SLIP_NOISE} (an unpowered wheel never turns faster than the ground),
 and not &lambda; &gt; {SLIP_NOISE} with |&mu;| &lt; {MU_FREE} (a wheel that transmits no force rolls freely);</li>

@@ -94,25 +94,30 @@ MU_BRAKING_MIN = -0.1       # below this while braking: the J domega/dt term or 
 MU_TORQUE_BRAKING = 0.02    # Tw / (r N) above this: braking
 SLIP_NOISE = 0.05           # |lambda| within this: measurement noise (training data reach -0.033)
 MU_FREE = 0.01              # |mu| below this: no friction force, the wheel rolls freely, lambda must be ~0
-PLAUSIBILITY_PAIRS = 10     # a pair is judged on its means with the window's latest PLAUSIBILITY_PAIRS - 1 pairs
+PLAUSIBILITY_PAIRS = 10     # a pair is judged on its medians with the window's latest PLAUSIBILITY_PAIRS - 1 pairs
 FAULT_HIT = 10              # fault score per bad pair (-1 per plausible pair, floor 0)
 FAULT_LATCH = 50            # score that latches the fault until reset: 5 bad pairs in a row, or > 1 in 11
+
+
+def _median(x: list[float]) -> float:
+    x = sorted(x)
+    n = len(x)
+    return x[n // 2] if n % 2 else 0.5 * (x[n // 2 - 1] + x[n // 2])
 
 
 def classify_pair(lam: float, mu: float, mu_torque: float, earlier: Sequence[tuple[float, float]] = ()) -> int:
     """The plausibility class of a pair: STATUS_ESTIMATING (plausible), STATUS_WHEEL_LOCKED,
     STATUS_IMPLAUSIBLE_FRICTION or STATUS_SLIP_INCONSISTENT. ``mu_torque`` = Tbar / (r N) of the pair.
-    ``earlier``: the window's pairs, oldest first; the lock is judged on the pair, the rest on the means of the
+    ``earlier``: the window's pairs, oldest first; the lock is judged on the pair, the rest on the medians over the
     pair and the latest ``PLAUSIBILITY_PAIRS - 1`` of them (one pair's mu carries J times the differentiated
-    wheel-speed noise; over 10 pairs that difference telescopes). Summed newest first, as the FMU."""
+    wheel-speed noise, and one glitch or the step into or out of a lock gives one huge value: neither moves a
+    median, while a wrong parameter moves them all)."""
     if lam >= LOCK_SLIP:
         return STATUS_WHEEL_LOCKED
     n = min(len(earlier), PLAUSIBILITY_PAIRS - 1)
-    for i in range(n):
-        lam += earlier[len(earlier) - 1 - i][0]
-        mu += earlier[len(earlier) - 1 - i][1]
-    lam /= n + 1
-    mu /= n + 1
+    recent = [earlier[len(earlier) - 1 - i] for i in range(n)]
+    lam = _median([lam] + [p[0] for p in recent])
+    mu = _median([mu] + [p[1] for p in recent])
     if mu > MU_MAX or (mu < MU_BRAKING_MIN and mu_torque > MU_TORQUE_BRAKING):
         return STATUS_IMPLAUSIBLE_FRICTION
     # an unpowered wheel never turns faster than the ground (lambda < 0 beyond noise), and a wheel that

@@ -265,14 +265,18 @@ def test_right_parameters_raise_no_fault_on_the_foreign_plant(shipped_fmus, conn
     assert not any("persist" in m for m in out.messages)
 
 
-def test_classify_pair_judges_the_means_of_the_latest_ten_pairs():
+def test_classify_pair_judges_the_medians_of_the_latest_ten_pairs():
     earlier = [(0.1, 0.5)] * 20
     assert inv.classify_pair(0.1, 1.5, 0.5) == inv.STATUS_IMPLAUSIBLE_FRICTION      # one pair alone
-    assert inv.classify_pair(0.1, 1.5, 0.5, earlier) == inv.STATUS_ESTIMATING        # mean 0.6
-    assert inv.classify_pair(0.1, 9.0, 0.5, earlier) == inv.STATUS_IMPLAUSIBLE_FRICTION  # mean 1.35
+    assert inv.classify_pair(0.1, 9.0, 0.5, earlier) == inv.STATUS_ESTIMATING        # one glitch: median 0.5
+    bad = [(0.1, 2.0)] * 5
+    assert inv.classify_pair(0.1, 2.0, 0.5, earlier + bad) == inv.STATUS_IMPLAUSIBLE_FRICTION  # 6 of 10
+    assert inv.classify_pair(0.1, 0.5, 0.5, earlier + bad) == inv.STATUS_ESTIMATING  # 5 of 10: median 1.25
     assert inv.classify_pair(0.99, 0.5, 0.5, earlier) == inv.STATUS_WHEEL_LOCKED     # the lock: on the pair
-    # only the latest PLAUSIBILITY_PAIRS - 1 count: old pairs far out do not
-    assert inv.classify_pair(0.1, 0.5, 0.5, [(0.1, 50.0)] * 5 + earlier) == inv.STATUS_ESTIMATING
+    # only the latest PLAUSIBILITY_PAIRS - 1 count: older pairs far out do not
+    assert inv.classify_pair(0.1, 0.5, 0.5, [(0.1, 50.0)] * 9 + earlier) == inv.STATUS_ESTIMATING
+    assert inv.classify_pair(-0.2, 0.5, 0.5, earlier) == inv.STATUS_ESTIMATING       # one slip glitch
+    assert inv.classify_pair(-0.2, 0.5, 0.5, [(-0.2, 0.5)] * 9) == inv.STATUS_SLIP_INCONSISTENT
     assert inv.PLAUSIBILITY_PAIRS == 10
 
 
@@ -320,6 +324,29 @@ def test_locked_wheel_holds_the_last_estimate(drivers, version):
     py = MLPEstimator(DEFAULT_MODEL).run_signals(t, v, w, tw)
     np.testing.assert_array_equal(out["status"], py["status"])
     np.testing.assert_array_equal(out["valid"], py["valid"])
+    assert np.abs(out["slip_opt_hat"] - py["slip_opt_hat"]).max() <= 1e-5
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_a_lock_and_its_release_latch_no_fault(drivers, version):
+    """Into and out of a lock omega jumps: one pair with a huge J domega/dt each way. Judged on medians neither
+    counts as implausible, so the estimate is valid again right after the release (no latched 'parameter fault')."""
+    from optislip.estimator.streaming import MLPEstimator
+    from optislip.models import DEFAULT_MODEL
+
+    t, v, w, tw = braking_signals(600)
+    w = w.copy()
+    w[200:300] = 0.0
+    d = drivers(version)
+    out = d.run(t, v, w, tw)
+    d.close()
+    assert np.all(out["status"][201:300] == inv.STATUS_WHEEL_LOCKED)
+    after = out["status"][301:]
+    assert set(after.tolist()) <= {inv.STATUS_ESTIMATING, inv.STATUS_HELD_STATIC}, set(after.tolist())
+    assert out["valid"][301:].all()
+    assert not any("persist" in m for _, m in d.messages)
+    py = MLPEstimator(DEFAULT_MODEL).run_signals(t, v, w, tw)
+    np.testing.assert_array_equal(out["status"], py["status"])
     assert np.abs(out["slip_opt_hat"] - py["slip_opt_hat"]).max() <= 1e-5
 
 

@@ -215,3 +215,50 @@ def test_tracking_finds_the_peak_the_network_misses_on_a_foreign_plant():
     assert abs(late[True] - 1.0) < 0.08, late  # tracked: at the peak
     # braking at the peak sheds more speed: less distance in the same time
     assert runs[True].distance < runs[False].distance
+
+
+@needs_cc
+@pytest.mark.slow
+@pytest.mark.parametrize("version", [2, 3])
+def test_fmu_state_get_set_and_serialize_carry_the_tracker(version, tmp_path):
+    """The tracker's fit, anchor and centre are part of the pointer-free FMU state: a restored state (same
+    instance, or deserialized into another one) continues exactly as the original."""
+    from test_slip_estimator_fmu import FmuDriver, unzip
+
+    from optislip.cosim.export import ensure_estimator_fmu
+
+    fmu = ensure_estimator_fmu(fmi_version=version)
+    d_unz = unzip(fmu, tmp_path)
+    t, v, w, tw = sweep_signals(1400)
+    fn = np.full(t.size, 0.9 * MG)
+    k0 = 600    # mid-sweep (before the lock at 700): a fit with weight, an anchor, a centre
+
+    def run(drv, ks):
+        res = []
+        for k in ks:
+            drv.set_inputs(v[k], w[k], tw[k], fn[k])
+            res.append(drv.outputs())
+            drv.step(t[k], TS)
+        return res
+
+    a = FmuDriver(fmu, d_unz, {"peak_tracking": True})
+    s = a.s
+    run(a, range(k0))
+    state = (s.getFMUstate if version == 2 else s.getFMUState)()
+    blob = (s.serializeFMUstate if version == 2 else s.serializeFMUState)(state)
+    first = run(a, range(k0, t.size - 1))
+    (s.setFMUstate if version == 2 else s.setFMUState)(state)
+    again = run(a, range(k0, t.size - 1))
+    a.close()
+    assert again == first
+    b = FmuDriver(fmu, d_unz, {"peak_tracking": True}, name="restored")
+    so = b.s
+    st = (so.deSerializeFMUstate if version == 2 else so.deserializeFMUState)(blob)
+    (so.setFMUstate if version == 2 else so.setFMUState)(st)
+    restored = run(b, range(k0, t.size - 1))
+    b.close()
+    assert restored == first
+    plain = FmuDriver(fmu, d_unz, {"peak_tracking": False}, name="plain")   # the tracker is at work here
+    untracked = run(plain, range(t.size - 1))[k0:]
+    plain.close()
+    assert max(abs(o[0] - f[0]) for o, f in zip(untracked, first)) > 0.01

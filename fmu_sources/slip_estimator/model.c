@@ -13,9 +13,10 @@
  * Plausibility (estimator/inversion.py classify_pair is the Python reference): a pair is
  *   locked        lambda >= LOCK_SLIP: every locked pair is (1, Tw/(r N)) whatever the surface, so it is not
  *                 entered; the last valid estimate is held;
- * and, judged on the means (lambda_bar, mu_bar) of this pair and the PLAUSIBILITY_PAIRS - 1 window pairs before it
- * (a single pair's mu carries J times the differentiated wheel-speed noise, which on a noisy encoder crosses
- * MU_MAX or MU_FREE every few hundred pairs; over 10 pairs the difference telescopes and that noise drops 10x),
+ * and, judged on the medians (lambda_bar, mu_bar) over this pair and the PLAUSIBILITY_PAIRS - 1 window pairs before
+ * it (a single pair's mu carries J times the differentiated wheel-speed noise, which on a noisy encoder crosses
+ * MU_MAX or MU_FREE every few hundred pairs, and one glitch or the step into and out of a lock gives one huge
+ * value: neither moves a median, while a wrong parameter moves them all),
  *   implausible   mu_bar > MU_MAX (no tyre), or mu_bar < MU_BRAKING_MIN while braking (mu_torque > MU_TORQUE_BRAKING):
  *                 wrong mass, inertia, radius or normal_force;
  *   inconsistent  lambda_bar < -SLIP_NOISE (an unpowered wheel never turns faster than the ground), or
@@ -53,7 +54,7 @@
 #define MU_TORQUE_BRAKING 0.02
 #define SLIP_NOISE 0.05
 #define MU_FREE 0.01
-#define PLAUSIBILITY_PAIRS 10 /* pairs (this one and the window's latest) whose means are judged */
+#define PLAUSIBILITY_PAIRS 10 /* pairs (this one and the window's latest) whose medians are judged */
 #define FAULT_HIT 10   /* fault score added per bad pair */
 #define FAULT_LATCH 50 /* score that latches the fault: 5 bad pairs in a row, or a bad rate above 1/11 */
 
@@ -101,19 +102,34 @@ ModelStatus model_initialize(ModelInstance *inst) {
     return MODEL_OK;
 }
 
+/* Median of x[0..n-1] (n >= 1; sorted in place, insertion sort: n <= PLAUSIBILITY_PAIRS). */
+static double median_of(double *x, int n) {
+    int i, j;
+    for (i = 1; i < n; i++) {
+        const double key = x[i];
+        for (j = i - 1; j >= 0 && x[j] > key; j--) x[j + 1] = x[j];
+        x[j + 1] = key;
+    }
+    return n % 2 ? x[n / 2] : 0.5 * (x[n / 2 - 1] + x[n / 2]);
+}
+
 /* The plausibility class of a new pair (STATUS_ESTIMATING: plausible); mu_torque = Tw / (r N) of the pair. The
- * lock is judged on the pair, the rest on its means with the window's latest PLAUSIBILITY_PAIRS - 1 pairs. */
+ * lock is judged on the pair, the rest on the medians over it and the window's latest PLAUSIBILITY_PAIRS - 1
+ * pairs. */
 static int classify_pair(const ModelState *s, double lam, double mu, double mu_torque) {
     const int earlier = s->fill < PLAUSIBILITY_PAIRS - 1 ? s->fill : PLAUSIBILITY_PAIRS - 1;
+    double lams[PLAUSIBILITY_PAIRS], mus[PLAUSIBILITY_PAIRS];
     int i;
     if (lam >= LOCK_SLIP) return STATUS_WHEEL_LOCKED;
+    lams[0] = lam;
+    mus[0] = mu;
     for (i = 0; i < earlier; i++) { /* before the ring is full head == fill, so this reads 0 .. fill-1 */
         const int j = (s->head - 1 - i + EST_WINDOW_PAIRS) % EST_WINDOW_PAIRS;
-        lam += s->window_lam[j];
-        mu += s->window_mu[j];
+        lams[i + 1] = s->window_lam[j];
+        mus[i + 1] = s->window_mu[j];
     }
-    lam /= (double)(earlier + 1);
-    mu /= (double)(earlier + 1);
+    lam = median_of(lams, earlier + 1);
+    mu = median_of(mus, earlier + 1);
     if (mu > MU_MAX || (mu < MU_BRAKING_MIN && mu_torque > MU_TORQUE_BRAKING)) return STATUS_IMPLAUSIBLE_FRICTION;
     /* an unpowered wheel never turns faster than the ground, and one that transmits no friction force
      * rolls freely: otherwise the radius (or a speed signal) is wrong */
