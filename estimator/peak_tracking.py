@@ -31,6 +31,8 @@ RESET_TOL = 0.1       # relative friction error of the fit that counts as a surf
 RESET_N = 3           # ... in this many consecutive points
 RIDGE = 1e-3          # ridge on the cubic coefficient, per unit weight
 ANCHOR_TOL = 0.2      # re-anchor when the centre moves this far (relative) from the anchor
+MIN_ANCHOR = 0.01     # the fit's anchor is a slip at least this large (u = lambda / a - 1)
+MU_LIMIT = 1.3        # a pair beyond this |mu| (a glitch; no tyre) or outside -0.05 < lambda < 1 is not fitted
 RUNAWAY = 2.0         # a point beyond this x the centre: the wheel runs away past the peak ...
 BACKOFF = 0.8         # ... so the centre drops by this factor, once per runaway
 
@@ -133,6 +135,8 @@ class PeakTracker:
 
     # -- the fit ------------------------------------------------------------------------------------------
     def _reanchor(self, a_new: float) -> None:
+        if a_new < MIN_ANCHOR:
+            a_new = MIN_ANCHOR
         if not self.have_anchor:
             self.a, self.have_anchor = a_new, True
             return
@@ -264,6 +268,11 @@ class PeakTracker:
 
     def pair(self, lam: float, mu: float, hat: float, t: float) -> float:
         """A valid pair (lam, mu) of the sample at time ``t`` with the network's estimate ``hat``: the output."""
+        if not (-0.05 < lam < 1.0 and abs(mu) <= MU_LIMIT):   # a glitch: not fitted, the output goes on
+            self.have_last = False
+            if not self.have_c:
+                return hat
+            return self._probed(t)
         lam_mid = 0.5 * (lam + self.lam_last) if self.have_last else lam
         self.lam_last = lam
         self.have_last = True
@@ -275,5 +284,8 @@ class PeakTracker:
             self.n_acc = 0
             self.acc_l = self.acc_m = 0.0
             self._block(l, m, hat)
+        return self._probed(t)
+
+    def _probed(self, t: float) -> float:
         return self._clip(self.c * (1.0 + self.probe_amplitude * math.sin(2.0 * 3.14159265358979323846
                                                                           * self.probe_frequency * t)))

@@ -68,13 +68,14 @@ def test_the_centre_converges_to_the_maximum_of_the_curve_under_the_wheel(peak):
 
 def test_a_runaway_backs_the_centre_off_once_and_restarts_the_fit():
     trk = PeakTracker()
+    curve = parabola(0.2, k=2.0)                 # friction stays plausible far past the peak
     lam = 0.2 + 0.01 * np.sin(2 * np.pi * 3.0 * np.arange(1500) * TS)
-    feed(trk, parabola(0.2), lam)
+    feed(trk, curve, lam)
     assert trk.w > pt.MIN_WEIGHT and not trk.runaway_flag
     backoffs = []
     for k in range(4 * pt.BLOCK):                # far beyond 2 c: the wheel runs away (then stays there)
         before = trk.c
-        trk.pair(0.6, parabola(0.2)(0.6), 0.1, 1.5 + k * TS)
+        trk.pair(0.6, curve(0.6), 0.1, 1.5 + k * TS)
         if trk.c < 0.9 * before:                # (a mixed block may first move it a little)
             backoffs.append((before, trk.c))
     assert len(backoffs) == 1, backoffs          # once per episode
@@ -99,6 +100,18 @@ def test_a_surface_change_resets_the_fit_and_the_centre_finds_the_new_peak():
         resets += trk.after_reset and not was
     assert resets >= 1
     assert trk.c == pytest.approx(0.1, rel=0.05)
+
+
+def test_a_glitch_pair_is_not_fitted_and_a_zero_slip_floor_cannot_zero_the_anchor():
+    trk = PeakTracker()
+    lam = 0.2 + 0.01 * np.sin(2 * np.pi * 3.0 * np.arange(1000) * TS)
+    feed(trk, parabola(0.2), lam)
+    M, w = list(trk.M), trk.w
+    out = trk.pair(0.2, 9.0, 0.1, 1.0)          # one glitch (|mu| beyond any tyre): the fit is not touched
+    assert trk.M == M and trk.w == w and math.isfinite(out)
+    low = PeakTracker(onset_slip=0.0, slip_opt_min=0.0)
+    outs = feed(low, lambda lam: 0.3, [0.0] * 50, hat=0.0)   # free rolling, estimate 0, floors 0
+    assert low.a >= pt.MIN_ANCHOR and all(math.isfinite(o) for o in outs)
 
 
 def test_re_anchoring_leaves_the_fit_unchanged():

@@ -41,6 +41,8 @@
 #define TRACK_RESET_N 3         /* ... in this many consecutive points */
 #define TRACK_RIDGE 1e-3        /* ridge on the cubic coefficient, per unit weight */
 #define TRACK_ANCHOR_TOL 0.2    /* re-anchor the fit when the centre moves this far (relative) from the anchor */
+#define TRACK_MIN_ANCHOR 0.01   /* the fit's anchor is a slip at least this large (u = lambda / a - 1) */
+#define TRACK_MU_LIMIT 1.3      /* a pair beyond this |mu| (a glitch; no tyre) or outside -0.05 < lambda < 1 is not fitted */
 #define TRACK_RUNAWAY 2.0       /* a point at more than this x the centre: the wheel runs away past the peak ... */
 #define TRACK_BACKOFF 0.8       /* ... so the centre drops by this factor (once per runaway), the fit restarts */
 
@@ -93,6 +95,7 @@ static void tracker_reanchor(ModelState *s, double a_new) {
     static const double binom[4][4] = {{1, 0, 0, 0}, {1, 1, 0, 0}, {1, 2, 1, 0}, {1, 3, 3, 1}};
     double T[4][4], TM[4][4], M2[16], b2[4], al, be;
     int n, k, j;
+    if (a_new < TRACK_MIN_ANCHOR) a_new = TRACK_MIN_ANCHOR;
     if (!s->trk_have_anchor) {
         s->trk_a = a_new;
         s->trk_have_anchor = true;
@@ -271,7 +274,13 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
 
 /* A valid pair (lam, mu) at sample time t with the network's estimate hat: the tracked output. */
 static double tracker_pair(const Variables *v, ModelState *s, double lam, double mu, double hat, double t) {
-    const double lam_mid = s->trk_have_last ? 0.5 * (lam + s->trk_lam_last) : lam;
+    double lam_mid;
+    if (!(lam > -0.05 && lam < 1.0 && fabs(mu) <= TRACK_MU_LIMIT)) { /* a glitch: not fitted, the output goes on */
+        s->trk_have_last = false;
+        if (!s->trk_have_c) return hat;
+        return tracker_clip(v, s->trk_c * (1.0 + v->probe_amplitude * sin(2.0 * 3.14159265358979323846 * v->probe_frequency * t)));
+    }
+    lam_mid = s->trk_have_last ? 0.5 * (lam + s->trk_lam_last) : lam;
     s->trk_lam_last = lam;
     s->trk_have_last = true;
     s->trk_acc_l += lam_mid;
