@@ -435,9 +435,9 @@ slip sweeps a few per cent either side of c; the pairs are fitted locally by a c
 found c is at least <code>onset_slip</code> (a low set-point builds the brake torque slowly); after a surface
 change the fit restarts; when the slip runs away beyond twice c, or the wheel locks, c drops at once to 0.8 c (the
 set-point was past the peak, where a slip loop rings). On the foreign aircraft-plant bench of the project
-(<code>benchmarks/foreign_plant.py</code>) it brings the stopping distance from +4.3 % behind the same loop with the
-true optimal slip to within about 1 %; on curves like the training ones it costs a little (probing), so it is off
-by default. The probing sinusoid is part of <code>slip_opt_hat</code> by design. Tracking needs
+(<code>benchmarks/foreign_plant.py</code>, 24 wheels) it brings the stopping distance from +4.2 % behind the same
+loop with the true optimal slip to +0.2 % on average (worst +1.4 %); on curves like the training ones it costs
+(probing, and a slow climb after a change of surface), so it is off by default. The probing sinusoid is part of <code>slip_opt_hat</code> by design. Tracking needs
 <code>normal_force</code> connected: while it is 0 (not connected) the network's estimate is output untracked and
 one warning is logged, because a load that varies during the rollout, read as <code>mass</code> &middot;
 <code>g</code>, looks like friction that moves with the slip.</p>
