@@ -127,8 +127,7 @@ class PeakTracker:
 
     def lock(self) -> None:
         """A locked pair: back off (as :meth:`runaway`); the block being summed and the last slip are dropped."""
-        if self.have_c:
-            self.runaway()
+        self.runaway()
         self.have_last = False
         self.n_acc = 0
         self.acc_l = self.acc_m = 0.0

@@ -326,10 +326,9 @@ class MLPEstimator(StreamingEstimator):
                 self.slip_opt_hat = self.fallback_slip_opt if self._last_hat is None else self._last_hat
                 self._set_validity(t, False, inv.STATUS_WHEEL_LOCKED)
             if self.peak_tracking:
-                if self.tracker.have_c and self.fault == inv.STATUS_ESTIMATING:
-                    self.tracker.runaway()          # the tracked centre, backed off and unprobed (as the FMU)
-                    self.slip_opt_hat = self.tracker.c
                 self.tracker.lock()
+                if self.tracker.have_c and self.fault == inv.STATUS_ESTIMATING:
+                    self.slip_opt_hat = self.tracker.c   # the tracked centre, backed off and unprobed (as the FMU)
             return
         if cls != inv.STATUS_ESTIMATING:
             self._bad_left, self._bad_status = self.window, cls

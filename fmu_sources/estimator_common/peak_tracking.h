@@ -89,6 +89,14 @@ static void tracker_runaway(const Variables *v, ModelState *s) {
     s->trk_after_reset = true;
 }
 
+/* A locked pair: back off (as a runaway, once per episode); the block being summed and the last slip are dropped. */
+static void tracker_lock(const Variables *v, ModelState *s) {
+    tracker_runaway(v, s);
+    s->trk_have_last = false;
+    s->trk_n_acc = 0;
+    s->trk_acc_l = s->trk_acc_m = 0.0;
+}
+
 /* Move the anchor to a_new: u' = al u + be with al = a / a_new, be = al - 1; the moments of (1, u, u^2, u^3)
  * transform with T[n][k] = C(n, k) al^k be^(n-k): M' = T M T^T, b' = T b. */
 static void tracker_reanchor(ModelState *s, double a_new) {

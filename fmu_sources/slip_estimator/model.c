@@ -206,13 +206,10 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
         const int cls = classify_pair(s, lam, mu, s->mu_torque);
         if (cls == STATUS_WHEEL_LOCKED) { /* no information on lambda*: hold, keep the window as it is */
             v->slip_opt_hat = s->have_hat ? s->last_hat : v->fallback_slip_opt;
-            if (v->peak_tracking && s->trk_have_c) { /* the tracked centre, backed off and unprobed */
-                tracker_runaway(v, s);
-                v->slip_opt_hat = s->trk_c;
+            if (v->peak_tracking) {
+                tracker_lock(v, s);
+                if (s->trk_have_c) v->slip_opt_hat = s->trk_c; /* the tracked centre, backed off and unprobed */
             }
-            s->trk_have_last = false;
-            s->trk_n_acc = 0;
-            s->trk_acc_l = s->trk_acc_m = 0.0;
             set_validity(inst, t, false, s->fault != STATUS_ESTIMATING ? s->fault : STATUS_WHEEL_LOCKED);
             if (s->fault != STATUS_ESTIMATING) v->slip_opt_hat = v->fallback_slip_opt;
             return MODEL_OK;
