@@ -255,19 +255,15 @@ def test_fmu_state_get_set_and_serialize_carry_the_tracker(version, tmp_path):
         return res
 
     a = FmuDriver(fmu, d_unz, {"peak_tracking": True})
-    s = a.s
     run(a, range(k0))
-    state = (s.getFMUstate if version == 2 else s.getFMUState)()
-    blob = (s.serializeFMUstate if version == 2 else s.serializeFMUState)(state)
+    state, blob = a.save_state()
     first = run(a, range(k0, t.size - 1))
-    (s.setFMUstate if version == 2 else s.setFMUState)(state)
+    a.restore_state(state)
     again = run(a, range(k0, t.size - 1))
     a.close()
     assert again == first
     b = FmuDriver(fmu, d_unz, {"peak_tracking": True}, name="restored")
-    so = b.s
-    st = (so.deSerializeFMUstate if version == 2 else so.deserializeFMUState)(blob)
-    (so.setFMUstate if version == 2 else so.setFMUState)(st)
+    b.restore_serialized(blob)
     restored = run(b, range(k0, t.size - 1))
     b.close()
     assert restored == first

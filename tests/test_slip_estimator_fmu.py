@@ -124,6 +124,18 @@ class FmuDriver:
     def step(self, t: float, h: float) -> None:
         self.s.doStep(t, h)
 
+    def save_state(self):
+        """(the FMU state, its serialization)."""
+        state = (self.s.getFMUstate if self.version == 2 else self.s.getFMUState)()
+        return state, (self.s.serializeFMUstate if self.version == 2 else self.s.serializeFMUState)(state)
+
+    def restore_state(self, state) -> None:
+        (self.s.setFMUstate if self.version == 2 else self.s.setFMUState)(state)
+
+    def restore_serialized(self, blob) -> None:
+        """Set a state serialized by any instance of the same FMU."""
+        self.restore_state((self.s.deSerializeFMUstate if self.version == 2 else self.s.deserializeFMUState)(blob))
+
     def run(self, t, v, w, tw, fn=None) -> dict[str, np.ndarray]:
         """Master loop of docs/contracts.md: set v, omega (and the torque of [t_k, t_k+1]), read, step."""
         n = len(t)
@@ -409,10 +421,6 @@ print("alive", o)
 def test_state_get_set_and_serialize_carry_the_window(fmus, unzipped, version):
     t, v, w, tw = smooth_signals(TS, 0.3)
     fmu = FmuDriver(fmus[version], unzipped[version])
-    s = fmu.s
-    get_state = s.getFMUstate if version == 2 else s.getFMUState
-    set_state = s.setFMUstate if version == 2 else s.setFMUState
-    serialize = s.serializeFMUstate if version == 2 else s.serializeFMUState
     k0 = 120
 
     def run(fmu_, ks):
@@ -424,19 +432,16 @@ def test_state_get_set_and_serialize_carry_the_window(fmus, unzipped, version):
         return res
 
     run(fmu, range(k0))
-    state = get_state()
-    blob = serialize(state)
+    state, blob = fmu.save_state()
     first = run(fmu, range(k0, t.size - 1))
     assert first[0][4] == P and first[0][3]  # the window is full, so the state must carry it
-    set_state(state)
+    fmu.restore_state(state)
     again = run(fmu, range(k0, t.size - 1))
     assert again == first
     fmu.close()
 
     other = FmuDriver(fmus[version], unzipped[version], name="restored")
-    so = other.s
-    st = (so.deSerializeFMUstate if version == 2 else so.deserializeFMUState)(blob)
-    (so.setFMUstate if version == 2 else so.setFMUState)(st)
+    other.restore_serialized(blob)
     restored = run(other, range(k0, t.size - 1))
     other.close()
     assert restored == first
