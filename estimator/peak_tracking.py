@@ -111,7 +111,7 @@ class PeakTracker:
         self.after_reset = False
         self.bad = 0
         self.lam_last = 0.0
-        self.mode = 0           # 0: no fit used, 1: fitted maximum, 2: fit without a maximum (towards the rise)
+        self.mode = 0           # diagnostic only (not FMU state): 0 no fit used, 1 fitted maximum, 2 no maximum
         self.runaway_flag = False
 
     def runaway(self) -> None:

@@ -74,7 +74,6 @@ static void tracker_reset(ModelState *s) {
     s->trk_after_reset = false;
     s->trk_bad = 0;
     s->trk_lam_last = 0.0;
-    s->trk_mode = 0;
     s->trk_runaway = false;
 }
 
@@ -214,7 +213,6 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
     if (!s->trk_fitted) target = hat > v->onset_slip ? hat : v->onset_slip;
     else if (s->trk_after_reset && s->trk_have_c) target = hat < s->trk_c ? hat : s->trk_c;
     else target = hat;
-    s->trk_mode = 0;
     if (s->trk_w >= TRACK_MIN_WEIGHT) {
         const double mean = s->trk_m1 / s->trk_w;
         const double var = s->trk_m2 / s->trk_w - mean * mean;
@@ -255,14 +253,12 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
                 if (best < lo) best = lo;
                 if (best > hi) best = hi;
                 target = s->trk_a * (1.0 + best);
-                s->trk_mode = 1;
                 s->trk_fitted = true;
                 s->trk_after_reset = false;
             } else {
                 const double slope = c1 + 2.0 * c2 * mean + 3.0 * c3 * mean * mean;
                 const double edge = s->trk_a * (1.0 + (slope > 0.0 ? hi : lo));
                 target = slope > 0.0 ? (edge > target ? edge : target) : (edge < target ? edge : target);
-                s->trk_mode = 2;
             }
         }
     }
