@@ -6,13 +6,18 @@ reads the peak off it (docs/contracts.md "Peak tracking"):
 
 * probing: the output is ``c (1 + probe_amplitude sin(2 pi probe_frequency t))`` around a centre ``c``;
 * a local fit: pairs are averaged over blocks of :data:`BLOCK` (slip at the middle of each pair's interval, which
-  cancels the correlation between the slip's and the friction's wheel-speed noise) and fitted by a cubic in
-  ``u = lambda / a - 1`` (``a``: an anchor near ``c``) with exponential forgetting (``tracking_tau``) and a ridge on
-  the cubic term;
-* the centre moves (at most :data:`RATE` per second) to the fitted maximum, clipped to the slips the data cover; without a maximum towards the rising side; before a first maximum to
-  ``max(network, onset_slip)``; after a surface change (the fit stops predicting the friction) to
-  ``min(network, c)``; after a runaway past the peak (a point beyond :data:`RUNAWAY` x ``c``, or a locked wheel)
-  it drops by :data:`BACKOFF` at once (and the onset floor is given up).
+  cancels the correlation between the slip's and the friction's wheel-speed noise); the latest :data:`POINTS`
+  blocks are fitted by a cubic in the log-slip ``u = ln(lambda / c)`` with exponential forgetting
+  (``tracking_tau``) and a ridge on the cubic term (tyre curves are close to symmetric about their peak in
+  log-slip, skewed in slip);
+* the centre moves (at most :data:`RATE` per second) to the fitted maximum, clipped to the slips the data cover;
+  without a maximum towards the rising side; before a first maximum to ``max(network, onset_slip)``;
+* a surface change (:data:`RESET_N` points off the fit by :data:`RESET_TOL`, or a persistent offset of
+  :data:`BIAS_TOL`) restarts the fit, with the first off points held back, and the centre follows the network
+  until the refit finds a maximum;
+* a runaway past the peak (a point beyond :data:`RUNAWAY` x ``c``, or a locked wheel) drops the centre by
+  :data:`BACKOFF` at once, gives up the onset floor, and until a maximum is refitted the centre only follows the
+  network down (``min(network, c)``).
 
 Every operation is in the C code's order, so the two agree to the last bit given the same inputs.
 """
@@ -22,22 +27,21 @@ from __future__ import annotations
 import math
 
 BLOCK = 10            # pairs averaged into one fitted point
+POINTS = 200          # fitted points kept (2 s of blocks at 1 ms samples), hence tracking_tau <= 1 s
 MIN_WEIGHT = 10.0     # fitted points (forgotten weight) before the fit is used
 MIN_SLIP = 0.005      # points below this slip (free rolling) are not fitted
-SPREAD_K = 1.5        # the fitted maximum is clipped to mean +- SPREAD_K sd of the fitted slips ...
-MARGIN = 0.02         # ... widened by this slip
+SPREAD_K = 1.5        # the fitted maximum is clipped to mean +- SPREAD_K sd of the fitted log-slips ...
+MARGIN = 0.02         # ... widened by this slip (relative to the centre)
 RATE = 2.0            # 1/s: the most the centre moves per second
 RESET_TOL = 0.1       # relative friction error of the fit that counts as a surface change ...
-RESET_N = 3           # ... in this many consecutive points
-RIDGE = 1e-3          # ridge on the cubic coefficient, per unit weight
-ANCHOR_TOL = 0.2      # re-anchor when the centre moves this far (relative) from the anchor
-MIN_ANCHOR = 0.01     # the fit's anchor is a slip at least this large (u = lambda / a - 1)
+RESET_N = 3           # ... in this many consecutive points (the first RESET_N - 1 are held back)
+BIAS_GAIN = 0.1       # per point: smoothing of the fit's relative error (each clipped to RESET_TOL) ...
+BIAS_TOL = 0.025      # ... whose persistent offset beyond this is a surface change too
+RIDGE = 1e-4          # ridge on the cubic coefficient, per unit weight
+MIN_CENTRE = 0.01     # the fit's reference slip is at least this large
 MU_LIMIT = 1.3        # a pair beyond this |mu| (a glitch; no tyre) or outside -0.05 < lambda < 1 is not fitted
 RUNAWAY = 2.0         # a point beyond this x the centre: the wheel runs away past the peak ...
 BACKOFF = 0.8         # ... so the centre drops by this factor, once per runaway
-
-_BINOM = ((1, 0, 0, 0), (1, 1, 0, 0), (1, 2, 1, 0), (1, 3, 3, 1))
-
 
 def _solve4(A: list[list[float]], y: list[float]) -> list[float] | None:
     """A x = y for 4x4 A (Gaussian elimination, partial pivoting; A and y are overwritten); None if singular."""
@@ -70,11 +74,11 @@ class PeakTracker:
     ``probe_frequency`` (Hz), ``tracking_tau`` (s), ``onset_slip`` and the output clamp ``slip_opt_min`` /
     ``slip_opt_max``: the FMU parameters of the same names."""
 
-    def __init__(self, *, sample_period: float = 1e-3, probe_amplitude: float = 0.05, probe_frequency: float = 3.0,
-                 tracking_tau: float = 0.5, onset_slip: float = 0.15, slip_opt_min: float = 0.02,
+    def __init__(self, *, sample_period: float = 1e-3, probe_amplitude: float = 0.05, probe_frequency: float = 2.0,
+                 tracking_tau: float = 0.3, onset_slip: float = 0.2, slip_opt_min: float = 0.02,
                  slip_opt_max: float = 0.4):
         checks = (("sample_period", sample_period, 0.0, math.inf, False), ("probe_amplitude", probe_amplitude, 0.0, 0.3, True),
-                  ("probe_frequency", probe_frequency, 0.0, 100.0, True), ("tracking_tau", tracking_tau, 0.01, 100.0, True),
+                  ("probe_frequency", probe_frequency, 0.0, 100.0, True), ("tracking_tau", tracking_tau, 0.01, 1.0, True),
                   ("onset_slip", onset_slip, 0.0, 1.0, True))
         for name, value, lo, hi, closed in checks:
             if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi
@@ -87,9 +91,10 @@ class PeakTracker:
 
     # -- state -------------------------------------------------------------------------------------------
     def _clear_fit(self) -> None:
-        self.M = [0.0] * 16
-        self.b = [0.0] * 4
-        self.w = self.m1 = self.m2 = 0.0
+        self.bias = 0.0
+        self.coef = [0.0] * 4
+        self.n = 0
+        self.head = 0
         self.have_coef = False
 
     def interrupt(self) -> None:
@@ -103,9 +108,11 @@ class PeakTracker:
         """The state after initialisation."""
         self._clear_fit()
         self.interrupt()
-        self.coef = [0.0] * 4
-        self.a = 0.0
-        self.have_anchor = False
+        self.pt_logl = [0.0] * POINTS
+        self.pt_m = [0.0] * POINTS
+        self.pend_l = [0.0] * (RESET_N - 1)
+        self.pend_m = [0.0] * (RESET_N - 1)
+        self.fit_logref = 0.0
         self.c = 0.0
         self.fitted = False
         self.after_reset = False
@@ -113,6 +120,7 @@ class PeakTracker:
         self.lam_last = 0.0
         self.mode = 0           # diagnostic only (not FMU state): 0 no fit used, 1 fitted maximum, 2 no maximum
         self.runaway_flag = False
+        self.down_only = False
 
     def runaway(self) -> None:
         """The wheel runs away past the peak (or locks): back the centre off once per episode, restart the fit."""
@@ -124,6 +132,7 @@ class PeakTracker:
         self._clear_fit()
         self.bad = 0
         self.after_reset = True
+        self.down_only = True
 
     def lock(self) -> None:
         """A locked pair: back off (as :meth:`runaway`); the block being summed and the last slip are dropped."""
@@ -133,38 +142,12 @@ class PeakTracker:
         self.acc_l = self.acc_m = 0.0
 
     # -- the fit ------------------------------------------------------------------------------------------
-    def _reanchor(self, a_new: float) -> None:
-        if a_new < MIN_ANCHOR:
-            a_new = MIN_ANCHOR
-        if not self.have_anchor:
-            self.a, self.have_anchor = a_new, True
-            return
-        al = self.a / a_new
-        be = al - 1.0
-        T = [[_BINOM[n][k] * math.pow(al, float(k)) * math.pow(be, float(n - k)) if k <= n else 0.0 for k in range(4)]
-             for n in range(4)]
-        TM = [[0.0] * 4 for _ in range(4)]
-        for n in range(4):
-            for j in range(4):
-                acc = 0.0
-                for k in range(4):
-                    acc += T[n][k] * self.M[4 * k + j]
-                TM[n][j] = acc
-        M2, b2 = [0.0] * 16, [0.0] * 4
-        for n in range(4):
-            acc = 0.0
-            for j in range(4):
-                m = 0.0
-                for k in range(4):
-                    m += TM[n][k] * T[j][k]
-                M2[4 * n + j] = m
-            for k in range(4):
-                acc += T[n][k] * self.b[k]
-            b2[n] = acc
-        self.M, self.b = M2, b2
-        self.m2 = al * al * self.m2 + 2.0 * al * be * self.m1 + be * be * self.w
-        self.m1 = al * self.m1 + be * self.w
-        self.a = a_new
+    def _push(self, l: float, m: float) -> None:
+        self.pt_logl[self.head] = math.log(l)
+        self.pt_m[self.head] = m
+        self.head = (self.head + 1) % POINTS
+        if self.n < POINTS:
+            self.n += 1
 
     def _predict(self, u: float) -> float:
         c = self.coef
@@ -179,80 +162,99 @@ class PeakTracker:
 
     def _block(self, l: float, m: float, hat: float) -> None:
         g = math.exp(-self.sample_period * BLOCK / self.tracking_tau)
-        if not self.have_anchor:
-            self._reanchor(hat if hat > self.onset_slip else self.onset_slip)
         if self.have_c and l > RUNAWAY * self.c:
             self.runaway()
             return
         if self.have_c and l < 0.5 * (1.0 + RUNAWAY) * self.c:
             self.runaway_flag = False
         if self.have_coef and l >= MIN_SLIP:
-            pred = self._predict(l / self.a - 1.0)
+            pred = self._predict(math.log(l) - self.fit_logref)
             scale = abs(pred) if abs(pred) > 0.1 else 0.1
-            self.bad = self.bad + 1 if abs(m - pred) > RESET_TOL * scale else 0
-            if self.bad >= RESET_N:
+            r = (m - pred) / scale
+            self.bias += BIAS_GAIN * ((RESET_TOL if r > RESET_TOL else -RESET_TOL if r < -RESET_TOL else r) - self.bias)
+            if abs(self.bias) > BIAS_TOL:
                 self._clear_fit()
-                self.bad = 0
                 self.after_reset = True
-        self.M = [x * g for x in self.M]
-        self.b = [x * g for x in self.b]
-        self.w *= g
-        self.m1 *= g
-        self.m2 *= g
+                self.bad = 0
+            elif abs(m - pred) > RESET_TOL * scale:
+                if self.bad + 1 < RESET_N and self.have_c:
+                    self.pend_l[self.bad] = l
+                    self.pend_m[self.bad] = m
+                    self.bad += 1
+                    return
+                self._clear_fit()
+                self.after_reset = True
+            for i in range(self.bad):
+                self._push(self.pend_l[i], self.pend_m[i])
+            self.bad = 0
         if l >= MIN_SLIP:
-            u = l / self.a - 1.0
-            phi = (1.0, u, u * u, u * u * u)
-            for i in range(4):
-                for j in range(4):
-                    self.M[4 * i + j] += phi[i] * phi[j]
-                self.b[i] += phi[i] * m
-            self.w += 1.0
-            self.m1 += u
-            self.m2 += u * u
+            self._push(l, m)
         if not self.fitted:
             target = hat if hat > self.onset_slip else self.onset_slip
-        elif self.after_reset and self.have_c:
+        elif self.after_reset and self.have_c and self.down_only:
             target = hat if hat < self.c else self.c
         else:
             target = hat
+        ref = self.c if self.have_c else target
+        logref = math.log(MIN_CENTRE if ref < MIN_CENTRE else ref)
         self.mode = 0
-        if self.w >= MIN_WEIGHT:
-            mean = self.m1 / self.w
-            var = self.m2 / self.w - mean * mean
-            sd = math.sqrt(var) if var > 0.0 else 0.0
-            lo = mean - SPREAD_K * sd - MARGIN / self.a
-            hi = mean + SPREAD_K * sd + MARGIN / self.a
-            A = [[self.M[4 * i + j] for j in range(4)] for i in range(4)]
-            for i in range(4):
-                A[i][i] += 1e-12 * self.w
-            A[3][3] += RIDGE * self.w
-            x = _solve4(A, list(self.b))
-            if x is not None:
-                c1, c2, c3 = x[1], x[2], x[3]
-                self.coef = list(x)
-                self.have_coef = True
-                best, have_max = 0.0, False
-                if abs(c3) > 1e-12:
-                    disc = 4.0 * c2 * c2 - 12.0 * c3 * c1
-                    if disc >= 0.0:
-                        sq = math.sqrt(disc)
-                        for r in ((-2.0 * c2 + sq) / (6.0 * c3), (-2.0 * c2 - sq) / (6.0 * c3)):
-                            if 2.0 * c2 + 6.0 * c3 * r < 0.0 and (not have_max or abs(r - mean) < abs(best - mean)):
-                                best, have_max = r, True
-                elif c2 < -1e-12:
-                    best, have_max = -c1 / (2.0 * c2), True
-                if have_max:
-                    best = lo if best < lo else best
-                    best = hi if best > hi else best
-                    target = self.a * (1.0 + best)
-                    self.mode = 1
-                    self.fitted = True
-                    self.after_reset = False
-                else:
-                    slope = c1 + 2.0 * c2 * mean + 3.0 * c3 * mean * mean
-                    edge = self.a * (1.0 + (hi if slope > 0.0 else lo))
-                    target = (edge if edge > target else target) if slope > 0.0 else (edge if edge < target else target)
-                    self.mode = 2
+        if self.n > 0:
+            A = [[0.0] * 4 for _ in range(4)]
+            y = [0.0] * 4
+            wsum = m1 = m2 = 0.0
+            age = 1.0
+            for k in range(self.n):     # newest first
+                idx = (self.head - 1 - k + POINTS) % POINTS
+                u = self.pt_logl[idx] - logref
+                w = age
+                phi = (1.0, u, u * u, u * u * u)
+                for i in range(4):
+                    for j in range(4):
+                        A[i][j] += w * phi[i] * phi[j]
+                    y[i] += w * phi[i] * self.pt_m[idx]
+                wsum += w
+                m1 += w * u
+                m2 += w * u * u
+                age *= g
+            if wsum >= MIN_WEIGHT:
+                mean = m1 / wsum
+                var = m2 / wsum - mean * mean
+                sd = math.sqrt(var) if var > 0.0 else 0.0
+                margin = MARGIN / math.exp(logref)
+                lo = mean - SPREAD_K * sd - margin
+                hi = mean + SPREAD_K * sd + margin
+                for i in range(4):
+                    A[i][i] += 1e-12 * wsum
+                A[3][3] += RIDGE * wsum
+                x = _solve4(A, y)
+                if x is not None:
+                    c1, c2, c3 = x[1], x[2], x[3]
+                    self.coef = list(x)
+                    self.fit_logref = logref
+                    self.have_coef = True
+                    best, have_max = 0.0, False
+                    if abs(c3) > 1e-12:
+                        disc = 4.0 * c2 * c2 - 12.0 * c3 * c1
+                        if disc >= 0.0:
+                            sq = math.sqrt(disc)
+                            for r in ((-2.0 * c2 + sq) / (6.0 * c3), (-2.0 * c2 - sq) / (6.0 * c3)):
+                                if 2.0 * c2 + 6.0 * c3 * r < 0.0 and (not have_max or abs(r - mean) < abs(best - mean)):
+                                    best, have_max = r, True
+                    elif c2 < -1e-12:
+                        best, have_max = -c1 / (2.0 * c2), True
+                    if have_max:
+                        best = lo if best < lo else best
+                        best = hi if best > hi else best
+                        target = math.exp(logref + best)
+                        self.mode = 1
+                        self.fitted = True
+                        self.after_reset = False
+                        self.down_only = False
+                    else:
+                        slope = c1 + 2.0 * c2 * mean + 3.0 * c3 * mean * mean
+                        edge = math.exp(logref + (hi if slope > 0.0 else lo))
+                        target = (edge if edge > target else target) if slope > 0.0 else (edge if edge < target else target)
+                        self.mode = 2
         target = self._clip(target)
         if not self.have_c:
             self.c, self.have_c = target, True
@@ -262,8 +264,6 @@ class PeakTracker:
             d = step if d > step else d
             d = -step if d < -step else d
             self.c += d
-        if abs(self.c / self.a - 1.0) > ANCHOR_TOL:
-            self._reanchor(self.c)
 
     def pair(self, lam: float, mu: float, hat: float, t: float) -> float:
         """A valid pair (lam, mu) of the sample at time ``t`` with the network's estimate ``hat``: the output."""

@@ -10,17 +10,24 @@
  *   - probing: the output is c (1 + probe_amplitude sin(2 pi probe_frequency t)), so the controlled slip
  *     sweeps a few per cent either side of the centre c;
  *   - a local fit: pairs are averaged over blocks of TRACK_BLOCK (slip taken at the middle of each pair's
- *     interval, which cancels the correlation of the slip's and the friction's wheel-speed noise) and fitted
- *     with a cubic in u = lambda / a - 1 (a: an anchor near c), with exponential forgetting (tracking_tau) and
- *     a small ridge on the cubic term (a quadratic's vertex drifts towards the flat side of a skewed peak);
+ *     interval, which cancels the correlation of the slip's and the friction's wheel-speed noise); the latest
+ *     TRACK_POINTS blocks are fitted with a cubic in the log-slip u = ln(lambda / c) about the centre, with
+ *     exponential forgetting (tracking_tau) and a small ridge on the cubic term. Tyre curves are close to
+ *     symmetric about their peak in log-slip and skewed in slip, where a fit's maximum drifts towards the flat
+ *     side of the peak (on the bench the centre sat 5-9 % above lambda*; in log-slip 0-3 %);
  *   - the centre moves (at most TRACK_RATE per second) to the fitted maximum, clipped to the slips the data
  *     cover (mean +- TRACK_SPREAD_K sd, + TRACK_MARGIN); without a maximum, towards the rising side; until a
  *     first maximum is found, to max(network, onset_slip) (the onset: a set-point below the peak builds the
- *     torque slowly); after a surface change (the fit stops predicting the friction: TRACK_RESET_N points off
- *     by TRACK_RESET_TOL) to min(network, c) until the refit finds a maximum;
+ *     torque slowly);
+ *   - a surface change (TRACK_RESET_N points in a row off the fit by TRACK_RESET_TOL, or a persistent offset of
+ *     TRACK_BIAS_TOL) restarts the fit and the centre follows the network until the refit finds a maximum; the
+ *     first off points are held back meanwhile, since one point of a new surface fitted into the old surface's
+ *     curve bends its maximum away;
  *   - a runaway (a point beyond TRACK_RUNAWAY x the centre, or a locked wheel) means the centre is past the
  *     peak of the surface now under the wheel, on its unstable side, where a plain PI loop rings or locks the
- *     wheel: the centre drops by TRACK_BACKOFF at once, the fit restarts and the onset floor is given up.
+ *     wheel: the centre drops by TRACK_BACKOFF at once, the fit restarts, the onset floor is given up, and until
+ *     a maximum is refitted the centre only follows the network down (min(network, c)): following it up
+ *     there restarts the limit cycle.
  *
  * The model includes this after estimator_sampling.h; its ModelState needs the trk_* fields of tracker_reset, its
  * Variables peak_tracking, probe_amplitude, probe_frequency, tracking_tau, onset_slip, sample_period,
@@ -32,25 +39,32 @@
 #include <math.h>
 
 #define TRACK_BLOCK 10          /* pairs averaged into one fitted point */
+#define TRACK_POINTS 200        /* fitted points kept (2 s of blocks at 1 ms samples), hence tracking_tau <= 1 s */
 #define TRACK_MIN_WEIGHT 10.0   /* fitted points (forgotten weight) before the fit is used */
 #define TRACK_MIN_SLIP 0.005    /* points below this slip carry no curvature (free rolling): not fitted */
-#define TRACK_SPREAD_K 1.5      /* the fitted maximum is clipped to mean +- K sd of the fitted slips ... */
-#define TRACK_MARGIN 0.02       /* ... widened by this slip */
+#define TRACK_SPREAD_K 1.5      /* the fitted maximum is clipped to mean +- K sd of the fitted log-slips ... */
+#define TRACK_MARGIN 0.02       /* ... widened by this slip (relative to the centre) */
 #define TRACK_RATE 2.0          /* 1/s: the most the centre moves per second */
 #define TRACK_RESET_TOL 0.1     /* relative friction error of the fit that counts as a surface change ... */
-#define TRACK_RESET_N 3         /* ... in this many consecutive points */
-#define TRACK_RIDGE 1e-3        /* ridge on the cubic coefficient, per unit weight */
-#define TRACK_ANCHOR_TOL 0.2    /* re-anchor the fit when the centre moves this far (relative) from the anchor */
-#define TRACK_MIN_ANCHOR 0.01   /* the fit's anchor is a slip at least this large (u = lambda / a - 1) */
+#define TRACK_RESET_N 3         /* ... in this many consecutive points (1 + the size of trk_pend_l) */
+#define TRACK_BIAS_GAIN 0.1     /* per point: smoothing of the fit's relative error (each clipped to RESET_TOL) ... */
+#define TRACK_BIAS_TOL 0.025    /* ... whose persistent offset beyond this is a surface change too */
+#define TRACK_RIDGE 1e-4        /* ridge on the cubic coefficient, per unit weight */
+#define TRACK_MIN_CENTRE 0.01   /* the fit's reference slip is at least this large */
 #define TRACK_MU_LIMIT 1.3      /* a pair beyond this |mu| (a glitch; no tyre) or outside -0.05 < lambda < 1 is not fitted */
 #define TRACK_RUNAWAY 2.0       /* a point at more than this x the centre: the wheel runs away past the peak ... */
 #define TRACK_BACKOFF 0.8       /* ... so the centre drops by this factor (once per runaway), the fit restarts */
 
+/* model.toml sizes the point buffers: they must hold TRACK_POINTS, the held-back points TRACK_RESET_N - 1 */
+typedef char tracker_points_fit_the_state[sizeof(((ModelState *)0)->trk_pt_logl) == TRACK_POINTS * sizeof(double) ? 1 : -1];
+typedef char tracker_pending_fit_the_state[sizeof(((ModelState *)0)->trk_pend_l) == (TRACK_RESET_N - 1) * sizeof(double) ? 1 : -1];
+
 static void tracker_clear_fit(ModelState *s) {
     int i;
-    for (i = 0; i < 16; i++) s->trk_M[i] = 0.0;
-    for (i = 0; i < 4; i++) s->trk_b[i] = 0.0;
-    s->trk_w = s->trk_m1 = s->trk_m2 = 0.0;
+    s->trk_bias = 0.0;
+    for (i = 0; i < 4; i++) s->trk_coef[i] = 0.0;
+    s->trk_n = 0;
+    s->trk_head = 0;
     s->trk_have_coef = false;
 }
 
@@ -66,15 +80,16 @@ static void tracker_reset(ModelState *s) {
     int i;
     tracker_clear_fit(s);
     tracker_interrupt(s);
-    for (i = 0; i < 4; i++) s->trk_coef[i] = 0.0;
-    s->trk_a = 0.0;
-    s->trk_have_anchor = false;
+    for (i = 0; i < TRACK_POINTS; i++) s->trk_pt_logl[i] = s->trk_pt_m[i] = 0.0;
+    for (i = 0; i < TRACK_RESET_N - 1; i++) s->trk_pend_l[i] = s->trk_pend_m[i] = 0.0;
+    s->trk_fit_logref = 0.0;
     s->trk_c = 0.0;
     s->trk_fitted = false;
     s->trk_after_reset = false;
     s->trk_bad = 0;
     s->trk_lam_last = 0.0;
     s->trk_runaway = false;
+    s->trk_down_only = false;
 }
 
 /* The wheel runs away past the peak (or locks): back the centre off once per episode and restart the fit. */
@@ -86,6 +101,7 @@ static void tracker_runaway(const Variables *v, ModelState *s) {
     tracker_clear_fit(s);
     s->trk_bad = 0;
     s->trk_after_reset = true;
+    s->trk_down_only = true;
 }
 
 /* A locked pair: back off (as a runaway, once per episode); the block being summed and the last slip are dropped. */
@@ -96,50 +112,11 @@ static void tracker_lock(const Variables *v, ModelState *s) {
     s->trk_acc_l = s->trk_acc_m = 0.0;
 }
 
-/* Move the anchor to a_new: u' = al u + be with al = a / a_new, be = al - 1; the moments of (1, u, u^2, u^3)
- * transform with T[n][k] = C(n, k) al^k be^(n-k): M' = T M T^T, b' = T b. */
-static void tracker_reanchor(ModelState *s, double a_new) {
-    static const double binom[4][4] = {{1, 0, 0, 0}, {1, 1, 0, 0}, {1, 2, 1, 0}, {1, 3, 3, 1}};
-    double T[4][4], TM[4][4], M2[16], b2[4], al, be;
-    int n, k, j;
-    if (a_new < TRACK_MIN_ANCHOR) a_new = TRACK_MIN_ANCHOR;
-    if (!s->trk_have_anchor) {
-        s->trk_a = a_new;
-        s->trk_have_anchor = true;
-        return;
-    }
-    al = s->trk_a / a_new;
-    be = al - 1.0;
-    for (n = 0; n < 4; n++)
-        for (k = 0; k < 4; k++) T[n][k] = k <= n ? binom[n][k] * pow(al, (double)k) * pow(be, (double)(n - k)) : 0.0;
-    for (n = 0; n < 4; n++)
-        for (j = 0; j < 4; j++) {
-            double acc = 0.0;
-            for (k = 0; k < 4; k++) acc += T[n][k] * s->trk_M[4 * k + j];
-            TM[n][j] = acc;
-        }
-    for (n = 0; n < 4; n++) {
-        double acc = 0.0;
-        for (j = 0; j < 4; j++) {
-            double m = 0.0;
-            for (k = 0; k < 4; k++) m += TM[n][k] * T[j][k];
-            M2[4 * n + j] = m;
-        }
-        for (k = 0; k < 4; k++) acc += T[n][k] * s->trk_b[k];
-        b2[n] = acc;
-    }
-    for (n = 0; n < 16; n++) s->trk_M[n] = M2[n];
-    for (n = 0; n < 4; n++) s->trk_b[n] = b2[n];
-    s->trk_m2 = al * al * s->trk_m2 + 2.0 * al * be * s->trk_m1 + be * be * s->trk_w;
-    s->trk_m1 = al * s->trk_m1 + be * s->trk_w;
-    s->trk_a = a_new;
-}
-
 static double tracker_predict(const ModelState *s, double u) {
     return s->trk_coef[0] + u * (s->trk_coef[1] + u * (s->trk_coef[2] + u * s->trk_coef[3]));
 }
 
-/* Solve A x = y (4x4, Gaussian elimination with partial pivoting); false if singular. */
+/* A x = y for 4x4 A (Gaussian elimination, partial pivoting); false if singular. A and y are overwritten. */
 static bool tracker_solve4(double A[4][4], double y[4], double x[4]) {
     int col, row, k;
     for (col = 0; col < 4; col++) {
@@ -166,6 +143,13 @@ static bool tracker_solve4(double A[4][4], double y[4], double x[4]) {
     return true;
 }
 
+static void tracker_push(ModelState *s, double l, double m) {
+    s->trk_pt_logl[s->trk_head] = log(l);
+    s->trk_pt_m[s->trk_head] = m;
+    s->trk_head = (s->trk_head + 1) % TRACK_POINTS;
+    if (s->trk_n < TRACK_POINTS) s->trk_n++;
+}
+
 static double tracker_clip(const Variables *v, double lam) {
     if (lam < v->slip_opt_min) return v->slip_opt_min;
     if (lam > v->slip_opt_max) return v->slip_opt_max;
@@ -175,90 +159,105 @@ static double tracker_clip(const Variables *v, double lam) {
 /* One fitted point (block means l, m) with the network's estimate hat: moves the centre. */
 static void tracker_block(const Variables *v, ModelState *s, double l, double m, double hat) {
     const double g = exp(-v->sample_period * TRACK_BLOCK / v->tracking_tau);
-    double target;
-    int i;
-    if (!s->trk_have_anchor) tracker_reanchor(s, hat > v->onset_slip ? hat : v->onset_slip);
+    double target, ref, logref;
+    int i, j, k;
     if (s->trk_have_c && l > TRACK_RUNAWAY * s->trk_c) {
         tracker_runaway(v, s);
         return; /* not fitted: one point far out on the falling side would bend the cubic */
     }
     if (s->trk_have_c && l < 0.5 * (1.0 + TRACK_RUNAWAY) * s->trk_c) s->trk_runaway = false;
     if (s->trk_have_coef && l >= TRACK_MIN_SLIP) { /* a surface change: the fit no longer predicts the friction */
-        const double pred = tracker_predict(s, l / s->trk_a - 1.0);
+        const double pred = tracker_predict(s, log(l) - s->trk_fit_logref);
         const double scale = fabs(pred) > 0.1 ? fabs(pred) : 0.1;
-        s->trk_bad = fabs(m - pred) > TRACK_RESET_TOL * scale ? s->trk_bad + 1 : 0;
-        if (s->trk_bad >= TRACK_RESET_N) {
+        const double r = (m - pred) / scale;
+        s->trk_bias += TRACK_BIAS_GAIN * ((r > TRACK_RESET_TOL ? TRACK_RESET_TOL : r < -TRACK_RESET_TOL ? -TRACK_RESET_TOL : r) - s->trk_bias);
+        if (fabs(s->trk_bias) > TRACK_BIAS_TOL) { /* a new surface with about the old one's friction here */
             tracker_clear_fit(s);
+            s->trk_after_reset = true;
             s->trk_bad = 0;
+        } else if (fabs(m - pred) > TRACK_RESET_TOL * scale) {
+            if (s->trk_bad + 1 < TRACK_RESET_N && s->trk_have_c) { /* held back, and the centre with it */
+                s->trk_pend_l[s->trk_bad] = l;
+                s->trk_pend_m[s->trk_bad] = m;
+                s->trk_bad++;
+                return;
+            }
+            tracker_clear_fit(s); /* the new surface: its first points start the new fit */
             s->trk_after_reset = true;
         }
+        for (i = 0; i < s->trk_bad; i++) tracker_push(s, s->trk_pend_l[i], s->trk_pend_m[i]);
+        s->trk_bad = 0;
     }
-    for (i = 0; i < 16; i++) s->trk_M[i] *= g;
-    for (i = 0; i < 4; i++) s->trk_b[i] *= g;
-    s->trk_w *= g;
-    s->trk_m1 *= g;
-    s->trk_m2 *= g;
-    if (l >= TRACK_MIN_SLIP) {
-        const double u = l / s->trk_a - 1.0;
-        const double phi[4] = {1.0, u, u * u, u * u * u};
-        int j;
-        for (i = 0; i < 4; i++) {
-            for (j = 0; j < 4; j++) s->trk_M[4 * i + j] += phi[i] * phi[j];
-            s->trk_b[i] += phi[i] * m;
-        }
-        s->trk_w += 1.0;
-        s->trk_m1 += u;
-        s->trk_m2 += u * u;
-    }
+    if (l >= TRACK_MIN_SLIP) tracker_push(s, l, m);
     if (!s->trk_fitted) target = hat > v->onset_slip ? hat : v->onset_slip;
-    else if (s->trk_after_reset && s->trk_have_c) target = hat < s->trk_c ? hat : s->trk_c;
+    else if (s->trk_after_reset && s->trk_have_c && s->trk_down_only) target = hat < s->trk_c ? hat : s->trk_c;
     else target = hat;
-    if (s->trk_w >= TRACK_MIN_WEIGHT) {
-        const double mean = s->trk_m1 / s->trk_w;
-        const double var = s->trk_m2 / s->trk_w - mean * mean;
-        const double sd = var > 0.0 ? sqrt(var) : 0.0;
-        const double lo = mean - TRACK_SPREAD_K * sd - TRACK_MARGIN / s->trk_a;
-        const double hi = mean + TRACK_SPREAD_K * sd + TRACK_MARGIN / s->trk_a;
-        double A[4][4], y[4], x[4];
-        int j;
+    ref = s->trk_have_c ? s->trk_c : target;
+    logref = log(ref < TRACK_MIN_CENTRE ? TRACK_MIN_CENTRE : ref);
+    if (s->trk_n > 0) {
+        /* the fit about the centre, newest point first, each weighted by its age */
+        double A[4][4], y[4], x[4], wsum = 0.0, m1 = 0.0, m2 = 0.0, age = 1.0;
         for (i = 0; i < 4; i++) {
-            for (j = 0; j < 4; j++) A[i][j] = s->trk_M[4 * i + j];
-            A[i][i] += 1e-12 * s->trk_w;
-            y[i] = s->trk_b[i];
+            y[i] = 0.0;
+            for (j = 0; j < 4; j++) A[i][j] = 0.0;
         }
-        A[3][3] += TRACK_RIDGE * s->trk_w;
-        if (tracker_solve4(A, y, x)) {
-            const double c1 = x[1], c2 = x[2], c3 = x[3];
-            double best = 0.0;
-            bool have_max = false;
-            for (i = 0; i < 4; i++) s->trk_coef[i] = x[i];
-            s->trk_have_coef = true;
-            /* the maxima among the stationary points of c0 + c1 u + c2 u^2 + c3 u^3, nearest the data's mean */
-            if (fabs(c3) > 1e-12) {
-                const double disc = 4.0 * c2 * c2 - 12.0 * c3 * c1;
-                if (disc >= 0.0) {
-                    const double sq = sqrt(disc);
-                    const double roots[2] = {(-2.0 * c2 + sq) / (6.0 * c3), (-2.0 * c2 - sq) / (6.0 * c3)};
-                    for (i = 0; i < 2; i++)
-                        if (2.0 * c2 + 6.0 * c3 * roots[i] < 0.0 && (!have_max || fabs(roots[i] - mean) < fabs(best - mean))) {
-                            best = roots[i];
-                            have_max = true;
-                        }
-                }
-            } else if (c2 < -1e-12) {
-                best = -c1 / (2.0 * c2);
-                have_max = true;
+        for (k = 0; k < s->trk_n; k++) { /* newest first */
+            const int idx = (s->trk_head - 1 - k + TRACK_POINTS) % TRACK_POINTS;
+            const double u = s->trk_pt_logl[idx] - logref, w = age;
+            const double phi[4] = {1.0, u, u * u, u * u * u};
+            for (i = 0; i < 4; i++) {
+                for (j = 0; j < 4; j++) A[i][j] += w * phi[i] * phi[j];
+                y[i] += w * phi[i] * s->trk_pt_m[idx];
             }
-            if (have_max) {
-                if (best < lo) best = lo;
-                if (best > hi) best = hi;
-                target = s->trk_a * (1.0 + best);
-                s->trk_fitted = true;
-                s->trk_after_reset = false;
-            } else {
-                const double slope = c1 + 2.0 * c2 * mean + 3.0 * c3 * mean * mean;
-                const double edge = s->trk_a * (1.0 + (slope > 0.0 ? hi : lo));
-                target = slope > 0.0 ? (edge > target ? edge : target) : (edge < target ? edge : target);
+            wsum += w;
+            m1 += w * u;
+            m2 += w * u * u;
+            age *= g;
+        }
+        if (wsum >= TRACK_MIN_WEIGHT) {
+            const double mean = m1 / wsum;
+            const double var = m2 / wsum - mean * mean;
+            const double sd = var > 0.0 ? sqrt(var) : 0.0;
+            const double margin = TRACK_MARGIN / exp(logref);
+            const double lo = mean - TRACK_SPREAD_K * sd - margin;
+            const double hi = mean + TRACK_SPREAD_K * sd + margin;
+            for (i = 0; i < 4; i++) A[i][i] += 1e-12 * wsum;
+            A[3][3] += TRACK_RIDGE * wsum;
+            if (tracker_solve4(A, y, x)) {
+                const double c1 = x[1], c2 = x[2], c3 = x[3];
+                double best = 0.0;
+                bool have_max = false;
+                for (i = 0; i < 4; i++) s->trk_coef[i] = x[i];
+                s->trk_fit_logref = logref;
+                s->trk_have_coef = true;
+                /* the maxima among the stationary points of c0 + c1 u + c2 u^2 + c3 u^3, nearest the data's mean */
+                if (fabs(c3) > 1e-12) {
+                    const double disc = 4.0 * c2 * c2 - 12.0 * c3 * c1;
+                    if (disc >= 0.0) {
+                        const double sq = sqrt(disc);
+                        const double roots[2] = {(-2.0 * c2 + sq) / (6.0 * c3), (-2.0 * c2 - sq) / (6.0 * c3)};
+                        for (i = 0; i < 2; i++)
+                            if (2.0 * c2 + 6.0 * c3 * roots[i] < 0.0 && (!have_max || fabs(roots[i] - mean) < fabs(best - mean))) {
+                                best = roots[i];
+                                have_max = true;
+                            }
+                    }
+                } else if (c2 < -1e-12) {
+                    best = -c1 / (2.0 * c2);
+                    have_max = true;
+                }
+                if (have_max) {
+                    if (best < lo) best = lo;
+                    if (best > hi) best = hi;
+                    target = exp(logref + best);
+                    s->trk_fitted = true;
+                    s->trk_after_reset = false;
+                    s->trk_down_only = false;
+                } else {
+                    const double slope = c1 + 2.0 * c2 * mean + 3.0 * c3 * mean * mean;
+                    const double edge = exp(logref + (slope > 0.0 ? hi : lo));
+                    target = slope > 0.0 ? (edge > target ? edge : target) : (edge < target ? edge : target);
+                }
             }
         }
     }
@@ -273,7 +272,6 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
         if (d < -step) d = -step;
         s->trk_c += d;
     }
-    if (fabs(s->trk_c / s->trk_a - 1.0) > TRACK_ANCHOR_TOL) tracker_reanchor(s, s->trk_c);
 }
 
 /* A valid pair (lam, mu) at sample time t with the network's estimate hat: the tracked output. */

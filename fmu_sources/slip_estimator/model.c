@@ -271,7 +271,10 @@ const char *model_state_problem(const Variables *v, const ModelState *s) {
     if (s->bad_status < STATUS_ESTIMATING || s->bad_status > STATUS_HELD_STATIC) return "bad status outside the enumeration";
     if (s->trk_n_acc < 0 || s->trk_n_acc >= TRACK_BLOCK) return "peak tracker block count outside 0..TRACK_BLOCK-1";
     if (s->trk_bad < 0 || s->trk_bad >= TRACK_RESET_N) return "peak tracker misfit count outside 0..TRACK_RESET_N-1";
-    if (s->trk_have_anchor && !(s->trk_a > 0.0 && isfinite(s->trk_a))) return "peak tracker anchor not a positive slip";
+    if (s->trk_n < 0 || s->trk_n > TRACK_POINTS) return "peak tracker point count outside 0..TRACK_POINTS";
+    if (s->trk_head < 0 || s->trk_head >= TRACK_POINTS) return "peak tracker point head outside 0..TRACK_POINTS-1";
+    if (s->trk_n < TRACK_POINTS && s->trk_head != s->trk_n) return "peak tracker point head differs from its count";
+    if (s->trk_have_coef && !isfinite(s->trk_fit_logref)) return "peak tracker fit reference not finite";
     if (s->trk_have_c && !isfinite(s->trk_c)) return "peak tracker centre not finite";
     return NULL;
 }
