@@ -28,7 +28,7 @@ import math
 
 BLOCK = 10            # pairs averaged into one fitted point
 POINTS = 200          # fitted points kept (2 s of blocks at 1 ms samples), hence tracking_tau <= 1 s
-MIN_WEIGHT = 10.0     # fitted points (forgotten weight) before the fit is used
+MIN_WEIGHT = 5.0      # fitted points (forgotten weight) before the fit is used
 MIN_SLIP = 0.005      # points below this slip (free rolling) are not fitted
 SPREAD_K = 1.5        # the fitted maximum is clipped to mean +- SPREAD_K sd of the fitted log-slips ...
 MARGIN = 0.02         # ... widened by this slip (relative to the centre)
@@ -36,7 +36,7 @@ RATE = 2.0            # 1/s: the most the centre moves per second
 RESET_TOL = 0.1       # relative friction error of the fit that counts as a surface change ...
 RESET_N = 3           # ... in this many consecutive points (the first RESET_N - 1 are held back)
 BIAS_GAIN = 0.1       # per point: smoothing of the fit's relative error (each clipped to RESET_TOL) ...
-BIAS_TOL = 0.025      # ... whose persistent offset beyond this is a surface change too
+BIAS_TOL = 0.012      # ... whose persistent offset beyond this is a surface change too
 RIDGE = 1e-4          # ridge on the cubic coefficient, per unit weight
 MIN_CENTRE = 0.01     # the fit's reference slip is at least this large
 MU_LIMIT = 1.3        # a pair beyond this |mu| (a glitch; no tyre) or outside -0.05 < lambda < 1 is not fitted
@@ -162,7 +162,7 @@ class PeakTracker:
 
     def _block(self, l: float, m: float, hat: float) -> None:
         g = math.exp(-self.sample_period * BLOCK / self.tracking_tau)
-        if self.have_c and l > RUNAWAY * self.c:
+        if self.have_c and l > RUNAWAY * (self.c if self.c > MIN_CENTRE else MIN_CENTRE):
             self.runaway()
             return
         if self.have_c and l < 0.5 * (1.0 + RUNAWAY) * self.c:

@@ -2,10 +2,11 @@
 
 * The C FMU (FMI 2 and 3) against its Python reference (estimator/peak_tracking.py through
   estimator.streaming.MLPEstimator) on signals that sweep the slip, lock the wheel and drop an unusable sample.
-* The tracker's behaviour from outside: the probing sinusoid, the fitted maximum of known curves, the backoff
-  after a runaway, the reset after a surface change, re-anchoring that leaves the fit unchanged, parameter
-  errors that name the value; and, on the foreign aircraft plant of benchmarks/foreign_plant.py (written apart
-  from optislip's plant and master), the peak of a Magic-Formula tyre that the network alone misses.
+* The tracker's behaviour from outside: the probing sinusoid, the fitted maximum of known curves (a skewed
+  Magic-Formula one among them), the backoff after a runaway, the reset after a surface change (a jump in friction
+  and a persistent small offset), held-back first points of a new surface, parameter errors that name the value;
+  and, on the foreign aircraft plant of benchmarks/foreign_plant.py (written apart from optislip's plant and
+  master), the peak of a Magic-Formula tyre that the network alone misses.
 """
 
 from __future__ import annotations
@@ -36,6 +37,20 @@ def parabola(peak: float, top: float = 0.8, k: float = 20.0):
     return lambda lam: top - k * (lam - peak) ** 2
 
 
+def tyre_like(peak: float, top: float = 0.8):
+    """A peak that stays plausible (0 < mu < top) over slips from a tenth to ten times the peak."""
+    return lambda lam: top / (1.0 + 0.5 * math.log(max(lam, 1e-4) / peak) ** 2)
+
+
+def magic_formula(peak: float, top: float = 0.8, C: float = 1.65, E: float = 0.2):
+    """Pacejka's curve D sin(C atan(B lam - E (B lam - atan(B lam)))) with its maximum at ``peak``: steep below the
+    peak, flat beyond it (the skew that pulls a fit's maximum in slip above the peak)."""
+    x = np.linspace(1e-4, 50.0, 200001)
+    xs = float(x[np.argmax(np.sin(C * np.arctan(x - E * (x - np.arctan(x)))))])
+    B = xs / peak
+    return lambda lam: top * math.sin(C * math.atan(B * lam - E * (B * lam - math.atan(B * lam))))
+
+
 # ---------------------------------------------------------------------------------------- the Python reference
 
 
@@ -57,7 +72,7 @@ def test_the_centre_converges_to_the_maximum_of_the_curve_under_the_wheel(peak):
     """Pairs around the centre (as a slip loop that follows the probing output would give) on a curve with its
     maximum at ``peak``: the centre settles there, from the onset floor and the network's poor guess."""
     trk = PeakTracker()
-    curve = parabola(peak, k=8.0 / peak)
+    curve = tyre_like(peak)
     lam = 0.1
     for k in range(6000):
         out = trk.pair(lam, curve(lam), 0.1, k * TS)
@@ -66,12 +81,27 @@ def test_the_centre_converges_to_the_maximum_of_the_curve_under_the_wheel(peak):
     assert trk.c == pytest.approx(peak, rel=0.03)
 
 
+@pytest.mark.parametrize("peak", [0.06, 0.2, 0.33])
+def test_the_centre_finds_the_peak_of_a_skewed_magic_formula_curve(peak):
+    """The fit is in log-slip: on a Magic-Formula curve (steep rise, flat fall) a fit in slip put its maximum, and
+    so the centre, 5-9 % above the peak on the bench; here the centre settles within 2 % of it."""
+    trk = PeakTracker()
+    curve = magic_formula(peak)
+    lam = 0.15
+    cs = []
+    for k in range(8000):
+        lam = trk.pair(lam, curve(lam), 0.6 * peak, k * TS)
+        cs.append(trk.c)
+    assert trk.fitted
+    assert np.mean(cs[-2000:]) == pytest.approx(peak, rel=0.02)
+
+
 def test_a_runaway_backs_the_centre_off_once_and_restarts_the_fit():
     trk = PeakTracker()
     curve = parabola(0.2, k=2.0)                 # friction stays plausible far past the peak
     lam = 0.2 + 0.01 * np.sin(2 * np.pi * 3.0 * np.arange(1500) * TS)
     feed(trk, curve, lam)
-    assert trk.w > pt.MIN_WEIGHT and not trk.runaway_flag
+    assert trk.n > pt.MIN_WEIGHT and not trk.runaway_flag
     backoffs = []
     for k in range(4 * pt.BLOCK):                # far beyond 2 c: the wheel runs away (then stays there)
         before = trk.c
@@ -81,7 +111,7 @@ def test_a_runaway_backs_the_centre_off_once_and_restarts_the_fit():
     assert len(backoffs) == 1, backoffs          # once per episode
     before, after = backoffs[0]
     assert after == pytest.approx(pt.BACKOFF * before, rel=1e-12)
-    assert trk.runaway_flag and trk.after_reset and trk.fitted and trk.w == 0.0
+    assert trk.runaway_flag and trk.after_reset and trk.fitted and trk.n == 0
     trk.lock()                                   # a lock in the same episode: no second backoff
     assert trk.c == after
 
@@ -102,36 +132,51 @@ def test_a_surface_change_resets_the_fit_and_the_centre_finds_the_new_peak():
     assert trk.c == pytest.approx(0.1, rel=0.05)
 
 
-def test_a_glitch_pair_is_not_fitted_and_a_zero_slip_floor_cannot_zero_the_anchor():
+def test_a_persistent_small_offset_is_a_surface_change_too():
+    """A new surface whose friction at the current slip is only 6 % above the old one's never trips the 10 % test
+    of single points, yet its peak may lie elsewhere: the smoothed offset restarts the fit within 0.2 s."""
+    trk = PeakTracker()
+    lam = 0.1
+    old = tyre_like(0.1, top=0.8)
+    for k in range(3000):
+        lam = trk.pair(lam, old(lam), 0.1, k * TS)
+    assert trk.c == pytest.approx(0.1, rel=0.03) and not trk.after_reset
+    new = lambda x: 1.06 * old(x)                                  # noqa: E731
+    for k in range(3000, 3200):
+        lam = trk.pair(lam, new(lam), 0.1, k * TS)
+        if trk.after_reset:
+            break
+    assert trk.after_reset, "the offset went unnoticed"
+    assert not trk.down_only      # a surface change (not a runaway): the centre may follow the network up
+
+
+def test_the_first_points_off_the_fit_are_held_back_with_the_centre():
+    trk = PeakTracker()
+    lam = 0.2 + 0.01 * np.sin(2 * np.pi * 2.0 * np.arange(2001) * TS)
+    feed(trk, parabola(0.2), lam)      # the first pair is a block of its own: 2001 pairs end a block
+    n, c, head = trk.n, trk.c, trk.head
+    feed(trk, lambda x: 0.5, [0.2] * pt.BLOCK, t0=2.0)           # one block 35 % below the fit: held back
+    assert (trk.n, trk.c, trk.head, trk.bad) == (n, c, head, 1)
+    feed(trk, parabola(0.2), [0.2] * pt.BLOCK, t0=2.01)           # the old surface again: both are fitted now
+    assert trk.n == min(n + 2, pt.POINTS) and trk.bad == 0 and not trk.after_reset
+    assert trk.pt_m[(trk.head - 2) % pt.POINTS] == pytest.approx(0.5)
+
+
+def test_a_glitch_pair_is_not_fitted_and_a_zero_slip_floor_cannot_zero_the_reference():
     trk = PeakTracker()
     lam = 0.2 + 0.01 * np.sin(2 * np.pi * 3.0 * np.arange(1000) * TS)
     feed(trk, parabola(0.2), lam)
-    M, w = list(trk.M), trk.w
+    pts, n = list(trk.pt_m), trk.n
     out = trk.pair(0.2, 9.0, 0.1, 1.0)          # one glitch (|mu| beyond any tyre): the fit is not touched
-    assert trk.M == M and trk.w == w and math.isfinite(out)
+    assert trk.pt_m == pts and trk.n == n and math.isfinite(out)
     low = PeakTracker(onset_slip=0.0, slip_opt_min=0.0)
-    outs = feed(low, lambda lam: 0.3, [0.0] * 50, hat=0.0)   # free rolling, estimate 0, floors 0
-    assert low.a >= pt.MIN_ANCHOR and all(math.isfinite(o) for o in outs)
-
-
-def test_re_anchoring_leaves_the_fit_unchanged():
-    trk = PeakTracker()
-    feed(trk, parabola(0.2), 0.2 + 0.02 * np.sin(2 * np.pi * 3.0 * np.arange(800) * TS))
-    a0 = trk.a
-    before = [trk._predict(lam / a0 - 1.0) for lam in (0.18, 0.2, 0.22)]
-    M0 = list(trk.M)
-    trk._reanchor(0.25)
-    # the normal equations of the same data in the new coordinate give the same polynomial in lambda
-    A = [[trk.M[4 * i + j] + (pt.RIDGE * trk.w if i == j == 3 else 0.0) + 1e-12 * trk.w * (i == j) for j in range(4)]
-         for i in range(4)]
-    trk.coef = pt._solve4(A, list(trk.b))
-    after = [trk._predict(lam / 0.25 - 1.0) for lam in (0.18, 0.2, 0.22)]
-    np.testing.assert_allclose(after, before, rtol=0, atol=2e-4)   # the ridge acts on a different cubic term
-    assert trk.M != M0
+    outs = feed(low, lambda lam: 0.3, [0.0] * 50 + [0.006] * 300, hat=0.0)   # free rolling, estimate 0, floors 0
+    assert all(math.isfinite(o) for o in outs)
+    assert low.have_coef and low.fit_logref >= math.log(pt.MIN_CENTRE)
 
 
 @pytest.mark.parametrize("name, value", [("probe_amplitude", 0.5), ("probe_frequency", -1.0),
-                                         ("tracking_tau", 0.0), ("onset_slip", math.nan)])
+                                         ("tracking_tau", 0.0), ("tracking_tau", 1.5), ("onset_slip", math.nan)])
 def test_bad_tracking_parameters_are_refused_naming_them(name, value):
     with pytest.raises(ValueError, match=name):
         PeakTracker(**{name: value})

@@ -40,7 +40,7 @@
 
 #define TRACK_BLOCK 10          /* pairs averaged into one fitted point */
 #define TRACK_POINTS 200        /* fitted points kept (2 s of blocks at 1 ms samples), hence tracking_tau <= 1 s */
-#define TRACK_MIN_WEIGHT 10.0   /* fitted points (forgotten weight) before the fit is used */
+#define TRACK_MIN_WEIGHT 5.0   /* fitted points (forgotten weight) before the fit is used */
 #define TRACK_MIN_SLIP 0.005    /* points below this slip carry no curvature (free rolling): not fitted */
 #define TRACK_SPREAD_K 1.5      /* the fitted maximum is clipped to mean +- K sd of the fitted log-slips ... */
 #define TRACK_MARGIN 0.02       /* ... widened by this slip (relative to the centre) */
@@ -48,7 +48,7 @@
 #define TRACK_RESET_TOL 0.1     /* relative friction error of the fit that counts as a surface change ... */
 #define TRACK_RESET_N 3         /* ... in this many consecutive points (1 + the size of trk_pend_l) */
 #define TRACK_BIAS_GAIN 0.1     /* per point: smoothing of the fit's relative error (each clipped to RESET_TOL) ... */
-#define TRACK_BIAS_TOL 0.025    /* ... whose persistent offset beyond this is a surface change too */
+#define TRACK_BIAS_TOL 0.012    /* ... whose persistent offset beyond this is a surface change too */
 #define TRACK_RIDGE 1e-4        /* ridge on the cubic coefficient, per unit weight */
 #define TRACK_MIN_CENTRE 0.01   /* the fit's reference slip is at least this large */
 #define TRACK_MU_LIMIT 1.3      /* a pair beyond this |mu| (a glitch; no tyre) or outside -0.05 < lambda < 1 is not fitted */
@@ -161,7 +161,7 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
     const double g = exp(-v->sample_period * TRACK_BLOCK / v->tracking_tau);
     double target, ref, logref;
     int i, j, k;
-    if (s->trk_have_c && l > TRACK_RUNAWAY * s->trk_c) {
+    if (s->trk_have_c && l > TRACK_RUNAWAY * (s->trk_c > TRACK_MIN_CENTRE ? s->trk_c : TRACK_MIN_CENTRE)) {
         tracker_runaway(v, s);
         return; /* not fitted: one point far out on the falling side would bend the cubic */
     }
