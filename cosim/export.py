@@ -439,7 +439,7 @@ wheel locks, c drops at once to 0.8 c (the set-point was past the peak, where a 
 follows the network down until a new maximum is fitted. Keep <code>probe_frequency</code> well below the frequency
 at which the slip loop rings (aircraft wheel loops: 4&ndash;7 Hz). On the foreign aircraft-plant bench of the
 project (<code>benchmarks/foreign_plant.py</code>, 24 wheels) it brings the stopping distance from +4.2 % behind
-the same loop with the true optimal slip to +0.13 % on average (worst +0.84 %); on curves like the
+the same loop with the true optimal slip to &minus;0.01 % on average (worst +0.86 %); on curves like the
 training ones it costs a little (probing), so it is off by default. The probing sinusoid is part of <code>slip_opt_hat</code> by design. Tracking needs
 <code>normal_force</code> connected: while it is 0 (not connected) the network's estimate is output untracked and
 one warning is logged, because a load that varies during the rollout, read as <code>mass</code> &middot;
