@@ -127,6 +127,45 @@ def classify_pair(lam: float, mu: float, mu_torque: float, earlier: Sequence[tup
     return STATUS_ESTIMATING
 
 
+class PlausibilityMonitor:
+    """The fault bookkeeping of fmu_sources/estimator_common/plausibility.h: a bad (non-locked) pair blocks the
+    estimate for ``block_pairs`` pairs and adds FAULT_HIT to a score that a plausible pair lowers by 1 (floor 0);
+    at FAULT_LATCH the reason latches until reset (logged once)."""
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        """No bad pair seen."""
+        self.bad_left = 0
+        self.bad_status = STATUS_ESTIMATING
+        self.bad_run = 0
+        self.fault = STATUS_ESTIMATING
+
+    def note(self, t: float, cls: int, lam: float, mu: float, block_pairs: int, fallback: float) -> None:
+        """Book a non-locked pair of class ``cls`` (``classify_pair``)."""
+        if cls != STATUS_ESTIMATING:
+            self.bad_left, self.bad_status = block_pairs, cls
+            if self.bad_run < FAULT_LATCH:
+                self.bad_run += FAULT_HIT
+            if self.bad_run >= FAULT_LATCH and self.fault == STATUS_ESTIMATING:
+                self.fault = cls
+                log.warning("t = %.6g s: implausible (slip, friction) pairs persist, the latest (%g, %g): %s; "
+                            "the output stays at fallback_slip_opt = %g until reset", t, lam, mu, STATUS_TEXT[cls],
+                            fallback)
+        else:
+            self.bad_run = max(self.bad_run - 1, 0)
+            self.bad_left = max(self.bad_left - 1, 0)
+
+    def blocked(self) -> Optional[int]:
+        """The status while the estimate is blocked (a latched fault, or a bad pair within its block), else None."""
+        if self.fault != STATUS_ESTIMATING:
+            return self.fault
+        if self.bad_left > 0:
+            return self.bad_status
+        return None
+
+
 @dataclass(frozen=True)
 class InversionSample:
     """Result of one due sample. ``kind``: "pair", "first", "slow" or "invalid"; ``lam``/``mu`` are NaN where

@@ -6,6 +6,11 @@ weighted RLS; the peak of the fitted curve on a grid is the optimal-slip estimat
 
 Update order at each pair k (lambda_k, mu_k) at time t_k (the C rls_estimator must do exactly this):
 
+0. plausibility (``inversion.classify_pair`` on the medians with the latest 9 non-locked pairs): a locked pair
+   skips steps 1-7 and the entry below (``valid`` false, status 6, output as usual: the estimate held); any other
+   pair enters the 9-pair ring and is booked by ``inversion.PlausibilityMonitor`` (block of 10 pairs, latched
+   fault); an implausible or inconsistent pair, or any pair once a fault is latched, skips steps 1-7; while the
+   monitor blocks, the output is ``fallback_slip_opt`` and ``valid`` false;
 1. if ``lambda_k < lambda_min`` (0.005) (or v < min_speed, which the inversion already filters): skip
    steps 2-7, theta, P and lam_hat stay as they are;
 2. ``phi = [1 - exp(-a1 lambda_k), 1 - exp(-a2 lambda_k), lambda_k]``; ``Pphi = P phi`` (row i:
@@ -28,12 +33,14 @@ Initial state: ``theta = THETA0`` (the least-squares fit of wet asphalt, compute
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
 from optislip.common.friction import Burckhardt, get_surface
 from optislip.common.vehicle import Vehicle
 
+from . import inversion as inv
 from .streaming import StreamingEstimator
 
 A1 = 27.54
@@ -105,6 +112,8 @@ class RLSEstimator(StreamingEstimator):
         self.lam_hat = self.initial_slip_opt
         self.updates = 0
         self.slip_opt_hat = self.clip(self.lam_hat)
+        self.plausibility = inv.PlausibilityMonitor()
+        self._recent: deque[tuple[float, float]] = deque(maxlen=inv.PLAUSIBILITY_PAIRS - 1)  # for the medians
 
     @property
     def window_fill(self) -> int:
@@ -119,13 +128,34 @@ class RLSEstimator(StreamingEstimator):
         self.slip_opt_hat = self.clip(self.lam_hat + d)
 
     def _sample_without_pair(self, t: float) -> None:
+        if self.plausibility.fault != inv.STATUS_ESTIMATING:
+            self.slip_opt_hat = self.fallback_slip_opt
+            self._set_validity(t, False, self.plausibility.fault)
+            return
         self._set_validity(t, True, self._ok_status())
         self._output(t)
 
     def _pair(self, lam: float, mu: float, t: float, mu_torque: float = math.nan) -> None:
-        self._set_validity(t, True, self._ok_status())
-        if lam >= self.lambda_min:
+        cls = inv.classify_pair(lam, mu, mu_torque, self._recent)
+        fault = self.plausibility.fault
+        if cls == inv.STATUS_WHEEL_LOCKED:  # no information on lambda*: no update, the estimate held
+            if fault != inv.STATUS_ESTIMATING:
+                self.slip_opt_hat = self.fallback_slip_opt
+                self._set_validity(t, False, fault)
+            else:
+                self._set_validity(t, False, inv.STATUS_WHEEL_LOCKED)
+                self._output(t)
+            return
+        self.plausibility.note(t, cls, lam, mu, inv.PLAUSIBILITY_PAIRS, self.fallback_slip_opt)
+        self._recent.append((lam, mu))
+        if cls == inv.STATUS_ESTIMATING and self.plausibility.fault == inv.STATUS_ESTIMATING and lam >= self.lambda_min:
             self._update(lam, mu)
+        blocked = self.plausibility.blocked()
+        if blocked is not None:  # while a bad pair is among the judged ones, or a fault is latched
+            self.slip_opt_hat = self.fallback_slip_opt
+            self._set_validity(t, False, blocked)
+            return
+        self._set_validity(t, True, self._ok_status())
         self._output(t)
 
     def _update(self, lam: float, mu: float) -> None:

@@ -271,10 +271,7 @@ class MLPEstimator(StreamingEstimator):
         self._load_warned = False
         self._pairs: deque[tuple[float, float]] = deque(maxlen=self.window)
         self.valid, self.status = False, inv.STATUS_FILLING
-        self._bad_left = 0          # pairs until the latest implausible pair has left the window
-        self._bad_status = inv.STATUS_ESTIMATING
-        self._bad_run = 0           # fault score (inversion.FAULT_HIT per bad pair, -1 per plausible one)
-        self.fault = inv.STATUS_ESTIMATING  # latched parameter fault (until reset)
+        self.plausibility = inv.PlausibilityMonitor()  # a bad pair blocks the estimate while it is in the window
         self._last_hat: Optional[float] = None
 
     @property
@@ -319,33 +316,24 @@ class MLPEstimator(StreamingEstimator):
         cls = inv.classify_pair(lam, mu, mu_torque, self._pairs)
         self._locked = cls == inv.STATUS_WHEEL_LOCKED
         if self._locked:  # no information on lambda*: hold, the window stays as it is
-            if self.fault != inv.STATUS_ESTIMATING:
+            fault = self.plausibility.fault
+            if fault != inv.STATUS_ESTIMATING:
                 self.slip_opt_hat = self.fallback_slip_opt
-                self._set_validity(t, False, self.fault)
+                self._set_validity(t, False, fault)
             else:
                 self.slip_opt_hat = self.fallback_slip_opt if self._last_hat is None else self._last_hat
                 self._set_validity(t, False, inv.STATUS_WHEEL_LOCKED)
             if self.peak_tracking:
                 self.tracker.lock()
-                if self.tracker.have_c and self.fault == inv.STATUS_ESTIMATING:
+                if self.tracker.have_c and fault == inv.STATUS_ESTIMATING:
                     self.slip_opt_hat = self.tracker.c   # the tracked centre, backed off and unprobed (as the FMU)
             return
-        if cls != inv.STATUS_ESTIMATING:
-            self._bad_left, self._bad_status = self.window, cls
-            if self._bad_run < inv.FAULT_LATCH:
-                self._bad_run += inv.FAULT_HIT
-            if self._bad_run >= inv.FAULT_LATCH and self.fault == inv.STATUS_ESTIMATING:
-                self.fault = cls
-                log.warning("t = %.6g s: implausible (slip, friction) pairs persist, the latest (%g, %g): %s; "
-                            "the output stays at fallback_slip_opt = %g until reset", t, lam, mu,
-                            inv.STATUS_TEXT[cls], self.fallback_slip_opt)
-        else:
-            self._bad_run = max(self._bad_run - 1, 0)
-            self._bad_left = max(self._bad_left - 1, 0)
+        self.plausibility.note(t, cls, lam, mu, self.window, self.fallback_slip_opt)
         self._pairs.append((lam, mu))
-        if self.fault != inv.STATUS_ESTIMATING or self._bad_left > 0:
+        blocked = self.plausibility.blocked()
+        if blocked is not None:
             self.slip_opt_hat = self.fallback_slip_opt
-            self._set_validity(t, False, self.fault if self.fault != inv.STATUS_ESTIMATING else self._bad_status)
+            self._set_validity(t, False, blocked)
             return
         if len(self._pairs) < self.model.min_window_pairs:
             self.slip_opt_hat = self.fallback_slip_opt

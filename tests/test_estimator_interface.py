@@ -237,12 +237,19 @@ WRONG = {
 }
 
 
+@pytest.fixture(scope="module")
+def fmi2_estimators(shipped_fmus, built_fmus) -> dict[str, Path]:
+    """The FMI 2 estimator FMUs: the shipped MLP and the RLS baseline (the same plausibility checks)."""
+    return {"mlp": shipped_fmus[2], "rls": built_fmus[("rls_estimator", 2)]}
+
+
+@pytest.mark.parametrize("estimator", ["mlp", "rls"])
 @pytest.mark.parametrize("what", list(WRONG))
-def test_wrong_parameter_is_reported_within_one_second_and_output_falls_back(shipped_fmus, what):
+def test_wrong_parameter_is_reported_within_one_second_and_output_falls_back(fmi2_estimators, estimator, what):
     fp = _foreign_plant()
     params, connect, expected = WRONG[what]
-    out = fp.run_case(aircraft_case(fp), shipped_fmus[2], estimator_params=params, connect_normal_force=connect,
-                      t_max=fp.FREE_ROLL + 1.0)
+    out = fp.run_case(aircraft_case(fp), fmi2_estimators[estimator], estimator_params=params,
+                      connect_normal_force=connect, t_max=fp.FREE_ROLL + 1.0)
     assert out.first_fault_after_braking is not None and out.first_fault_after_braking <= 1.0
     statuses = set(out.status[out.t >= fp.FREE_ROLL + 0.5].tolist())
     if expected is not None:
@@ -256,10 +263,12 @@ def test_wrong_parameter_is_reported_within_one_second_and_output_falls_back(shi
     assert len(out.messages) <= 10, out.messages
 
 
+@pytest.mark.parametrize("estimator", ["mlp", "rls"])
 @pytest.mark.parametrize("connect", [True, False])
-def test_right_parameters_raise_no_fault_on_the_foreign_plant(shipped_fmus, connect):
+def test_right_parameters_raise_no_fault_on_the_foreign_plant(fmi2_estimators, estimator, connect):
     fp = _foreign_plant()
-    out = fp.run_case(aircraft_case(fp), shipped_fmus[2], connect_normal_force=connect, t_max=fp.FREE_ROLL + 2.0)
+    out = fp.run_case(aircraft_case(fp), fmi2_estimators[estimator], connect_normal_force=connect,
+                      t_max=fp.FREE_ROLL + 2.0)
     assert out.first_fault_after_braking is None, out.status_counts
     assert out.valid_fraction > 0.95
     assert not any("persist" in m for m in out.messages)
@@ -411,6 +420,72 @@ def test_output_low_pass_is_a_first_order_filter_of_the_network_estimates(driver
     assert np.abs(py["slip_opt_hat"] - b["slip_opt_hat"]).max() <= 1e-5
     assert dict(start_values("slip_estimator"))["output_tau"] == 0.005
     assert MLPEstimator(DEFAULT_MODEL).output_tau == 0.005
+
+
+# ---------------------------------------------------------------------------------------- the RLS baseline
+
+
+@pytest.fixture(scope="module")
+def rls_driver(built_fmus, tmp_path_factory):
+    """Opens an FmuDriver on the rls_estimator FMU (FMI 2 or 3)."""
+    from test_slip_estimator_fmu import FmuDriver, unzip
+
+    dirs = {v: unzip(built_fmus[("rls_estimator", v)], tmp_path_factory.mktemp(f"rls{v}")) for v in (2, 3)}
+
+    def open_(version: int, params: dict | None = None):
+        return FmuDriver(built_fmus[("rls_estimator", version)], dirs[version], params)
+
+    return open_
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_rls_locked_wheel_holds_the_estimate_without_updates(rls_driver, version):
+    from optislip.estimator.rls import RLSEstimator
+
+    t, v, w, tw = braking_signals(600)
+    w = w.copy()
+    w[200:300] = 0.0   # locked: every pair would be (1, Tw / (r M g)) whatever the surface
+    d = rls_driver(version)
+    out = d.run(t, v, w, tw)
+    d.close()
+    assert out["valid"][199] and out["status"][199] == inv.STATUS_ESTIMATING
+    assert np.all(out["status"][201:300] == inv.STATUS_WHEEL_LOCKED) and not out["valid"][201:300].any()
+    assert np.all(out["window_fill"][201:300] == out["window_fill"][200])   # no RLS update on a locked pair
+    assert np.all(out["slip_opt_hat"][201:300] == out["slip_opt_hat"][200])
+    # into and out of the lock omega jumps: one huge J domega/dt each way, which the medians absorb
+    assert out["valid"][301:].all() and not any("persist" in m for _, m in d.messages)
+    assert out["window_fill"][-1] > out["window_fill"][300]                  # it estimates again
+    py = RLSEstimator().run_signals(t, v, w, tw)
+    for name in ("status", "valid", "window_fill"):
+        np.testing.assert_array_equal(out[name], py[name], err_msg=name)
+    assert np.abs(out["slip_opt_hat"] - py["slip_opt_hat"]).max() <= 1e-9
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_rls_implausible_pairs_block_and_latch_as_the_python_reference(rls_driver, version):
+    """A friction 10x too high from sample 150 on (a mass 10x too small): invalid at once (no RLS update from those
+    pairs), latched after 5 bad pairs, the output at the fallback until reset; C and Python agree sample by
+    sample. A single glitch earlier (one huge mu) neither blocks nor latches."""
+    from optislip.estimator.rls import RLSEstimator
+
+    t, v, w, tw = braking_signals(400)
+    tw = tw.copy()
+    tw[60] *= 40.0
+    tw[150:] *= 10.0
+    d = rls_driver(version)
+    out = d.run(t, v, w, tw)
+    d.close()
+    assert out["valid"][55:150].all()
+    bad = np.flatnonzero(out["status"] == inv.STATUS_IMPLAUSIBLE_FRICTION)
+    assert bad.size and 150 <= bad[0] <= 160 and np.all(out["status"][bad[0]:] == inv.STATUS_IMPLAUSIBLE_FRICTION)
+    assert not out["valid"][bad[0]:].any() and np.all(out["slip_opt_hat"][bad[0]:] == FALLBACK)
+    updates = out["window_fill"]
+    assert updates[-1] - updates[bad[0]] <= 1      # implausible pairs do not update the fit
+    assert sum("persist" in m for _, m in d.messages) == 1
+    py = RLSEstimator().run_signals(t, v, w, tw)
+    for name in ("status", "valid", "window_fill"):
+        np.testing.assert_array_equal(out[name], py[name], err_msg=name)
+    assert np.abs(out["slip_opt_hat"] - py["slip_opt_hat"]).max() <= 1e-9
 
 
 # ---------------------------------------------------------------------------------------- step length

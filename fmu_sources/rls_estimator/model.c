@@ -8,11 +8,17 @@
  * by exponentially weighted RLS, in exactly the order of estimator/rls.py (its docstring lists the steps);
  * the first maximiser of the fitted curve on the grid 0.020, 0.021, ..., 0.300 is the new peak and the
  * estimate moves towards it by at most rate_limit * sample_period.
+ *
+ * Plausibility (estimator_common/plausibility.h, as slip_estimator): a locked pair does not update the fit and the
+ * estimate is held; an implausible or inconsistent pair (judged on medians with the latest non-locked pairs) does not
+ * update it and blocks the estimate (fallback_slip_opt, valid false) while it is among the judged pairs; a
+ * persistent one latches the fault until reset.
  */
 #include <math.h>
 
 #include "model.h"
 #include "estimator_sampling.h"
+#include "plausibility.h"
 
 #define GRID_LO 0.02
 #define GRID_STEP 0.001
@@ -20,6 +26,9 @@
 /* the grid tables of ModelState (model.toml, size of grid_phi1/2) hold exactly the grid */
 typedef char grid_tables_fit[(sizeof(((ModelState *)0)->grid_phi1) == GRID_N * sizeof(double)) ? 1 : -1];
 #define TWO_PI 6.283185307179586476925286766559
+#define PLAUS_RING ((int)(sizeof(((ModelState *)0)->plaus_lam) / sizeof(double)))
+/* the ring of ModelState (model.toml, size of plaus_lam) holds the pairs judged with a new one */
+typedef char plausibility_ring_fits[(PLAUS_RING == PLAUSIBILITY_PAIRS - 1) ? 1 : -1];
 
 static double clip_output(const Variables *v, double value) {
     if (!isfinite(value)) return v->fallback_slip_opt;
@@ -45,6 +54,10 @@ void model_reset(ModelInstance *inst) {
     }
     s->lam_hat = v->initial_slip_opt;
     s->updates = 0;
+    for (i = 0; i < PLAUS_RING; i++) s->plaus_lam[i] = s->plaus_mu[i] = 0.0;
+    s->plaus_head = 0;
+    s->plaus_fill = 0;
+    plausibility_reset(s);
     v->slip_opt_hat = clip_output(v, s->lam_hat);
     v->valid = true;
     v->status = STATUS_ESTIMATING;
@@ -116,13 +129,41 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
     case SAMPLE_HELD:
         return MODEL_OK;
     case SAMPLE_FIRST:
+        if (s->fault != STATUS_ESTIMATING) {
+            v->slip_opt_hat = v->fallback_slip_opt;
+            set_validity(inst, t, false, s->fault);
+            return MODEL_OK;
+        }
         set_validity(inst, t, true, s->step_warned ? STATUS_STEP_TOO_LONG : STATUS_ESTIMATING);
         break;
-    case SAMPLE_PAIR:
-        set_validity(inst, t, true, s->step_warned ? STATUS_STEP_TOO_LONG : STATUS_ESTIMATING);
-        if (lam >= v->lambda_min) rls_update(v, s, lam, mu);
+    case SAMPLE_PAIR: {
+        const int cls = plausibility_class(lam, mu, s->mu_torque, s->plaus_lam, s->plaus_mu, s->plaus_head,
+                                           s->plaus_fill, PLAUS_RING);
+        int blocked_status = STATUS_ESTIMATING;
+        if (cls == STATUS_WHEEL_LOCKED) { /* no information on lambda*: no update, the estimate held */
+            if (s->fault != STATUS_ESTIMATING) {
+                v->slip_opt_hat = v->fallback_slip_opt;
+                set_validity(inst, t, false, s->fault);
+                return MODEL_OK;
+            }
+            set_validity(inst, t, false, STATUS_WHEEL_LOCKED);
+            break;
+        }
+        plausibility_note(inst, s, t, cls, lam, mu, PLAUSIBILITY_PAIRS, v->fallback_slip_opt);
+        s->plaus_lam[s->plaus_head] = lam;
+        s->plaus_mu[s->plaus_head] = mu;
+        s->plaus_head = (s->plaus_head + 1) % PLAUS_RING;
+        if (s->plaus_fill < PLAUS_RING) s->plaus_fill++;
+        if (cls == STATUS_ESTIMATING && s->fault == STATUS_ESTIMATING && lam >= v->lambda_min) rls_update(v, s, lam, mu);
         v->window_fill = s->updates;
+        if (plausibility_blocked(s, &blocked_status)) { /* a bad pair among the judged ones, or a latched fault */
+            v->slip_opt_hat = v->fallback_slip_opt;
+            set_validity(inst, t, false, blocked_status);
+            return MODEL_OK;
+        }
+        set_validity(inst, t, true, s->step_warned ? STATUS_STEP_TOO_LONG : STATUS_ESTIMATING);
         break;
+    }
     }
     output(v, s, t);
     return MODEL_OK;
@@ -130,6 +171,8 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
 
 const char *model_state_problem(const Variables *v, const ModelState *s) {
     (void)v;
-    (void)s;
-    return NULL; /* no index or size in the state: every bit pattern is safe to run on */
+    if (s->plaus_fill < 0 || s->plaus_fill > PLAUS_RING) return "plausibility ring fill outside 0..9";
+    if (s->plaus_head < 0 || s->plaus_head >= PLAUS_RING) return "plausibility ring head outside 0..8";
+    if (s->plaus_fill < PLAUS_RING && s->plaus_head != s->plaus_fill) return "plausibility ring head differs from its fill";
+    return plausibility_state_problem(s, PLAUSIBILITY_PAIRS);
 }

@@ -10,21 +10,9 @@
  * at its old end with copies of its oldest pair. estimator_config.h (written by cosim/export.py) gives P,
  * the minimum fill and the training envelope (documented; the FMU checks physical plausibility instead).
  *
- * Plausibility (estimator/inversion.py classify_pair is the Python reference): a pair is
- *   locked        lambda >= LOCK_SLIP: every locked pair is (1, Tw/(r N)) whatever the surface, so it is not
- *                 entered; the last valid estimate is held;
- * and, judged on the medians (lambda_bar, mu_bar) over this pair and the PLAUSIBILITY_PAIRS - 1 window pairs before
- * it (a single pair's mu carries J times the differentiated wheel-speed noise, which on a noisy encoder crosses
- * MU_MAX or MU_FREE every few hundred pairs, and one glitch or the step into and out of a lock gives one huge
- * value: neither moves a median, while a wrong parameter moves them all),
- *   implausible   mu_bar > MU_MAX (no tyre), or mu_bar < MU_BRAKING_MIN while braking (mu_torque > MU_TORQUE_BRAKING):
- *                 wrong mass, inertia, radius or normal_force;
- *   inconsistent  lambda_bar < -SLIP_NOISE (an unpowered wheel never turns faster than the ground), or
- *                 lambda_bar > SLIP_NOISE while no friction force acts (|mu_bar| < MU_FREE): radius wrong.
- * A bad pair invalidates the estimate while it is in the window (as the old envelope check did). A fault score
- * (+FAULT_HIT per bad pair, -1 per plausible pair, floor 0) reaching FAULT_LATCH latches the reason (a
- * parameter error: 5 bad pairs in a row, or more than 1 in 11 for long) until reset: the output stays at the
- * fallback. Isolated noisy pairs never latch.
+ * Plausibility (estimator_common/plausibility.h): a locked pair is not entered and the last valid estimate is
+ * held; an implausible or inconsistent pair (judged on medians with the window's latest pairs) invalidates the
+ * estimate while it is in the window (as the old envelope check did); a persistent one latches the fault.
  *
  * Sampling: a sample is due at the first communication point t >= n Ts (n = 0, 1, ...). It is taken by
  * the first model_calculate_outputs after the importer set inputs at that point, or at the start of
@@ -38,6 +26,7 @@
 #include "network.h"
 #include "estimator_config.h"
 #include "estimator_sampling.h"
+#include "plausibility.h"
 #include "peak_tracking.h"
 
 
@@ -47,16 +36,6 @@
 #if EST_MIN_WINDOW_PAIRS < 1 || EST_MIN_WINDOW_PAIRS > EST_WINDOW_PAIRS
 #error "EST_MIN_WINDOW_PAIRS must lie in 1 .. EST_WINDOW_PAIRS"
 #endif
-
-#define LOCK_SLIP 0.98
-#define MU_MAX 1.3
-#define MU_BRAKING_MIN (-0.1)
-#define MU_TORQUE_BRAKING 0.02
-#define SLIP_NOISE 0.05
-#define MU_FREE 0.01
-#define PLAUSIBILITY_PAIRS 10 /* pairs (this one and the window's latest) whose medians are judged */
-#define FAULT_HIT 10   /* fault score added per bad pair */
-#define FAULT_LATCH 50 /* score that latches the fault: 5 bad pairs in a row, or a bad rate above 1/11 */
 
 #define WINDOW_CAPACITY ((int)(sizeof(((ModelState *)0)->window_lam) / sizeof(double)))
 
@@ -77,10 +56,7 @@ void model_reset(ModelInstance *inst) {
     reset_sampling(v, s);
     s->head = 0;
     s->fill = 0;
-    s->bad_left = 0;
-    s->bad_status = STATUS_ESTIMATING;
-    s->bad_run = 0;
-    s->fault = STATUS_ESTIMATING;
+    plausibility_reset(s);
     s->have_hat = false;
     s->last_hat = v->fallback_slip_opt;
     v->status = STATUS_FILLING;
@@ -100,41 +76,6 @@ ModelStatus model_initialize(ModelInstance *inst) {
     /* the framework's calculate right after initialization must not take the t0 sample */
     model_state(inst)->fresh_point = true;
     return MODEL_OK;
-}
-
-/* Median of x[0..n-1] (n >= 1; sorted in place, insertion sort: n <= PLAUSIBILITY_PAIRS). */
-static double median_of(double *x, int n) {
-    int i, j;
-    for (i = 1; i < n; i++) {
-        const double key = x[i];
-        for (j = i - 1; j >= 0 && x[j] > key; j--) x[j + 1] = x[j];
-        x[j + 1] = key;
-    }
-    return n % 2 ? x[n / 2] : 0.5 * (x[n / 2 - 1] + x[n / 2]);
-}
-
-/* The plausibility class of a new pair (STATUS_ESTIMATING: plausible); mu_torque = Tw / (r N) of the pair. The
- * lock is judged on the pair, the rest on the medians over it and the window's latest PLAUSIBILITY_PAIRS - 1
- * pairs. */
-static int classify_pair(const ModelState *s, double lam, double mu, double mu_torque) {
-    const int earlier = s->fill < PLAUSIBILITY_PAIRS - 1 ? s->fill : PLAUSIBILITY_PAIRS - 1;
-    double lams[PLAUSIBILITY_PAIRS], mus[PLAUSIBILITY_PAIRS];
-    int i;
-    if (lam >= LOCK_SLIP) return STATUS_WHEEL_LOCKED;
-    lams[0] = lam;
-    mus[0] = mu;
-    for (i = 0; i < earlier; i++) { /* before the ring is full head == fill, so this reads 0 .. fill-1 */
-        const int j = (s->head - 1 - i + EST_WINDOW_PAIRS) % EST_WINDOW_PAIRS;
-        lams[i + 1] = s->window_lam[j];
-        mus[i + 1] = s->window_mu[j];
-    }
-    lam = median_of(lams, earlier + 1);
-    mu = median_of(mus, earlier + 1);
-    if (mu > MU_MAX || (mu < MU_BRAKING_MIN && mu_torque > MU_TORQUE_BRAKING)) return STATUS_IMPLAUSIBLE_FRICTION;
-    /* an unpowered wheel never turns faster than the ground, and one that transmits no friction force
-     * rolls freely: otherwise the radius (or a speed signal) is wrong */
-    if (lam < -SLIP_NOISE || (lam > SLIP_NOISE && fabs(mu) < MU_FREE)) return STATUS_SLIP_INCONSISTENT;
-    return STATUS_ESTIMATING;
 }
 
 /* Whether a full window's slips all lie within hold_slip_spread: its slope features are then float round-off
@@ -192,6 +133,7 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
     Variables *v = model_variables(inst);
     ModelState *s = model_state(inst);
     double lam = 0.0, mu = 0.0;
+    int blocked_status = STATUS_ESTIMATING;
     switch (invert_sample(inst, t, &lam, &mu)) {
     case SAMPLE_INVALID:
         tracker_interrupt(s);
@@ -203,7 +145,8 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
         break;
     }
     {
-        const int cls = classify_pair(s, lam, mu, s->mu_torque);
+        const int cls = plausibility_class(lam, mu, s->mu_torque, s->window_lam, s->window_mu, s->head, s->fill,
+                                           EST_WINDOW_PAIRS);
         if (cls == STATUS_WHEEL_LOCKED) { /* no information on lambda*: hold, keep the window as it is */
             v->slip_opt_hat = s->have_hat ? s->last_hat : v->fallback_slip_opt;
             if (v->peak_tracking) {
@@ -214,29 +157,16 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
             if (s->fault != STATUS_ESTIMATING) v->slip_opt_hat = v->fallback_slip_opt;
             return MODEL_OK;
         }
-        if (cls != STATUS_ESTIMATING) {
-            s->bad_left = EST_WINDOW_PAIRS; /* invalid until this pair has left the window */
-            s->bad_status = cls;
-            if (s->bad_run < FAULT_LATCH) s->bad_run += FAULT_HIT;
-            if (s->bad_run >= FAULT_LATCH && s->fault == STATUS_ESTIMATING) {
-                s->fault = cls;
-                model_log_warning(inst, "t = %.6g s: implausible (slip, friction) pairs persist, the latest (%g, %g): "
-                                  "%s; the output stays at fallback_slip_opt = %g until reset", t, lam, mu,
-                                  status_text(cls), v->fallback_slip_opt);
-            }
-        } else {
-            if (s->bad_run > 0) s->bad_run--;
-            if (s->bad_left > 0) s->bad_left--;
-        }
+        plausibility_note(inst, s, t, cls, lam, mu, EST_WINDOW_PAIRS, v->fallback_slip_opt); /* invalid until it has left the window */
     }
     s->window_lam[s->head] = lam;
     s->window_mu[s->head] = mu;
     s->head = (s->head + 1) % EST_WINDOW_PAIRS;
     if (s->fill < EST_WINDOW_PAIRS) s->fill++;
     v->window_fill = s->fill;
-    if (s->fault != STATUS_ESTIMATING || s->bad_left > 0) {
+    if (plausibility_blocked(s, &blocked_status)) {
         v->slip_opt_hat = v->fallback_slip_opt;
-        set_validity(inst, t, false, s->fault != STATUS_ESTIMATING ? s->fault : s->bad_status);
+        set_validity(inst, t, false, blocked_status);
     } else if (s->fill < EST_MIN_WINDOW_PAIRS) {
         v->slip_opt_hat = v->fallback_slip_opt;
         set_validity(inst, t, false, STATUS_FILLING);
@@ -265,10 +195,10 @@ const char *model_state_problem(const Variables *v, const ModelState *s) {
     if (s->head < 0 || s->head >= EST_WINDOW_PAIRS) return "window head outside 0..P-1";
     if (s->fill < 0 || s->fill > EST_WINDOW_PAIRS) return "window fill outside 0..P";
     if (s->fill < EST_WINDOW_PAIRS && s->head != s->fill) return "window head differs from fill before the window is full";
-    if (s->bad_left < 0 || s->bad_left > EST_WINDOW_PAIRS) return "bad_left outside 0..P";
-    if (s->bad_run < 0 || s->bad_run > FAULT_LATCH + FAULT_HIT) return "fault score outside its range";
-    if (s->fault < STATUS_ESTIMATING || s->fault > STATUS_HELD_STATIC) return "fault status outside the enumeration";
-    if (s->bad_status < STATUS_ESTIMATING || s->bad_status > STATUS_HELD_STATIC) return "bad status outside the enumeration";
+    {
+        const char *problem = plausibility_state_problem(s, EST_WINDOW_PAIRS);
+        if (problem) return problem;
+    }
     if (s->trk_n_acc < 0 || s->trk_n_acc >= TRACK_BLOCK) return "peak tracker block count outside 0..TRACK_BLOCK-1";
     if (s->trk_bad < 0 || s->trk_bad >= TRACK_RESET_N) return "peak tracker misfit count outside 0..TRACK_RESET_N-1";
     if (s->trk_n < 0 || s->trk_n > TRACK_POINTS) return "peak tracker point count outside 0..TRACK_POINTS";
