@@ -11,7 +11,9 @@ reads the peak off it (docs/contracts.md "Peak tracking"):
   (``tracking_tau``) and a ridge on the cubic term (tyre curves are close to symmetric about their peak in
   log-slip, skewed in slip);
 * the centre moves (at most :data:`RATE` per second) to the fitted maximum, clipped to the slips the data cover;
-  without a maximum towards the rising side; before a first maximum to ``max(network, onset_slip)``;
+  without a maximum towards the rising side; before a first maximum to ``max(network, floor)``, the floor
+  ``onset_slip`` but at most :data:`ONSET_STIFFNESS` / k0, with k0 the steepest mu / lambda of the onset's blocks
+  up to :data:`K0_MAXSLIP` (a stiff curve peaks early, and a floor far above its peak winds the controller up);
 * a surface change (:data:`RESET_N` points off the fit by :data:`RESET_TOL`, or a persistent offset of
   :data:`BIAS_TOL`) restarts the fit, with the first off points held back, and the centre follows the network
   until the refit finds a maximum;
@@ -42,6 +44,8 @@ MIN_CENTRE = 0.01     # the fit's reference slip is at least this large
 MU_LIMIT = 1.3        # a pair beyond this |mu| (a glitch; no tyre) or outside -0.05 < lambda < 1 is not fitted
 RUNAWAY = 2.0         # a point beyond this x the centre: the wheel runs away past the peak ...
 BACKOFF = 0.8         # ... so the centre drops by this factor, once per runaway
+ONSET_STIFFNESS = 3.0  # the onset floor is at most this / k0, k0 the steepest mu / lambda of the onset's blocks ...
+K0_MAXSLIP = 0.03     # ... at slips up to this (the curve's initial stiffness: a stiff curve peaks early)
 
 def _solve4(A: list[list[float]], y: list[float]) -> list[float] | None:
     """A x = y for 4x4 A (Gaussian elimination, partial pivoting; A and y are overwritten); None if singular."""
@@ -121,6 +125,7 @@ class PeakTracker:
         self.mode = 0           # diagnostic only (not FMU state): 0 no fit used, 1 fitted maximum, 2 no maximum
         self.runaway_flag = False
         self.down_only = False
+        self.k0 = 0.0
 
     def runaway(self) -> None:
         """The wheel runs away past the peak (or locks): back the centre off once per episode, restart the fit."""
@@ -189,8 +194,13 @@ class PeakTracker:
             self.bad = 0
         if l >= MIN_SLIP:
             self._push(l, m)
-        if not self.fitted:
-            target = hat if hat > self.onset_slip else self.onset_slip
+        if not self.fitted and MIN_SLIP <= l <= K0_MAXSLIP and m / l > self.k0:
+            self.k0 = m / l
+        if not self.fitted:   # a stiff curve peaks early: a floor above its peak winds the controller up
+            floor = self.onset_slip
+            if self.k0 > 0.0 and ONSET_STIFFNESS / self.k0 < floor:
+                floor = ONSET_STIFFNESS / self.k0
+            target = hat if hat > floor else floor
         elif self.after_reset and self.have_c and self.down_only:
             target = hat if hat < self.c else self.c
         else:

@@ -96,6 +96,27 @@ def test_the_centre_finds_the_peak_of_a_skewed_magic_formula_curve(peak):
     assert np.mean(cs[-2000:]) == pytest.approx(peak, rel=0.02)
 
 
+@pytest.mark.parametrize("peak, top", [(0.063, 1.08), (0.1, 0.6), (0.3, 0.9)])
+def test_the_onset_floor_is_bounded_by_the_initial_stiffness_of_the_curve(peak, top):
+    """A slip rising slowly from free rolling on a Magic-Formula curve (as a rate-limited brake gives), with a poor
+    network guess: before a first maximum the centre goes to the floor, which is onset_slip on a soft curve but at
+    most ONSET_STIFFNESS / k0 on a stiff one (k0 the steepest mu / lambda seen up to K0_MAXSLIP). On the bench a
+    floor of 0.2 above a peak at 0.063 wound the integrator's PI up until the wheel ran away (+15 %)."""
+    trk = PeakTracker()
+    curve = magic_formula(peak, top)
+    lams = np.linspace(0.005, 0.02, 4 * pt.BLOCK)   # the first blocks of the rise: too few for the fit
+    feed(trk, curve, lams, hat=0.03)
+    assert not trk.fitted and trk.n == 4
+    k0 = max(curve(l) / l for l in lams)
+    assert trk.k0 == pytest.approx(k0, rel=0.05)   # block means, not single pairs
+    floor = min(trk.onset_slip, pt.ONSET_STIFFNESS / trk.k0)
+    assert trk.c == pytest.approx(floor, abs=1e-12)
+    if peak < 0.07:   # the stiff curve: the floor comes down to within 2 x its peak
+        assert trk.c < 2.0 * peak < trk.onset_slip
+    if peak > 0.25:   # a soft curve keeps onset_slip
+        assert trk.c == trk.onset_slip
+
+
 def test_a_runaway_backs_the_centre_off_once_and_restarts_the_fit():
     trk = PeakTracker()
     curve = parabola(0.2, k=2.0)                 # friction stays plausible far past the peak

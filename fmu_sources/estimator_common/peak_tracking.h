@@ -17,8 +17,10 @@
  *     side of the peak (on the bench the centre sat 5-9 % above lambda*; in log-slip 0-3 %);
  *   - the centre moves (at most TRACK_RATE per second) to the fitted maximum, clipped to the slips the data
  *     cover (mean +- TRACK_SPREAD_K sd, + TRACK_MARGIN); without a maximum, towards the rising side; until a
- *     first maximum is found, to max(network, onset_slip) (the onset: a set-point below the peak builds the
- *     torque slowly);
+ *     first maximum is found, to max(network, floor) (the onset: a set-point below the peak builds the torque
+ *     slowly), the floor onset_slip but at most TRACK_ONSET_STIFFNESS / k0, k0 the steepest mu / lambda of the
+ *     onset's blocks up to TRACK_K0_MAXSLIP: a stiff curve peaks early, and a floor far above its peak winds the
+ *     integrator's controller up until the wheel runs away;
  *   - a surface change (TRACK_RESET_N points in a row off the fit by TRACK_RESET_TOL, or a persistent offset of
  *     TRACK_BIAS_TOL) restarts the fit and the centre follows the network until the refit finds a maximum; the
  *     first off points are held back meanwhile, since one point of a new surface fitted into the old surface's
@@ -53,6 +55,8 @@
 #define TRACK_MIN_CENTRE 0.01   /* the fit's reference slip is at least this large */
 #define TRACK_MU_LIMIT 1.3      /* a pair beyond this |mu| (a glitch; no tyre) or outside -0.05 < lambda < 1 is not fitted */
 #define TRACK_RUNAWAY 2.0       /* a point at more than this x the centre: the wheel runs away past the peak ... */
+#define TRACK_ONSET_STIFFNESS 3.0 /* the onset floor is at most this / k0, k0 the steepest mu / lambda of the onset ... */
+#define TRACK_K0_MAXSLIP 0.03  /* ... among its blocks at slips up to this (the initial stiffness of the curve) */
 #define TRACK_BACKOFF 0.8       /* ... so the centre drops by this factor (once per runaway), the fit restarts */
 
 /* model.toml sizes the point buffers: they must hold TRACK_POINTS, the held-back points TRACK_RESET_N - 1 */
@@ -90,6 +94,7 @@ static void tracker_reset(ModelState *s) {
     s->trk_lam_last = 0.0;
     s->trk_runaway = false;
     s->trk_down_only = false;
+    s->trk_k0 = 0.0;
 }
 
 /* The wheel runs away past the peak (or locks): back the centre off once per episode and restart the fit. */
@@ -189,8 +194,12 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
         s->trk_bad = 0;
     }
     if (l >= TRACK_MIN_SLIP) tracker_push(s, l, m);
-    if (!s->trk_fitted) target = hat > v->onset_slip ? hat : v->onset_slip;
-    else if (s->trk_after_reset && s->trk_have_c && s->trk_down_only) target = hat < s->trk_c ? hat : s->trk_c;
+    if (!s->trk_fitted && l >= TRACK_MIN_SLIP && l <= TRACK_K0_MAXSLIP && m / l > s->trk_k0) s->trk_k0 = m / l;
+    if (!s->trk_fitted) { /* a stiff curve peaks early: a floor above its peak winds the controller up */
+        double onset_floor = v->onset_slip;
+        if (s->trk_k0 > 0.0 && TRACK_ONSET_STIFFNESS / s->trk_k0 < onset_floor) onset_floor = TRACK_ONSET_STIFFNESS / s->trk_k0;
+        target = hat > onset_floor ? hat : onset_floor;
+    } else if (s->trk_after_reset && s->trk_have_c && s->trk_down_only) target = hat < s->trk_c ? hat : s->trk_c;
     else target = hat;
     ref = s->trk_have_c ? s->trk_c : target;
     logref = log(ref < TRACK_MIN_CENTRE ? TRACK_MIN_CENTRE : ref);
