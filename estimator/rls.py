@@ -129,8 +129,7 @@ class RLSEstimator(StreamingEstimator):
 
     def _sample_without_pair(self, t: float) -> None:
         if self.plausibility.fault != inv.STATUS_ESTIMATING:
-            self.slip_opt_hat = self.fallback_slip_opt
-            self._set_validity(t, False, self.plausibility.fault)
+            self._fall_back(t, self.plausibility.fault)
             return
         self._set_validity(t, True, self._ok_status())
         self._output(t)
@@ -140,8 +139,7 @@ class RLSEstimator(StreamingEstimator):
         fault = self.plausibility.fault
         if cls == inv.STATUS_WHEEL_LOCKED:  # no information on lambda*: no update, the estimate held
             if fault != inv.STATUS_ESTIMATING:
-                self.slip_opt_hat = self.fallback_slip_opt
-                self._set_validity(t, False, fault)
+                self._fall_back(t, fault)
             else:
                 self._set_validity(t, False, inv.STATUS_WHEEL_LOCKED)
                 self._output(t)
@@ -152,8 +150,7 @@ class RLSEstimator(StreamingEstimator):
             self._update(lam, mu)
         blocked = self.plausibility.blocked()
         if blocked is not None:  # while a bad pair is among the judged ones, or a fault is latched
-            self.slip_opt_hat = self.fallback_slip_opt
-            self._set_validity(t, False, blocked)
+            self._fall_back(t, blocked)
             return
         self._set_validity(t, True, self._ok_status())
         self._output(t)

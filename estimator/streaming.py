@@ -98,6 +98,11 @@ class StreamingEstimator:
         else:
             self._log_suppressed += 1
 
+    def _fall_back(self, t: float, status: int) -> None:
+        """Not valid (``status`` says why): the output falls back to ``fallback_slip_opt`` (the FMU's fall_back)."""
+        self.slip_opt_hat = self.fallback_slip_opt
+        self._set_validity(t, False, status)
+
     def _ok_status(self) -> int:
         return inv.STATUS_STEP_TOO_LONG if self.inversion.step_warned else inv.STATUS_ESTIMATING
 
@@ -162,8 +167,7 @@ class StreamingEstimator:
             self.status = inv.STATUS_BELOW_MIN_SPEED
             return
         if s.kind == "invalid":
-            self._set_validity(s.t, False, inv.STATUS_INPUT_NOT_USABLE)
-            self.slip_opt_hat = self.fallback_slip_opt
+            self._fall_back(s.t, inv.STATUS_INPUT_NOT_USABLE)
             return
         self.slip_meas = s.lam
         if s.kind == "first":
@@ -318,8 +322,7 @@ class MLPEstimator(StreamingEstimator):
         if self._locked:  # no information on lambda*: hold, the window stays as it is
             fault = self.plausibility.fault
             if fault != inv.STATUS_ESTIMATING:
-                self.slip_opt_hat = self.fallback_slip_opt
-                self._set_validity(t, False, fault)
+                self._fall_back(t, fault)
             else:
                 self.slip_opt_hat = self.fallback_slip_opt if self._last_hat is None else self._last_hat
                 self._set_validity(t, False, inv.STATUS_WHEEL_LOCKED)
@@ -332,12 +335,10 @@ class MLPEstimator(StreamingEstimator):
         self._pairs.append((lam, mu))
         blocked = self.plausibility.blocked()
         if blocked is not None:
-            self.slip_opt_hat = self.fallback_slip_opt
-            self._set_validity(t, False, blocked)
+            self._fall_back(t, blocked)
             return
         if len(self._pairs) < self.model.min_window_pairs:
-            self.slip_opt_hat = self.fallback_slip_opt
-            self._set_validity(t, False, inv.STATUS_FILLING)
+            self._fall_back(t, inv.STATUS_FILLING)
             return
         if self._window_static():
             self.slip_opt_hat = self._last_hat
@@ -347,8 +348,7 @@ class MLPEstimator(StreamingEstimator):
         self._x[0, :] = pad_partial_window(np.asarray(self._pairs), self.window).astype(np.float32).reshape(-1)
         y = float(self.model.predict(self._x)[0])
         if not math.isfinite(y):
-            self.slip_opt_hat = self.fallback_slip_opt
-            self._set_validity(t, False, inv.STATUS_IMPLAUSIBLE_FRICTION)
+            self._fall_back(t, inv.STATUS_IMPLAUSIBLE_FRICTION)
             return
         y = self.clip(y)
         if self.output_tau > 0.0 and self._last_hat is not None:   # the FMU's low-pass over samples

@@ -137,6 +137,12 @@ static void set_validity(ModelInstance *inst, double t, bool valid, int status) 
     }
 }
 
+/* Not valid (status says why): the output falls back to fallback_slip_opt. */
+static void fall_back(ModelInstance *inst, double t, int status) {
+    model_variables(inst)->slip_opt_hat = model_variables(inst)->fallback_slip_opt;
+    set_validity(inst, t, false, status);
+}
+
 /* An unusable sample (what = the reason): warning, fallback output, the inversion restarts from here. */
 static SampleKind drop_sample(ModelInstance *inst, double t, const char *what, double vm, double wm, double tbar) {
     Variables *v = model_variables(inst);
@@ -147,8 +153,7 @@ static SampleKind drop_sample(ModelInstance *inst, double t, const char *what, d
                       "mean brake_torque = %g N.m; %s): sample dropped, output falls back to %g",
                       t, vm, wm, tbar, what, v->fallback_slip_opt);
     restart_inversion(s);
-    set_validity(inst, t, false, STATUS_INPUT_NOT_USABLE);
-    v->slip_opt_hat = v->fallback_slip_opt;
+    fall_back(inst, t, STATUS_INPUT_NOT_USABLE);
     return SAMPLE_INVALID;
 }
 

@@ -130,8 +130,7 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
         return MODEL_OK;
     case SAMPLE_FIRST:
         if (s->fault != STATUS_ESTIMATING) {
-            v->slip_opt_hat = v->fallback_slip_opt;
-            set_validity(inst, t, false, s->fault);
+            fall_back(inst, t, s->fault);
             return MODEL_OK;
         }
         set_validity(inst, t, true, s->step_warned ? STATUS_STEP_TOO_LONG : STATUS_ESTIMATING);
@@ -142,8 +141,7 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
         int blocked_status = STATUS_ESTIMATING;
         if (cls == STATUS_WHEEL_LOCKED) { /* no information on lambda*: no update, the estimate held */
             if (s->fault != STATUS_ESTIMATING) {
-                v->slip_opt_hat = v->fallback_slip_opt;
-                set_validity(inst, t, false, s->fault);
+                fall_back(inst, t, s->fault);
                 return MODEL_OK;
             }
             set_validity(inst, t, false, STATUS_WHEEL_LOCKED);
@@ -157,8 +155,7 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
         if (cls == STATUS_ESTIMATING && s->fault == STATUS_ESTIMATING && lam >= v->lambda_min) rls_update(v, s, lam, mu);
         v->window_fill = s->updates;
         if (plausibility_blocked(s, &blocked_status)) { /* a bad pair among the judged ones, or a latched fault */
-            v->slip_opt_hat = v->fallback_slip_opt;
-            set_validity(inst, t, false, blocked_status);
+            fall_back(inst, t, blocked_status);
             return MODEL_OK;
         }
         set_validity(inst, t, true, s->step_warned ? STATUS_STEP_TOO_LONG : STATUS_ESTIMATING);

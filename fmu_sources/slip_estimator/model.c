@@ -124,8 +124,7 @@ static void estimate(ModelInstance *inst, double t) {
         s->have_hat = true;
         set_validity(inst, t, true, s->step_warned ? STATUS_STEP_TOO_LONG : STATUS_ESTIMATING);
     } else {
-        v->slip_opt_hat = v->fallback_slip_opt;
-        set_validity(inst, t, false, STATUS_IMPLAUSIBLE_FRICTION);
+        fall_back(inst, t, STATUS_IMPLAUSIBLE_FRICTION);
     }
 }
 
@@ -165,11 +164,9 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
     if (s->fill < EST_WINDOW_PAIRS) s->fill++;
     v->window_fill = s->fill;
     if (plausibility_blocked(s, &blocked_status)) {
-        v->slip_opt_hat = v->fallback_slip_opt;
-        set_validity(inst, t, false, blocked_status);
+        fall_back(inst, t, blocked_status);
     } else if (s->fill < EST_MIN_WINDOW_PAIRS) {
-        v->slip_opt_hat = v->fallback_slip_opt;
-        set_validity(inst, t, false, STATUS_FILLING);
+        fall_back(inst, t, STATUS_FILLING);
     } else {
         estimate(inst, t);
     }
