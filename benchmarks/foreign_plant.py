@@ -10,12 +10,18 @@ steps the FMU itself: its outputs reach the loop one step late) around the estim
 true lambda* of the surface under the wheel (the oracle), and how often the estimate was valid.
 
     OPTISLIP_CACHE=... nice -n 10 python benchmarks/foreign_plant.py [--cases N] [--seed S] [--fmu PATH]
-        [--no-libcosim] [--held-torque] [--network-only] [--fixed-point]
+        [--no-libcosim] [--held-torque] [--network-only] [--fixed-point] [--realisations R]
 
 The FMU is configured as its documentation tells an integrator with such tyres to (docs/contracts.md): the
 wheel's mass, inertia and radius, ``brake_torque_continuous`` (the torque given is the actuator's state) and
 ``peak_tracking`` (Magic-Formula tyres lie outside the network's training family); ``--network-only`` runs it
 without peak tracking (the network alone), ``--held-torque`` with the torque as a held one.
+
+``--realisations R`` runs every case (the oracle too) with R draws of the wheel-speed noise, the first the case's
+own (:func:`noise_realisation`), and prints each gap as the mean over them with its range: a closed braking loop
+is chaotic, so one draw can move a wheel's gap by several tenths of a percent, and only the mean tells a wheel
+that loses every time from one that lost on that draw. The target line is judged on the first draw (the bench
+as defined) and, with R > 1, on the means as well.
 
 ``--fixed-point`` prints instead what the estimate is while the controller holds the slip at f lambda*
 (:func:`fixed_point_map`): the map a closed loop iterates.
@@ -404,6 +410,15 @@ def run_case(case: GearCase, fmu: Optional[Path], *, coupling: str = "gauss-seid
                       messages=messages)
 
 
+def noise_realisation(case: GearCase, r: int) -> GearCase:
+    """The case with its ``r``-th draw of wheel-speed noise (r = 0: the case itself); all else unchanged."""
+    if r < 0:
+        raise ValueError(f"r = {r}: expected a realisation index >= 0")
+    if r == 0:
+        return case
+    return replace(case, seed=int(np.random.SeedSequence([case.seed, r]).generate_state(1)[0] & 0x7FFFFFFF))
+
+
 def fixed_point_map(case: GearCase, fmu: Path, factors: Sequence[float] = (0.6, 0.8, 0.9, 1.0, 1.1, 1.25), *,
                     t_max: float = 1.8) -> list[tuple[float, float, float]]:
     """The estimator's answer while the controller holds the slip at ``f`` lambda* of the first surface, for each
@@ -435,9 +450,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="give the FMU the actuator's torque as a held torque (brake_torque_continuous false)")
     ap.add_argument("--network-only", action="store_true",
                     help="run the FMU without peak tracking (peak_tracking false: the network's estimate alone)")
+    ap.add_argument("--realisations", type=int, default=1,
+                    help="draws of the wheel-speed noise per case; gaps print as mean (min..max) (default 1)")
     args = ap.parse_args(argv)
     if args.cases < 1 or args.cases > 1000:
         ap.error(f"--cases {args.cases}: expected 1 .. 1000")
+    if args.realisations < 1 or args.realisations > 100:
+        ap.error(f"--realisations {args.realisations}: expected 1 .. 100")
     fmu = args.fmu
     if fmu is None:
         from optislip.cosim.export import ensure_estimator_fmu
@@ -459,25 +478,44 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     print("case   load_t  r_m   J     lam*(segments)        split  | d_true_m | "
           + " ".join(f"{n:>11s}" for n, _, _ in variants) + " | valid% (GS+Fn)")
-    gaps: dict[str, list[float]] = {n: [] for n, _, _ in variants}
+    gaps: dict[str, list[float]] = {n: [] for n, _, _ in variants}        # the first draw: the bench as defined
+    mean_gaps: dict[str, list[float]] = {n: [] for n, _, _ in variants}   # the mean over the draws
     for k in range(args.cases):
         case = random_case(rng, k)
-        ref = run_case(case, None)
-        runs = [run_case(case, fmu, coupling=c, connect_normal_force=fn, torque_continuous=not args.held_torque,
-                         peak_tracking=not args.network_only) for _, c, fn in variants]
-        for (name, _, _), o in zip(variants, runs):
-            gaps[name].append(100 * (o.distance / ref.distance - 1))
+        draws: dict[str, list[float]] = {n: [] for n, _, _ in variants}
+        for r in range(args.realisations):
+            drawn = noise_realisation(case, r)
+            ref = run_case(drawn, None)
+            runs = [run_case(drawn, fmu, coupling=c, connect_normal_force=fn, torque_continuous=not args.held_torque,
+                             peak_tracking=not args.network_only) for _, c, fn in variants]
+            if r == 0:
+                d_true, first = ref.distance, runs[0]
+            for (name, _, _), o in zip(variants, runs):
+                draws[name].append(100 * (o.distance / ref.distance - 1))
+        for name, _, _ in variants:
+            gaps[name].append(draws[name][0])
+            mean_gaps[name].append(float(np.mean(draws[name])))
         lams = ",".join(f"{s.lambda_star():.2f}" for _, s in case.segments)
-        cells = " ".join(f"{gaps[n][-1]:+10.2f}%" for n, _, _ in variants)
+        if args.realisations == 1:
+            cells = " ".join(f"{draws[n][0]:+10.2f}%" for n, _, _ in variants)
+        else:
+            cells = " ".join(f"{np.mean(draws[n]):+.2f}%({min(draws[n]):+.2f}..{max(draws[n]):+.2f})"
+                             for n, _, _ in variants)
         print(f"{case.name:6s} {case.load_t:6.1f} {case.radius:5.2f} {case.inertia:5.1f} {lams:21s} "
-              f"{'yes' if case.other_surface else 'no ':5s} | {ref.distance:8.1f} | {cells} | "
-              f"{100 * runs[0].valid_fraction:5.1f}  status {runs[0].status_counts}", flush=True)
-    print("max    " + " " * 54 + "| " + " ".join(f"{max(g):+10.2f}%" for g in gaps.values()))
-    print("mean   " + " " * 54 + "| " + " ".join(f"{np.mean(g):+10.2f}%" for g in gaps.values()))
+              f"{'yes' if case.other_surface else 'no ':5s} | {d_true:8.1f} | {cells} | "
+              f"{100 * first.valid_fraction:5.1f}  status {first.status_counts}", flush=True)
     connected = [n for n, _, fn in variants if fn]
-    ok = all(max(gaps[n]) <= 0.5 and np.mean(gaps[n]) <= 0.2 for n in connected)
-    print(f"target (normal force connected, every coupling): every case <= +0.5 %, mean <= +0.2 %: "
-          f"{'met' if ok else 'NOT met'}")
+    tables = [("", gaps)] if args.realisations == 1 else [("first draw ", gaps),
+                                                          (f"mean of {args.realisations} draws ", mean_gaps)]
+    for label, table in tables:
+        print((label + "max").ljust(61) + "| " + " ".join(f"{max(g):+10.2f}%" for g in table.values()))
+        print((label + "mean").ljust(61) + "| " + " ".join(f"{np.mean(g):+10.2f}%" for g in table.values()))
+    for label, table in tables:
+        ok = all(max(table[n]) <= 0.5 and np.mean(table[n]) <= 0.2 for n in connected)
+        beyond = {n: sum(g > 0.5 for g in table[n]) for n in connected}
+        print(f"target ({label or ''}normal force connected, every coupling): every case <= +0.5 %, mean <= +0.2 %: "
+              f"{'met' if ok else 'NOT met'}; cases beyond +0.5 %: "
+              + ", ".join(f"{n} {c}" for n, c in beyond.items()))
     return 0
 
 

@@ -9,8 +9,10 @@ fmpy.simulate_fmu as documented), and rate-limited logging of changes of valid.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import math
+import re
 import shutil
 import sys
 import zipfile
@@ -556,3 +558,29 @@ def test_status_enumeration_call_order_and_network_documented(shipped_fmus):
     for phrase in ("normal_force", "output_interval", "doStep", "256", "128"):
         assert phrase in html, phrase
     assert "[250, 250]" not in html
+
+
+def test_noise_realisations_redraw_only_the_wheel_speed_noise():
+    fp = _foreign_plant()
+    case = fp.random_case(np.random.default_rng(14), 0)
+    assert fp.noise_realisation(case, 0) is case
+    drawn = [fp.noise_realisation(case, r) for r in (1, 2)]
+    assert drawn[0] == fp.noise_realisation(case, 1)  # reproducible
+    assert len({case.seed, drawn[0].seed, drawn[1].seed}) == 3
+    for d in drawn:
+        assert dataclasses.replace(d, seed=case.seed) == case
+    with pytest.raises(ValueError, match="r = -1"):
+        fp.noise_realisation(case, -1)
+    # another draw of the noise is another run of the same wheel: the distance moves, but only a little
+    a, b = (fp.run_case(c, None, t_max=fp.FREE_ROLL + 1.0) for c in (case, drawn[0]))
+    assert a.distance != b.distance and abs(a.distance / b.distance - 1) < 0.01
+
+
+def test_bench_prints_the_mean_and_range_over_noise_realisations(shipped_fmus, capsys):
+    fp = _foreign_plant()
+    assert fp.main(["--cases", "1", "--realisations", "2", "--no-libcosim", "--fmu", str(shipped_fmus[2])]) == 0
+    out = capsys.readouterr().out
+    row = next(line for line in out.splitlines() if line.startswith("case0"))
+    assert len(re.findall(r"[+-]\d+\.\d\d%\([+-]\d+\.\d\d\.\.[+-]\d+\.\d\d\)", row)) == 4, row
+    assert "first draw max" in out and "mean of 2 draws max" in out
+    assert out.count("target (") == 2
