@@ -10,7 +10,7 @@ steps the FMU itself: its outputs reach the loop one step late) around the estim
 true lambda* of the surface under the wheel (the oracle), and how often the estimate was valid.
 
     OPTISLIP_CACHE=... nice -n 10 python benchmarks/foreign_plant.py [--cases N] [--seed S] [--fmu PATH]
-        [--no-libcosim] [--held-torque] [--network-only] [--fixed-point] [--realisations R]
+        [--no-libcosim] [--held-torque] [--network-only] [--fixed-point] [--realisations R] [--jobs J]
 
 The FMU is configured as its documentation tells an integrator with such tyres to (docs/contracts.md): the
 wheel's mass, inertia and radius, ``brake_torque_continuous`` (the torque given is the actuator's state) and
@@ -21,7 +21,8 @@ without peak tracking (the network alone), ``--held-torque`` with the torque as 
 own (:func:`noise_realisation`), and prints each gap as the mean over them with its range: a closed braking loop
 is chaotic, so one draw can move a wheel's gap by several tenths of a percent, and only the mean tells a wheel
 that loses every time from one that lost on that draw. The target line is judged on the first draw (the bench
-as defined) and, with R > 1, on the means as well.
+as defined) and, with R > 1, on the means as well. ``--jobs J`` runs the wheels' draws in J processes; the
+table is the same as with one.
 
 ``--fixed-point`` prints instead what the estimate is while the controller holds the slip at f lambda*
 (:func:`fixed_point_map`): the map a closed loop iterates.
@@ -419,6 +420,18 @@ def noise_realisation(case: GearCase, r: int) -> GearCase:
     return replace(case, seed=int(np.random.SeedSequence([case.seed, r]).generate_state(1)[0] & 0x7FFFFFFF))
 
 
+def _bench_draw(job: tuple) -> tuple[float, list[float], float, dict[int, int]]:
+    """One draw of one wheel for :func:`main`: the oracle's distance, each variant's gap (%), and the first
+    variant's valid fraction and status counts. A module-level function, so that worker processes can run it."""
+    case, r, fmu, variants, held_torque, network_only = job
+    drawn = noise_realisation(case, r)
+    ref = run_case(drawn, None)
+    runs = [run_case(drawn, fmu, coupling=c, connect_normal_force=fn, torque_continuous=not held_torque,
+                     peak_tracking=not network_only) for _, c, fn in variants]
+    return (ref.distance, [100 * (o.distance / ref.distance - 1) for o in runs], runs[0].valid_fraction,
+            runs[0].status_counts)
+
+
 def fixed_point_map(case: GearCase, fmu: Path, factors: Sequence[float] = (0.6, 0.8, 0.9, 1.0, 1.1, 1.25), *,
                     t_max: float = 1.8) -> list[tuple[float, float, float]]:
     """The estimator's answer while the controller holds the slip at ``f`` lambda* of the first surface, for each
@@ -452,11 +465,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="run the FMU without peak tracking (peak_tracking false: the network's estimate alone)")
     ap.add_argument("--realisations", type=int, default=1,
                     help="draws of the wheel-speed noise per case; gaps print as mean (min..max) (default 1)")
+    ap.add_argument("--jobs", type=int, default=1, help="worker processes for the runs (default 1)")
     args = ap.parse_args(argv)
     if args.cases < 1 or args.cases > 1000:
         ap.error(f"--cases {args.cases}: expected 1 .. 1000")
     if args.realisations < 1 or args.realisations > 100:
         ap.error(f"--realisations {args.realisations}: expected 1 .. 100")
+    if args.jobs < 1 or args.jobs > 64:
+        ap.error(f"--jobs {args.jobs}: expected 1 .. 64")
     fmu = args.fmu
     if fmu is None:
         from optislip.cosim.export import ensure_estimator_fmu
@@ -480,18 +496,23 @@ def main(argv: Sequence[str] | None = None) -> int:
           + " ".join(f"{n:>11s}" for n, _, _ in variants) + " | valid% (GS+Fn)")
     gaps: dict[str, list[float]] = {n: [] for n, _, _ in variants}        # the first draw: the bench as defined
     mean_gaps: dict[str, list[float]] = {n: [] for n, _, _ in variants}   # the mean over the draws
-    for k in range(args.cases):
-        case = random_case(rng, k)
+    cases = [random_case(rng, k) for k in range(args.cases)]
+    jobs = [(case, r, fmu, variants, args.held_torque, args.network_only)
+            for case in cases for r in range(args.realisations)]
+    pool = None
+    if args.jobs > 1:
+        import multiprocessing
+
+        pool = multiprocessing.Pool(args.jobs)
+    results = pool.imap(_bench_draw, jobs) if pool is not None else map(_bench_draw, jobs)  # in order
+    for case in cases:
         draws: dict[str, list[float]] = {n: [] for n, _, _ in variants}
         for r in range(args.realisations):
-            drawn = noise_realisation(case, r)
-            ref = run_case(drawn, None)
-            runs = [run_case(drawn, fmu, coupling=c, connect_normal_force=fn, torque_continuous=not args.held_torque,
-                             peak_tracking=not args.network_only) for _, c, fn in variants]
+            d_ref, draw_gaps, valid_fraction, status_counts = next(results)
             if r == 0:
-                d_true, first = ref.distance, runs[0]
-            for (name, _, _), o in zip(variants, runs):
-                draws[name].append(100 * (o.distance / ref.distance - 1))
+                d_true, first_valid, first_status = d_ref, valid_fraction, status_counts
+            for (name, _, _), gap in zip(variants, draw_gaps):
+                draws[name].append(gap)
         for name, _, _ in variants:
             gaps[name].append(draws[name][0])
             mean_gaps[name].append(float(np.mean(draws[name])))
@@ -503,7 +524,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                              for n, _, _ in variants)
         print(f"{case.name:6s} {case.load_t:6.1f} {case.radius:5.2f} {case.inertia:5.1f} {lams:21s} "
               f"{'yes' if case.other_surface else 'no ':5s} | {d_true:8.1f} | {cells} | "
-              f"{100 * first.valid_fraction:5.1f}  status {first.status_counts}", flush=True)
+              f"{100 * first_valid:5.1f}  status {first_status}", flush=True)
+    if pool is not None:
+        pool.close()
+        pool.join()
     connected = [n for n, _, fn in variants if fn]
     tables = [("", gaps)] if args.realisations == 1 else [("first draw ", gaps),
                                                           (f"mean of {args.realisations} draws ", mean_gaps)]

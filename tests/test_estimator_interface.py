@@ -578,8 +578,11 @@ def test_noise_realisations_redraw_only_the_wheel_speed_noise():
 
 def test_bench_prints_the_mean_and_range_over_noise_realisations(shipped_fmus, capsys):
     fp = _foreign_plant()
-    assert fp.main(["--cases", "1", "--realisations", "2", "--no-libcosim", "--fmu", str(shipped_fmus[2])]) == 0
+    argv = ["--cases", "1", "--realisations", "2", "--no-libcosim", "--fmu", str(shipped_fmus[2])]
+    assert fp.main(argv) == 0
     out = capsys.readouterr().out
+    assert fp.main(argv + ["--jobs", "2"]) == 0
+    assert capsys.readouterr().out == out  # the same table from worker processes
     row = next(line for line in out.splitlines() if line.startswith("case0"))
     assert len(re.findall(r"[+-]\d+\.\d\d%\([+-]\d+\.\d\d\.\.[+-]\d+\.\d\d\)", row)) == 4, row
     assert "first draw max" in out and "mean of 2 draws max" in out
