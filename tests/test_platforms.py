@@ -168,9 +168,21 @@ def _runner(target: str) -> list[str]:
 @pytest.fixture(scope="module")
 def wine_env(tmp_path_factory) -> dict[str, str]:
     """One private wine prefix per test session; no Mono/Gecko installers (nothing downloads)."""
-    env = dict(os.environ, WINEDEBUG="-all", WINEPREFIX=str(tmp_path_factory.mktemp("wineprefix")),
-               WINEDLLOVERRIDES="mscoree=;mshtml=", WINEARCH="win64")
+    prefix = tmp_path_factory.mktemp("wineprefix")
+    env = dict(os.environ, WINEDEBUG="-all", WINEPREFIX=str(prefix), WINEDLLOVERRIDES="mscoree=;mshtml=",
+               WINEARCH="win64")
     env.pop("DISPLAY", None)
+    wine, server = _wine(), shutil.which("wineserver")
+    if wine and server:
+        # boot the prefix before any test runs in it: a first run that also creates it sometimes fails with
+        # "could not load kernel32.dll" (seen once in CI); a failed boot is wiped and tried again
+        for _ in range(3):
+            boot = subprocess.run([*wine, "wineboot", "--init"], capture_output=True, text=True, timeout=300, env=env)
+            subprocess.run([server, "-w"], capture_output=True, timeout=300, env=env)
+            if boot.returncode == 0:
+                break
+            shutil.rmtree(prefix)
+            prefix.mkdir()
     return env
 
 
