@@ -450,6 +450,32 @@ def fixed_point_map(case: GearCase, fmu: Path, factors: Sequence[float] = (0.6, 
 # ------------------------------------------------------------------------------------------ main
 
 
+def _print_rows(cases: Sequence[GearCase], results, variants: list, realisations: int,
+                gaps: dict[str, list[float]], mean_gaps: dict[str, list[float]]) -> None:
+    """Print one row per case from ``results`` (the :func:`_bench_draw` outcomes, in order), filling ``gaps``
+    (the first draw) and ``mean_gaps`` (the mean over the draws)."""
+    for case in cases:
+        draws: dict[str, list[float]] = {n: [] for n, _, _ in variants}
+        for r in range(realisations):
+            d_ref, draw_gaps, valid_fraction, status_counts = next(results)
+            if r == 0:
+                d_true, first_valid, first_status = d_ref, valid_fraction, status_counts
+            for (name, _, _), gap in zip(variants, draw_gaps):
+                draws[name].append(gap)
+        for name, _, _ in variants:
+            gaps[name].append(draws[name][0])
+            mean_gaps[name].append(float(np.mean(draws[name])))
+        lams = ",".join(f"{s.lambda_star():.2f}" for _, s in case.segments)
+        if realisations == 1:
+            cells = " ".join(f"{draws[n][0]:+10.2f}%" for n, _, _ in variants)
+        else:
+            cells = " ".join(f"{np.mean(draws[n]):+.2f}%({min(draws[n]):+.2f}..{max(draws[n]):+.2f})"
+                             for n, _, _ in variants)
+        print(f"{case.name:6s} {case.load_t:6.1f} {case.radius:5.2f} {case.inertia:5.1f} {lams:21s} "
+              f"{'yes' if case.other_surface else 'no ':5s} | {d_true:8.1f} | {cells} | "
+              f"{100 * first_valid:5.1f}  status {first_status}", flush=True)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the bench and print the table."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -474,6 +500,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.jobs < 1 or args.jobs > 64:
         ap.error(f"--jobs {args.jobs}: expected 1 .. 64")
     fmu = args.fmu
+    if fmu is not None and not fmu.is_file():
+        ap.error(f"--fmu {fmu}: no such file (expected an estimator FMU)")
     if fmu is None:
         from optislip.cosim.export import ensure_estimator_fmu
 
@@ -504,30 +532,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         import multiprocessing
 
         pool = multiprocessing.Pool(args.jobs)
-    results = pool.imap(_bench_draw, jobs) if pool is not None else map(_bench_draw, jobs)  # in order
-    for case in cases:
-        draws: dict[str, list[float]] = {n: [] for n, _, _ in variants}
-        for r in range(args.realisations):
-            d_ref, draw_gaps, valid_fraction, status_counts = next(results)
-            if r == 0:
-                d_true, first_valid, first_status = d_ref, valid_fraction, status_counts
-            for (name, _, _), gap in zip(variants, draw_gaps):
-                draws[name].append(gap)
-        for name, _, _ in variants:
-            gaps[name].append(draws[name][0])
-            mean_gaps[name].append(float(np.mean(draws[name])))
-        lams = ",".join(f"{s.lambda_star():.2f}" for _, s in case.segments)
-        if args.realisations == 1:
-            cells = " ".join(f"{draws[n][0]:+10.2f}%" for n, _, _ in variants)
-        else:
-            cells = " ".join(f"{np.mean(draws[n]):+.2f}%({min(draws[n]):+.2f}..{max(draws[n]):+.2f})"
-                             for n, _, _ in variants)
-        print(f"{case.name:6s} {case.load_t:6.1f} {case.radius:5.2f} {case.inertia:5.1f} {lams:21s} "
-              f"{'yes' if case.other_surface else 'no ':5s} | {d_true:8.1f} | {cells} | "
-              f"{100 * first_valid:5.1f}  status {first_status}", flush=True)
-    if pool is not None:
-        pool.close()
-        pool.join()
+    try:
+        results = pool.imap(_bench_draw, jobs) if pool is not None else map(_bench_draw, jobs)  # in order
+        _print_rows(cases, results, variants, args.realisations, gaps, mean_gaps)
+    finally:  # a run that raised must not leave the other workers running
+        if pool is not None:
+            pool.terminate()
+            pool.join()
     connected = [n for n, _, fn in variants if fn]
     tables = [("", gaps)] if args.realisations == 1 else [("first draw ", gaps),
                                                           (f"mean of {args.realisations} draws ", mean_gaps)]

@@ -587,3 +587,17 @@ def test_bench_prints_the_mean_and_range_over_noise_realisations(shipped_fmus, c
     assert len(re.findall(r"[+-]\d+\.\d\d%\([+-]\d+\.\d\d\.\.[+-]\d+\.\d\d\)", row)) == 4, row
     assert "first draw max" in out and "mean of 2 draws max" in out
     assert out.count("target (") == 2
+
+
+def test_bench_stops_its_workers_when_a_run_raises(tmp_path, capsys):
+    import multiprocessing
+
+    fp = _foreign_plant()
+    broken = tmp_path / "broken.fmu"
+    broken.write_bytes(b"not a zip archive")
+    with pytest.raises(zipfile.BadZipFile):
+        fp.main(["--cases", "2", "--no-libcosim", "--fmu", str(broken), "--jobs", "2"])
+    assert multiprocessing.active_children() == []  # the pool was terminated, not left running
+    with pytest.raises(SystemExit):
+        fp.main(["--fmu", str(tmp_path / "missing.fmu")])
+    assert "missing.fmu: no such file" in capsys.readouterr().err
