@@ -16,7 +16,9 @@ reads the peak off it (docs/contracts.md "Peak tracking"):
   up to :data:`K0_MAXSLIP` (a stiff curve peaks early, and a floor far above its peak winds the controller up);
 * a surface change (:data:`RESET_N` points off the fit by :data:`RESET_TOL`, or a persistent offset of
   :data:`BIAS_TOL`) restarts the fit, with the first off points held back, and the centre follows the network
-  until the refit finds a maximum;
+  until the refit finds a maximum; while the new fit is too young to test a point against, a point
+  :data:`YOUNG_TOL` off the last one in friction at about its slip (:data:`YOUNG_SLIP`) restarts it again (a
+  short patch, then another surface);
 * a runaway past the peak (a point beyond :data:`RUNAWAY` x ``c``, or a locked wheel) drops the centre by
   :data:`BACKOFF` at once, gives up the onset floor, and until a maximum is refitted the centre only follows the
   network down (``min(network, c)``).
@@ -37,6 +39,8 @@ MARGIN = 0.02         # ... widened by this slip (relative to the centre)
 RATE = 2.0            # 1/s: the most the centre moves per second
 RESET_TOL = 0.1       # relative friction error of the fit that counts as a surface change ...
 RESET_N = 3           # ... in this many consecutive points (the first RESET_N - 1 are held back)
+YOUNG_TOL = 0.2       # before the fit is usable: a point this far (relative) in friction from the last one ...
+YOUNG_SLIP = 0.1      # ... at a slip within this (log) of it is another surface change: the fit restarts
 BIAS_GAIN = 0.1       # per point: smoothing of the fit's relative error (each clipped to RESET_TOL) ...
 BIAS_TOL = 0.012      # ... whose persistent offset beyond this is a surface change too
 RIDGE = 1e-4          # ridge on the cubic coefficient, per unit weight
@@ -192,6 +196,13 @@ class PeakTracker:
             for i in range(self.bad):
                 self._push(self.pend_l[i], self.pend_m[i])
             self.bad = 0
+        if not self.have_coef and self.n > 0 and l >= MIN_SLIP:   # a fit too young to test: compare the last point
+            prev = (self.head - 1 + POINTS) % POINTS
+            pm = self.pt_m[prev]
+            if (abs(math.log(l) - self.pt_logl[prev]) < YOUNG_SLIP
+                    and abs(m - pm) > YOUNG_TOL * (abs(pm) if abs(pm) > 0.1 else 0.1)):
+                self._clear_fit()
+                self.after_reset = True
         if l >= MIN_SLIP:
             self._push(l, m)
         if not self.fitted and MIN_SLIP <= l <= K0_MAXSLIP and m / l > self.k0:

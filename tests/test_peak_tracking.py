@@ -337,3 +337,77 @@ def test_fmu_state_get_set_and_serialize_carry_the_tracker(version, tmp_path):
     untracked = run(plain, range(t.size - 1))[k0:]
     plain.close()
     assert max(abs(o[0] - f[0]) for o, f in zip(untracked, first)) > 0.01
+
+
+def test_a_second_change_while_the_new_fit_is_young_restarts_it():
+    """A short patch, then another surface 30 ms later: before the patch's fit has the weight to test points
+    against, a block far off the last one in friction at about its slip starts the fit anew, so the two surfaces'
+    points never share one fit (the bench's seed-16 wheel 7: its maximum held the centre at 0.6 lambda* for 0.3 s)."""
+    trk = PeakTracker()
+    lam = 0.2 + 0.01 * np.sin(2 * np.pi * 2.0 * np.arange(2001) * TS)
+    feed(trk, parabola(0.2, top=0.65), lam)
+    assert trk.have_coef and not trk.after_reset
+    feed(trk, lambda x: 0.52, [0.2] * (2 * pt.BLOCK), t0=2.0)      # the patch: 20 % down, a restart
+    assert trk.after_reset and 0 < trk.n < pt.MIN_WEIGHT and not trk.have_coef
+    feed(trk, lambda x: 0.52, [0.2] * pt.BLOCK, t0=2.02)           # more of the patch: the young fit grows
+    n = trk.n
+    assert n >= 2
+    feed(trk, lambda x: 0.95, [0.21] * pt.BLOCK, t0=2.03)          # the grippy surface: the young fit restarts
+    assert trk.n == 1 and trk.pt_m[(trk.head - 1) % pt.POINTS] == pytest.approx(0.95)
+    # a block at a slip far from the last one is no evidence: the fit keeps both (the curve may rise between them)
+    other = PeakTracker()
+    feed(other, parabola(0.2, top=0.65), lam)
+    feed(other, lambda x: 0.52, [0.2] * (3 * pt.BLOCK), t0=2.0)
+    n = other.n
+    feed(other, lambda x: 0.95, [0.3] * pt.BLOCK, t0=2.03)
+    assert other.n == n + 1
+
+
+@needs_cc
+@pytest.mark.slow
+@pytest.mark.parametrize("version", [2, 3])
+def test_a_replayed_foreign_plant_run_tracks_as_the_python_reference(version, tmp_path, monkeypatch):
+    """The inputs of a bench run (seed 16, wheel 7: a 1.5 m patch, then a grippier surface) replayed through the FMU
+    and through its Python reference give the same output: this run takes the young-fit restart, which the sweep
+    above does not."""
+    from test_estimator_interface import _foreign_plant
+    from test_slip_estimator_fmu import FmuDriver, unzip
+
+    from optislip.cosim.export import ensure_estimator_fmu
+    from optislip.estimator.streaming import MLPEstimator
+
+    fp = _foreign_plant()
+    rng = np.random.default_rng(16)
+    case = [fp.random_case(rng, k) for k in range(8)][7]
+    fmu = ensure_estimator_fmu(fmi_version=version)
+    inputs: list[dict] = []
+    set_inputs = fp.EstimatorFMU.set
+
+    def recording_set(self, **values):
+        if "v_meas" in values:
+            inputs.append(dict(values))
+        else:
+            inputs[-1].update(values)
+        set_inputs(self, **values)
+
+    monkeypatch.setattr(fp.EstimatorFMU, "set", recording_set)
+    fp.run_case(case, ensure_estimator_fmu(), peak_tracking=True, t_max=fp.FREE_ROLL + 1.5)
+    monkeypatch.undo()
+    t = np.arange(len(inputs)) * fp.STEP
+    sig = {k: np.array([i[k] for i in inputs]) for k in ("v_meas", "omega_meas", "brake_torque", "normal_force")}
+    params = {"mass": case.load_t * 1000.0, "inertia": case.inertia, "radius": case.radius,
+              "brake_torque_continuous": True, "peak_tracking": True}
+    d = FmuDriver(fmu, unzip(fmu, tmp_path), params)
+    out = d.run(t, sig["v_meas"], sig["omega_meas"], sig["brake_torque"], sig["normal_force"])
+    d.close()
+    vehicle = Vehicle(mass=params["mass"], inertia=case.inertia, radius=case.radius)
+
+    def reference():
+        return MLPEstimator(vehicle=vehicle, peak_tracking=True, brake_torque_continuous=True).run_signals(
+            t, sig["v_meas"], sig["omega_meas"], sig["brake_torque"], sig["normal_force"])
+
+    py = reference()
+    np.testing.assert_array_equal(out["status"], py["status"])
+    assert np.abs(out["slip_opt_hat"] - py["slip_opt_hat"]).max() <= 1e-5
+    monkeypatch.setattr(pt, "YOUNG_TOL", math.inf)      # without the restart the same inputs give another output
+    assert np.abs(reference()["slip_opt_hat"] - py["slip_opt_hat"]).max() > 0.01

@@ -24,7 +24,8 @@
  *   - a surface change (TRACK_RESET_N points in a row off the fit by TRACK_RESET_TOL, or a persistent offset of
  *     TRACK_BIAS_TOL) restarts the fit and the centre follows the network until the refit finds a maximum; the
  *     first off points are held back meanwhile, since one point of a new surface fitted into the old surface's
- *     curve bends its maximum away;
+ *     curve bends its maximum away; while the new fit is too young to test a point against (a short patch, then
+ *     another surface), a point off the last one by TRACK_YOUNG_TOL in friction at about its slip restarts it too;
  *   - a runaway (a point beyond TRACK_RUNAWAY x the centre, or a locked wheel) means the centre is past the
  *     peak of the surface now under the wheel, on its unstable side, where a plain PI loop rings or locks the
  *     wheel: the centre drops by TRACK_BACKOFF at once, the fit restarts, the onset floor is given up, and until
@@ -49,6 +50,8 @@
 #define TRACK_RATE 2.0          /* 1/s: the most the centre moves per second */
 #define TRACK_RESET_TOL 0.1     /* relative friction error of the fit that counts as a surface change ... */
 #define TRACK_RESET_N 3         /* ... in this many consecutive points (1 + the size of trk_pend_l) */
+#define TRACK_YOUNG_TOL 0.2     /* before the fit is usable: a point this far (relative) in friction from the last one ... */
+#define TRACK_YOUNG_SLIP 0.1    /* ... at a slip within this (log) of it is another surface change: the fit restarts */
 #define TRACK_BIAS_GAIN 0.1     /* per point: smoothing of the fit's relative error (each clipped to RESET_TOL) ... */
 #define TRACK_BIAS_TOL 0.012    /* ... whose persistent offset beyond this is a surface change too */
 #define TRACK_RIDGE 1e-4        /* ridge on the cubic coefficient, per unit weight */
@@ -192,6 +195,14 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
         }
         for (i = 0; i < s->trk_bad; i++) tracker_push(s, s->trk_pend_l[i], s->trk_pend_m[i]);
         s->trk_bad = 0;
+    }
+    if (!s->trk_have_coef && s->trk_n > 0 && l >= TRACK_MIN_SLIP) { /* a fit too young to test: compare the last point */
+        const int prev = (s->trk_head - 1 + TRACK_POINTS) % TRACK_POINTS;
+        const double pm = s->trk_pt_m[prev];
+        if (fabs(log(l) - s->trk_pt_logl[prev]) < TRACK_YOUNG_SLIP && fabs(m - pm) > TRACK_YOUNG_TOL * (fabs(pm) > 0.1 ? fabs(pm) : 0.1)) {
+            tracker_clear_fit(s);
+            s->trk_after_reset = true;
+        }
     }
     if (l >= TRACK_MIN_SLIP) tracker_push(s, l, m);
     if (!s->trk_fitted && l >= TRACK_MIN_SLIP && l <= TRACK_K0_MAXSLIP && m / l > s->trk_k0) s->trk_k0 = m / l;
