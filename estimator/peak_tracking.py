@@ -19,9 +19,11 @@ reads the peak off it (docs/contracts.md "Peak tracking"):
   until the refit finds a maximum; while the new fit is too young to test a point against, a point
   :data:`YOUNG_TOL` off the last one in friction at about its slip (:data:`YOUNG_SLIP`) restarts it again (a
   short patch, then another surface);
-* a runaway past the peak (a point beyond :data:`RUNAWAY` x ``c``, or a locked wheel) drops the centre by
-  :data:`BACKOFF` at once, gives up the onset floor, and until a maximum is refitted the centre only follows the
-  network down (``min(network, c)``).
+* a runaway past the peak (a point beyond :data:`RUNAWAY` x the recent centre, or a locked wheel) drops the centre
+  by :data:`BACKOFF` at once, gives up the onset floor, and until a maximum is refitted the centre only follows the
+  network down (``min(network, c)``), :data:`DOWN_FAST` x as fast as it moves otherwise. The recent centre is the
+  largest since the last backoff, forgotten by :data:`RUNAWAY_MEMORY` per point (a loop lags a centre that has
+  just come down after a surface change, and that lag is no runaway).
 
 Every operation is in the C code's order, so the two agree to the last bit given the same inputs.
 """
@@ -48,6 +50,8 @@ MIN_CENTRE = 0.01     # the fit's reference slip is at least this large
 MU_LIMIT = 1.3        # a pair beyond this |mu| (a glitch; no tyre) or outside -0.05 < lambda < 1 is not fitted
 RUNAWAY = 2.0         # a point beyond this x the centre: the wheel runs away past the peak ...
 BACKOFF = 0.8         # ... so the centre drops by this factor, once per runaway
+RUNAWAY_MEMORY = 0.95  # per point: the centre a runaway is judged against forgets its recent maximum by this
+DOWN_FAST = 4.0       # after a runaway, until a maximum is refitted, the centre comes down this x faster
 ONSET_STIFFNESS = 3.0  # the onset floor is at most this / k0, k0 the steepest mu / lambda of the onset's blocks ...
 K0_MAXSLIP = 0.03     # ... at slips up to this (the curve's initial stiffness: a stiff curve peaks early)
 
@@ -130,6 +134,7 @@ class PeakTracker:
         self.runaway_flag = False
         self.down_only = False
         self.k0 = 0.0
+        self.c_hi = 0.0
 
     def runaway(self) -> None:
         """The wheel runs away past the peak (or locks): back the centre off once per episode, restart the fit."""
@@ -138,6 +143,7 @@ class PeakTracker:
         self.runaway_flag = True
         self.fitted = True          # the onset is over: onset_slip was too high for this surface
         self.c = self.slip_opt_min if self.c * BACKOFF < self.slip_opt_min else self.c * BACKOFF
+        self.c_hi = self.c      # a backoff is the runaway's answer: the next one is judged from here
         self._clear_fit()
         self.bad = 0
         self.after_reset = True
@@ -171,7 +177,9 @@ class PeakTracker:
 
     def _block(self, l: float, m: float, hat: float) -> None:
         g = math.exp(-self.sample_period * BLOCK / self.tracking_tau)
-        if self.have_c and l > RUNAWAY * (self.c if self.c > MIN_CENTRE else MIN_CENTRE):
+        # judged against the recent centre: a loop lags a centre that has just come down (after a surface change)
+        self.c_hi = self.c if self.c > self.c_hi * RUNAWAY_MEMORY else self.c_hi * RUNAWAY_MEMORY
+        if self.have_c and l > RUNAWAY * (self.c_hi if self.c_hi > MIN_CENTRE else MIN_CENTRE):
             self.runaway()
             return
         if self.have_c and l < 0.5 * (1.0 + RUNAWAY) * self.c:
@@ -281,9 +289,10 @@ class PeakTracker:
             self.c, self.have_c = target, True
         else:
             step = RATE * self.sample_period * BLOCK
+            down = DOWN_FAST * step if self.down_only else step     # past the peak: come down quickly
             d = target - self.c
             d = step if d > step else d
-            d = -step if d < -step else d
+            d = -down if d < -down else d
             self.c += d
 
     def pair(self, lam: float, mu: float, hat: float, t: float) -> float:

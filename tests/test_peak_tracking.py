@@ -137,6 +137,61 @@ def test_a_runaway_backs_the_centre_off_once_and_restarts_the_fit():
     assert trk.c == after
 
 
+def test_after_a_runaway_the_centre_comes_down_to_the_network_fast():
+    trk = PeakTracker()
+    curve = parabola(0.3, k=2.0)
+    lam = 0.3 + 0.01 * np.sin(2 * np.pi * 3.0 * np.arange(1500) * TS)
+    feed(trk, curve, lam, hat=0.05)
+    feed(trk, curve, [0.7] * (pt.BLOCK + 1), t0=1.5, hat=0.05)   # (the first pair closes the block being summed)
+    assert trk.runaway_flag and trk.down_only
+    cs = [trk.c]
+    for k in range(2):                           # back near the centre, the network far below it
+        feed(trk, curve, [cs[-1]] * pt.BLOCK, t0=1.52 + 0.01 * k, hat=0.05)
+        cs.append(trk.c)
+    step = pt.RATE * TS * pt.BLOCK
+    assert np.diff(cs) == pytest.approx([-pt.DOWN_FAST * step] * 2, rel=1e-9)
+    assert -np.diff(cs)[0] >= 2 * step           # at least twice the plain rate (below)
+    # a centre that comes down after a surface change (no runaway) moves at the plain rate
+    other = PeakTracker()
+    feed(other, curve, lam, hat=0.05)
+    feed(other, lambda x: 0.5 * curve(x), [0.3] * (pt.RESET_N * pt.BLOCK + 1), t0=1.5, hat=0.05)
+    assert other.after_reset and not other.down_only
+    c1 = other.c
+    feed(other, lambda x: 0.5 * curve(x), [0.3] * pt.BLOCK, t0=1.531, hat=0.05)
+    assert other.c == pytest.approx(c1 - step, rel=1e-9)
+
+
+def test_a_runaway_is_judged_against_the_recent_centre_and_from_the_backoff_on():
+    """A loop lags a centre that has just come down (the bench's seed-14 wheel 19 under Jacobi took that lag for a
+    runaway): a slip at twice the lowered centre is no runaway while the centre was twice as high a few points ago;
+    after a backoff the next runaway is judged against the backed-off centre."""
+    trk = PeakTracker()
+    lam = 0.3 + 0.01 * np.sin(2 * np.pi * 3.0 * np.arange(1500) * TS)
+    feed(trk, parabola(0.3, k=2.0), lam, hat=0.1)
+    slippery = parabola(0.1, top=0.4, k=2.0)
+    t = 1.5
+    for _ in range(8):                           # a slipperier surface: the centre comes down, the slip lags at 0.25
+        feed(trk, slippery, [0.25] * pt.BLOCK, t0=t, hat=0.1)
+        t += pt.BLOCK * TS
+        if trk.c < 0.23:
+            break
+    assert trk.after_reset and not trk.runaway_flag and trk.c < 0.23
+    lagging = 2.1 * trk.c
+    feed(trk, slippery, [lagging] * (pt.BLOCK + 1), t0=t, hat=0.1)
+    assert not trk.runaway_flag                  # twice the centre, but the centre was 0.3 a few points ago
+    # a backoff: the next runaway is judged against the backed-off centre, not the centre before it
+    other = PeakTracker()
+    curve = parabola(0.2, k=2.0)
+    feed(other, curve, 0.2 + 0.01 * np.sin(2 * np.pi * 3.0 * np.arange(1500) * TS))
+    feed(other, curve, [0.6] * (pt.BLOCK + 1), t0=1.5)
+    assert other.runaway_flag
+    c_back = other.c
+    feed(other, curve, [c_back] * (2 * pt.BLOCK), t0=1.52, hat=0.5)   # the episode ends (below 1.5 c)
+    assert not other.runaway_flag and other.c == c_back
+    feed(other, curve, [2.2 * c_back] * pt.BLOCK, t0=1.54, hat=0.5)  # 2.2 x the backed-off centre, < 2 x the old
+    assert other.runaway_flag and other.c == pytest.approx(pt.BACKOFF * c_back, rel=1e-12)
+
+
 def test_a_surface_change_resets_the_fit_and_the_centre_finds_the_new_peak():
     trk = PeakTracker()
     lam = 0.2

@@ -26,11 +26,13 @@
  *     first off points are held back meanwhile, since one point of a new surface fitted into the old surface's
  *     curve bends its maximum away; while the new fit is too young to test a point against (a short patch, then
  *     another surface), a point off the last one by TRACK_YOUNG_TOL in friction at about its slip restarts it too;
- *   - a runaway (a point beyond TRACK_RUNAWAY x the centre, or a locked wheel) means the centre is past the
- *     peak of the surface now under the wheel, on its unstable side, where a plain PI loop rings or locks the
+ *   - a runaway (a point beyond TRACK_RUNAWAY x the recent centre, or a locked wheel) means the centre is past
+ *     the peak of the surface now under the wheel, on its unstable side, where a plain PI loop rings or locks the
  *     wheel: the centre drops by TRACK_BACKOFF at once, the fit restarts, the onset floor is given up, and until
- *     a maximum is refitted the centre only follows the network down (min(network, c)): following it up
- *     there restarts the limit cycle.
+ *     a maximum is refitted the centre only follows the network down (min(network, c)), TRACK_DOWN_FAST x as
+ *     fast as it moves otherwise: following it up there restarts the limit cycle. The recent centre is the
+ *     largest centre since the last backoff, forgotten by TRACK_RUNAWAY_MEMORY per point: a loop lags a centre
+ *     that has just come down after a surface change, and that lag is no runaway.
  *
  * The model includes this after estimator_sampling.h; its ModelState needs the trk_* fields of tracker_reset, its
  * Variables peak_tracking, probe_amplitude, probe_frequency, tracking_tau, onset_slip, sample_period,
@@ -61,6 +63,8 @@
 #define TRACK_ONSET_STIFFNESS 3.0 /* the onset floor is at most this / k0, k0 the steepest mu / lambda of the onset ... */
 #define TRACK_K0_MAXSLIP 0.03  /* ... among its blocks at slips up to this (the initial stiffness of the curve) */
 #define TRACK_BACKOFF 0.8       /* ... so the centre drops by this factor (once per runaway), the fit restarts */
+#define TRACK_RUNAWAY_MEMORY 0.95 /* per point: the centre a runaway is judged against forgets its recent maximum by this */
+#define TRACK_DOWN_FAST 4.0     /* after a runaway, until a maximum is refitted, the centre comes down this x faster */
 
 /* model.toml sizes the point buffers: they must hold TRACK_POINTS, the held-back points TRACK_RESET_N - 1 */
 typedef char tracker_points_fit_the_state[sizeof(((ModelState *)0)->trk_pt_logl) == TRACK_POINTS * sizeof(double) ? 1 : -1];
@@ -98,6 +102,7 @@ static void tracker_reset(ModelState *s) {
     s->trk_runaway = false;
     s->trk_down_only = false;
     s->trk_k0 = 0.0;
+    s->trk_c_hi = 0.0;
 }
 
 /* The wheel runs away past the peak (or locks): back the centre off once per episode and restart the fit. */
@@ -106,6 +111,7 @@ static void tracker_runaway(const Variables *v, ModelState *s) {
     s->trk_runaway = true;
     s->trk_fitted = true; /* the onset is over: onset_slip was too high for this surface */
     s->trk_c = s->trk_c * TRACK_BACKOFF < v->slip_opt_min ? v->slip_opt_min : s->trk_c * TRACK_BACKOFF;
+    s->trk_c_hi = s->trk_c; /* a backoff is the runaway's answer: the next one is judged from here */
     tracker_clear_fit(s);
     s->trk_bad = 0;
     s->trk_after_reset = true;
@@ -169,7 +175,9 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
     const double g = exp(-v->sample_period * TRACK_BLOCK / v->tracking_tau);
     double target, ref, logref;
     int i, j, k;
-    if (s->trk_have_c && l > TRACK_RUNAWAY * (s->trk_c > TRACK_MIN_CENTRE ? s->trk_c : TRACK_MIN_CENTRE)) {
+    /* judged against the recent centre: a loop lags a centre that has just come down (after a surface change) */
+    s->trk_c_hi = s->trk_c > s->trk_c_hi * TRACK_RUNAWAY_MEMORY ? s->trk_c : s->trk_c_hi * TRACK_RUNAWAY_MEMORY;
+    if (s->trk_have_c && l > TRACK_RUNAWAY * (s->trk_c_hi > TRACK_MIN_CENTRE ? s->trk_c_hi : TRACK_MIN_CENTRE)) {
         tracker_runaway(v, s);
         return; /* not fitted: one point far out on the falling side would bend the cubic */
     }
@@ -287,9 +295,10 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
         s->trk_have_c = true;
     } else {
         const double step = TRACK_RATE * v->sample_period * TRACK_BLOCK;
+        const double down = s->trk_down_only ? TRACK_DOWN_FAST * step : step; /* past the peak: come down quickly */
         double d = target - s->trk_c;
         if (d > step) d = step;
-        if (d < -step) d = -step;
+        if (d < -down) d = -down;
         s->trk_c += d;
     }
 }
