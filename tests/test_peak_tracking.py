@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import shutil
 
@@ -419,22 +420,17 @@ def test_a_second_change_while_the_new_fit_is_young_restarts_it():
 
 
 @needs_cc
-@pytest.mark.slow
-@pytest.mark.parametrize("version", [2, 3])
-def test_a_replayed_foreign_plant_run_tracks_as_the_python_reference(version, tmp_path, monkeypatch):
-    """The inputs of a bench run (seed 16, wheel 7: a 1.5 m patch, then a grippier surface) replayed through the FMU
-    and through its Python reference give the same output: this run takes the young-fit restart, which the sweep
-    above does not."""
+@functools.lru_cache(maxsize=None)
+def _recorded_bench_run(seed: int, wheel: int, seconds: float, coupling: str):
+    """The estimator FMU's inputs in a foreign-plant bench run (its first ``seconds`` of braking), recorded once per
+    test session: (case, t, signals)."""
     from test_estimator_interface import _foreign_plant
-    from test_slip_estimator_fmu import FmuDriver, unzip
 
     from optislip.cosim.export import ensure_estimator_fmu
-    from optislip.estimator.streaming import MLPEstimator
 
     fp = _foreign_plant()
-    rng = np.random.default_rng(16)
-    case = [fp.random_case(rng, k) for k in range(8)][7]
-    fmu = ensure_estimator_fmu(fmi_version=version)
+    rng = np.random.default_rng(seed)
+    case = [fp.random_case(rng, k) for k in range(wheel + 1)][wheel]
     inputs: list[dict] = []
     set_inputs = fp.EstimatorFMU.set
 
@@ -445,11 +441,35 @@ def test_a_replayed_foreign_plant_run_tracks_as_the_python_reference(version, tm
             inputs[-1].update(values)
         set_inputs(self, **values)
 
-    monkeypatch.setattr(fp.EstimatorFMU, "set", recording_set)
-    fp.run_case(case, ensure_estimator_fmu(), peak_tracking=True, t_max=fp.FREE_ROLL + 1.5)
-    monkeypatch.undo()
+    fp.EstimatorFMU.set = recording_set
+    try:
+        fp.run_case(case, ensure_estimator_fmu(), coupling=coupling, peak_tracking=True, t_max=fp.FREE_ROLL + seconds)
+    finally:
+        fp.EstimatorFMU.set = set_inputs
     t = np.arange(len(inputs)) * fp.STEP
     sig = {k: np.array([i[k] for i in inputs]) for k in ("v_meas", "omega_meas", "brake_torque", "normal_force")}
+    return case, t, sig
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("version", [2, 3])
+@pytest.mark.parametrize("seed, wheel, seconds, coupling, without", [
+    (16, 7, 1.5, "gauss-seidel", ("YOUNG_TOL", math.inf)),      # a 1.5 m patch, then a grippier surface
+    (14, 19, 3.5, "jacobi", ("RUNAWAY_MEMORY", 0.0)),           # a loop lagging a centre that came down
+], ids=["young-restart", "recent-centre"])
+def test_a_replayed_foreign_plant_run_tracks_as_the_python_reference(version, seed, wheel, seconds, coupling, without,
+                                                                     tmp_path, monkeypatch):
+    """The inputs of a bench run replayed through the FMU and through its Python reference give the same output. Each
+    run takes a path of the tracker that the sweep above does not (seed 16's wheel 7: the young-fit restart; seed
+    14's wheel 19 under Jacobi: a slip at twice a centre that has just come down, no runaway), and without that
+    path the same inputs give another output."""
+    from test_slip_estimator_fmu import FmuDriver, unzip
+
+    from optislip.cosim.export import ensure_estimator_fmu
+    from optislip.estimator.streaming import MLPEstimator
+
+    case, t, sig = _recorded_bench_run(seed, wheel, seconds, coupling)
+    fmu = ensure_estimator_fmu(fmi_version=version)
     params = {"mass": case.load_t * 1000.0, "inertia": case.inertia, "radius": case.radius,
               "brake_torque_continuous": True, "peak_tracking": True}
     d = FmuDriver(fmu, unzip(fmu, tmp_path), params)
@@ -464,5 +484,5 @@ def test_a_replayed_foreign_plant_run_tracks_as_the_python_reference(version, tm
     py = reference()
     np.testing.assert_array_equal(out["status"], py["status"])
     assert np.abs(out["slip_opt_hat"] - py["slip_opt_hat"]).max() <= 1e-5
-    monkeypatch.setattr(pt, "YOUNG_TOL", math.inf)      # without the restart the same inputs give another output
+    monkeypatch.setattr(pt, *without)
     assert np.abs(reference()["slip_opt_hat"] - py["slip_opt_hat"]).max() > 0.01
