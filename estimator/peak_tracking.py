@@ -10,7 +10,9 @@ reads the peak off it (docs/contracts.md "Peak tracking"):
   blocks are fitted by a cubic in the log-slip ``u = ln(lambda / c)`` with exponential forgetting
   (``tracking_tau``) and a ridge on the cubic term (tyre curves are close to symmetric about their peak in
   log-slip, skewed in slip);
-* the centre moves (at most :data:`RATE` per second) to the fitted maximum, clipped to the slips the data cover;
+* the centre moves (at most :data:`RATE` per second) to :data:`BELOW_PEAK` x the fitted maximum (1.5 % below the peak
+  costs < 0.01 % of friction and keeps a swinging PI loop off the falling side more often), clipped to the slips the
+  data cover;
   without a maximum towards the rising side; before a first maximum to ``max(network, floor)``, the floor
   ``onset_slip`` but at most :data:`ONSET_STIFFNESS` / k0, with k0 the steepest mu / lambda of the onset's blocks
   up to :data:`K0_MAXSLIP` (a stiff curve peaks early, and a floor far above its peak winds the controller up);
@@ -39,6 +41,7 @@ MIN_SLIP = 0.005      # points below this slip (free rolling) are not fitted
 SPREAD_K = 1.5        # the fitted maximum is clipped to mean +- SPREAD_K sd of the fitted log-slips ...
 MARGIN = 0.02         # ... widened by this slip (relative to the centre)
 RATE = 2.0            # 1/s: the most the centre moves per second
+BELOW_PEAK = 0.985    # the centre sits this far below the fitted maximum: the stable side of a flat top
 RESET_TOL = 0.1       # relative friction error of the fit that counts as a surface change ...
 RESET_N = 3           # ... in this many consecutive points (the first RESET_N - 1 are held back)
 YOUNG_TOL = 0.2       # before the fit is usable: a point this far (relative) in friction from the last one ...
@@ -274,7 +277,7 @@ class PeakTracker:
                     if have_max:
                         best = lo if best < lo else best
                         best = hi if best > hi else best
-                        target = math.exp(logref + best)
+                        target = BELOW_PEAK * math.exp(logref + best)
                         self.mode = 1
                         self.fitted = True
                         self.after_reset = False

@@ -79,13 +79,13 @@ def test_the_centre_converges_to_the_maximum_of_the_curve_under_the_wheel(peak):
         out = trk.pair(lam, curve(lam), 0.1, k * TS)
         lam = out        # the loop follows the set-point at once
     assert trk.mode == 1 and trk.fitted
-    assert trk.c == pytest.approx(peak, rel=0.03)
+    assert trk.c == pytest.approx(pt.BELOW_PEAK * peak, rel=0.03)   # just below the peak: its stable side
 
 
 @pytest.mark.parametrize("peak", [0.06, 0.2, 0.33])
 def test_the_centre_finds_the_peak_of_a_skewed_magic_formula_curve(peak):
     """The fit is in log-slip: on a Magic-Formula curve (steep rise, flat fall) a fit in slip put its maximum, and
-    so the centre, 5-9 % above the peak on the bench; here the centre settles within 2 % of it."""
+    so the centre, 5-9 % above the peak on the bench; here the centre settles within 2 % of BELOW_PEAK x the peak."""
     trk = PeakTracker()
     curve = magic_formula(peak)
     lam = 0.15
@@ -94,7 +94,7 @@ def test_the_centre_finds_the_peak_of_a_skewed_magic_formula_curve(peak):
         lam = trk.pair(lam, curve(lam), 0.6 * peak, k * TS)
         cs.append(trk.c)
     assert trk.fitted
-    assert np.mean(cs[-2000:]) == pytest.approx(peak, rel=0.02)
+    assert np.mean(cs[-2000:]) == pytest.approx(pt.BELOW_PEAK * peak, rel=0.02)
 
 
 @pytest.mark.parametrize("peak, top", [(0.063, 1.08), (0.1, 0.6), (0.3, 0.9)])
@@ -198,7 +198,7 @@ def test_a_surface_change_resets_the_fit_and_the_centre_finds_the_new_peak():
     lam = 0.2
     for k in range(3000):
         lam = trk.pair(lam, parabola(0.2, top=0.9)(lam), 0.2, k * TS)
-    assert trk.c == pytest.approx(0.2, rel=0.03)
+    assert trk.c == pytest.approx(pt.BELOW_PEAK * 0.2, rel=0.03)
     new = parabola(0.1, top=0.4, k=60.0)                        # wet: lower friction, peak at 0.1
     resets = 0
     for k in range(3000, 9000):
@@ -206,7 +206,7 @@ def test_a_surface_change_resets_the_fit_and_the_centre_finds_the_new_peak():
         lam = trk.pair(lam, new(lam), 0.1, k * TS)
         resets += trk.after_reset and not was
     assert resets >= 1
-    assert trk.c == pytest.approx(0.1, rel=0.05)
+    assert trk.c == pytest.approx(pt.BELOW_PEAK * 0.1, rel=0.05)
 
 
 def test_a_persistent_small_offset_is_a_surface_change_too():
@@ -217,7 +217,7 @@ def test_a_persistent_small_offset_is_a_surface_change_too():
     old = tyre_like(0.1, top=0.8)
     for k in range(3000):
         lam = trk.pair(lam, old(lam), 0.1, k * TS)
-    assert trk.c == pytest.approx(0.1, rel=0.03) and not trk.after_reset
+    assert trk.c == pytest.approx(pt.BELOW_PEAK * 0.1, rel=0.03) and not trk.after_reset
     new = lambda x: 1.06 * old(x)                                  # noqa: E731
     for k in range(3000, 3200):
         lam = trk.pair(lam, new(lam), 0.1, k * TS)

@@ -15,7 +15,9 @@
  *     exponential forgetting (tracking_tau) and a small ridge on the cubic term. Tyre curves are close to
  *     symmetric about their peak in log-slip and skewed in slip, where a fit's maximum drifts towards the flat
  *     side of the peak (on the bench the centre sat 5-9 % above lambda*; in log-slip 0-3 %);
- *   - the centre moves (at most TRACK_RATE per second) to the fitted maximum, clipped to the slips the data
+ *   - the centre moves (at most TRACK_RATE per second) to TRACK_BELOW_PEAK x the fitted maximum (1.5 % below the
+ *     peak costs < 0.01 % of friction on a Magic-Formula or Burckhardt curve and keeps a plain PI loop, which
+ *     swings either side of its set-point, off the falling side more often), clipped to the slips the data
  *     cover (mean +- TRACK_SPREAD_K sd, + TRACK_MARGIN); without a maximum, towards the rising side; until a
  *     first maximum is found, to max(network, floor) (the onset: a set-point below the peak builds the torque
  *     slowly), the floor onset_slip but at most TRACK_ONSET_STIFFNESS / k0, k0 the steepest mu / lambda of the
@@ -50,6 +52,7 @@
 #define TRACK_SPREAD_K 1.5      /* the fitted maximum is clipped to mean +- K sd of the fitted log-slips ... */
 #define TRACK_MARGIN 0.02       /* ... widened by this slip (relative to the centre) */
 #define TRACK_RATE 2.0          /* 1/s: the most the centre moves per second */
+#define TRACK_BELOW_PEAK 0.985  /* the centre sits this far below the fitted maximum: the stable side of a flat top */
 #define TRACK_RESET_TOL 0.1     /* relative friction error of the fit that counts as a surface change ... */
 #define TRACK_RESET_N 3         /* ... in this many consecutive points (1 + the size of trk_pend_l) */
 #define TRACK_YOUNG_TOL 0.2     /* before the fit is usable: a point this far (relative) in friction from the last one ... */
@@ -277,7 +280,7 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
                 if (have_max) {
                     if (best < lo) best = lo;
                     if (best > hi) best = hi;
-                    target = exp(logref + best);
+                    target = TRACK_BELOW_PEAK * exp(logref + best);
                     s->trk_fitted = true;
                     s->trk_after_reset = false;
                     s->trk_down_only = false;
