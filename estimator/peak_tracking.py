@@ -112,6 +112,11 @@ class PeakTracker:
         self.head = 0
         self.have_coef = False
 
+    def _restart(self) -> None:
+        """A surface change or runaway: the fit starts anew, the centre follows the network until a maximum is refitted."""
+        self._clear_fit()
+        self.after_reset = True
+
     def interrupt(self) -> None:
         """After an output that was not valid: forget the previous pair's slip and the block being summed."""
         self.have_c = False
@@ -147,9 +152,8 @@ class PeakTracker:
         self.fitted = True          # the onset is over: onset_slip was too high for this surface
         self.c = self.slip_opt_min if self.c * BACKOFF < self.slip_opt_min else self.c * BACKOFF
         self.c_hi = self.c      # a backoff is the runaway's answer: the next one is judged from here
-        self._clear_fit()
+        self._restart()
         self.bad = 0
-        self.after_reset = True
         self.down_only = True
 
     def lock(self) -> None:
@@ -193,8 +197,7 @@ class PeakTracker:
             r = (m - pred) / scale
             self.bias += BIAS_GAIN * ((RESET_TOL if r > RESET_TOL else -RESET_TOL if r < -RESET_TOL else r) - self.bias)
             if abs(self.bias) > BIAS_TOL:
-                self._clear_fit()
-                self.after_reset = True
+                self._restart()
                 self.bad = 0
             elif abs(m - pred) > RESET_TOL * scale:
                 if self.bad + 1 < RESET_N and self.have_c:
@@ -202,8 +205,7 @@ class PeakTracker:
                     self.pend_m[self.bad] = m
                     self.bad += 1
                     return
-                self._clear_fit()
-                self.after_reset = True
+                self._restart()
             for i in range(self.bad):
                 self._push(self.pend_l[i], self.pend_m[i])
             self.bad = 0
@@ -212,8 +214,7 @@ class PeakTracker:
             pm = self.pt_m[prev]
             if (abs(math.log(l) - self.pt_logl[prev]) < YOUNG_SLIP
                     and abs(m - pm) > YOUNG_TOL * (abs(pm) if abs(pm) > 0.1 else 0.1)):
-                self._clear_fit()
-                self.after_reset = True
+                self._restart()
         if l >= MIN_SLIP:
             self._push(l, m)
         if not self.fitted and MIN_SLIP <= l <= K0_MAXSLIP and m / l > self.k0:

@@ -90,6 +90,12 @@ static void tracker_interrupt(ModelState *s) {
     s->trk_acc_l = s->trk_acc_m = 0.0;
 }
 
+/* A surface change or runaway: the fit starts anew, and the centre follows the network until a maximum is refitted. */
+static void tracker_restart(ModelState *s) {
+    tracker_clear_fit(s);
+    s->trk_after_reset = true;
+}
+
 static void tracker_reset(ModelState *s) {
     int i;
     tracker_clear_fit(s);
@@ -115,9 +121,8 @@ static void tracker_runaway(const Variables *v, ModelState *s) {
     s->trk_fitted = true; /* the onset is over: onset_slip was too high for this surface */
     s->trk_c = s->trk_c * TRACK_BACKOFF < v->slip_opt_min ? v->slip_opt_min : s->trk_c * TRACK_BACKOFF;
     s->trk_c_hi = s->trk_c; /* a backoff is the runaway's answer: the next one is judged from here */
-    tracker_clear_fit(s);
+    tracker_restart(s);
     s->trk_bad = 0;
-    s->trk_after_reset = true;
     s->trk_down_only = true;
 }
 
@@ -191,8 +196,7 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
         const double r = (m - pred) / scale;
         s->trk_bias += TRACK_BIAS_GAIN * ((r > TRACK_RESET_TOL ? TRACK_RESET_TOL : r < -TRACK_RESET_TOL ? -TRACK_RESET_TOL : r) - s->trk_bias);
         if (fabs(s->trk_bias) > TRACK_BIAS_TOL) { /* a new surface with about the old one's friction here */
-            tracker_clear_fit(s);
-            s->trk_after_reset = true;
+            tracker_restart(s);
             s->trk_bad = 0;
         } else if (fabs(m - pred) > TRACK_RESET_TOL * scale) {
             if (s->trk_bad + 1 < TRACK_RESET_N && s->trk_have_c) { /* held back, and the centre with it */
@@ -201,8 +205,7 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
                 s->trk_bad++;
                 return;
             }
-            tracker_clear_fit(s); /* the new surface: its first points start the new fit */
-            s->trk_after_reset = true;
+            tracker_restart(s); /* the new surface: its first points start the new fit */
         }
         for (i = 0; i < s->trk_bad; i++) tracker_push(s, s->trk_pend_l[i], s->trk_pend_m[i]);
         s->trk_bad = 0;
@@ -211,8 +214,7 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
         const int prev = (s->trk_head - 1 + TRACK_POINTS) % TRACK_POINTS;
         const double pm = s->trk_pt_m[prev];
         if (fabs(log(l) - s->trk_pt_logl[prev]) < TRACK_YOUNG_SLIP && fabs(m - pm) > TRACK_YOUNG_TOL * (fabs(pm) > 0.1 ? fabs(pm) : 0.1)) {
-            tracker_clear_fit(s);
-            s->trk_after_reset = true;
+            tracker_restart(s);
         }
     }
     if (l >= TRACK_MIN_SLIP) tracker_push(s, l, m);
