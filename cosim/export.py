@@ -437,7 +437,9 @@ slowly), but at most 3 / k0 with k0 the initial stiffness of the curve (the stee
 slip 0.03: a stiff tyre peaks early, and a set-point far above its peak winds the slip controller up); after a surface change (the friction leaves the fit, by a jump or a persistent small offset) the fit
 restarts and c follows the network until a new maximum is fitted; when the slip runs away beyond twice c, or the
 wheel locks, c drops at once to 0.8 c (the set-point was past the peak, where a slip loop rings) and then only
-follows the network down until a new maximum is fitted. Keep <code>probe_frequency</code> well below the frequency
+follows the network down until a new maximum is fitted. Below <code>min_speed</code> the output holds the
+lower of c and its mean over the last 0.5 s, without the probe (a slip loop rings as the speed falls, and the fit
+drifts up the flat side of the peak just before the hold). Keep <code>probe_frequency</code> well below the frequency
 at which the slip loop rings (aircraft wheel loops: 4&ndash;7 Hz). On the foreign aircraft-plant bench of the
 project (<code>benchmarks/foreign_plant.py</code>, 24 wheels) it brings the stopping distance from +4.2 % behind
 the same loop with the true optimal slip to &minus;0.02 % on average (worst +0.86 %); on curves like the

@@ -25,7 +25,10 @@ reads the peak off it (docs/contracts.md "Peak tracking"):
   by :data:`BACKOFF` at once, gives up the onset floor, and until a maximum is refitted the centre only follows the
   network down (``min(network, c)``), :data:`DOWN_FAST` x as fast as it moves otherwise. The recent centre is the
   largest since the last backoff, forgotten by :data:`RUNAWAY_MEMORY` per point (a loop lags a centre that has
-  just come down after a surface change, and that lag is no runaway).
+  just come down after a surface change, and that lag is no runaway);
+* below ``min_speed`` (no sample) the output holds :meth:`PeakTracker.held`, the lower of the centre and its
+  mean over :data:`HOLD_TAU`, unprobed: as the speed falls the loop rings, and a centre fitted to a ringing loop
+  drifts up the flat side of the peak just before the hold.
 
 Every operation is in the C code's order, so the two agree to the last bit given the same inputs.
 """
@@ -55,6 +58,7 @@ RUNAWAY = 2.0         # a point beyond this x the centre: the wheel runs away pa
 BACKOFF = 0.8         # ... so the centre drops by this factor, once per runaway
 RUNAWAY_MEMORY = 0.95  # per point: the centre a runaway is judged against forgets its recent maximum by this
 DOWN_FAST = 4.0       # after a runaway, until a maximum is refitted, the centre comes down this x faster
+HOLD_TAU = 0.5        # s: below min_speed the output holds min(centre, the centre low-passed over this)
 ONSET_STIFFNESS = 3.0  # the onset floor is at most this / k0, k0 the steepest mu / lambda of the onset's blocks ...
 K0_MAXSLIP = 0.03     # ... at slips up to this (the curve's initial stiffness: a stiff curve peaks early)
 
@@ -143,6 +147,7 @@ class PeakTracker:
         self.down_only = False
         self.k0 = 0.0
         self.c_hi = 0.0
+        self.c_slow = 0.0
 
     def runaway(self) -> None:
         """The wheel runs away past the peak (or locks): back the centre off once per episode, restart the fit."""
@@ -298,6 +303,12 @@ class PeakTracker:
             d = step if d > step else d
             d = -down if d < -down else d
             self.c += d
+        self.c_slow = (self.c_slow + (1.0 - math.exp(-self.sample_period * BLOCK / HOLD_TAU)) * (self.c - self.c_slow)
+                       if self.c_slow > 0.0 else self.c)
+
+    def held(self) -> float:
+        """The output below ``min_speed`` (only while :attr:`have_c`): the lower of the centre and its recent mean."""
+        return self.c if self.c < self.c_slow else self.c_slow
 
     def pair(self, lam: float, mu: float, hat: float, t: float) -> float:
         """A valid pair (lam, mu) of the sample at time ``t`` with the network's estimate ``hat``: the output."""

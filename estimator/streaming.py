@@ -301,6 +301,8 @@ class MLPEstimator(StreamingEstimator):
         super()._handle(s)
         if s.kind == "invalid":
             self.tracker.interrupt()
+        elif s.kind == "slow" and self.peak_tracking and self.tracker.have_c:
+            self.slip_opt_hat = self.tracker.held()   # as the FMU: the centre, not a probe's peak
 
     def _pair(self, lam: float, mu: float, t: float, mu_torque: float) -> None:
         self._network_pair(lam, mu, t, mu_torque)

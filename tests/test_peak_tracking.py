@@ -193,6 +193,25 @@ def test_a_runaway_is_judged_against_the_recent_centre_and_from_the_backoff_on()
     assert other.runaway_flag and other.c == pytest.approx(pt.BACKOFF * c_back, rel=1e-12)
 
 
+def test_below_min_speed_the_output_holds_the_lower_of_the_centre_and_its_recent_mean():
+    """A centre that has just climbed (a ringing loop at low speed drifts the fit up the flat side) is not what is
+    held: the hold is min(centre, its mean over HOLD_TAU); a centre that came down is held as it is."""
+    lam = 0.1 + 0.005 * np.sin(2 * np.pi * 3.0 * np.arange(3000) * TS)
+    ripple = 0.1 + 0.005 * np.sin(2 * np.pi * 3.0 * np.arange(5 * pt.BLOCK) * TS)
+    up = PeakTracker()
+    feed(up, parabola(0.1, k=20.0), lam)
+    settled = up.c
+    assert up.c_slow == pytest.approx(settled, rel=0.01)
+    feed(up, parabola(0.16, top=1.0, k=20.0), ripple, t0=3.0, hat=0.15)   # a change: the centre follows the network up
+    assert up.c > 1.3 * settled                  # it climbed in a few blocks ...
+    assert settled < up.c_slow < 1.05 * settled  # ... its mean barely
+    assert up.held() == up.c_slow
+    down = PeakTracker()
+    feed(down, parabola(0.1, k=20.0), lam)
+    feed(down, parabola(0.06, top=0.6, k=20.0), ripple, t0=3.0, hat=0.05)
+    assert down.c < 0.7 * settled and down.held() == down.c
+
+
 def test_a_surface_change_resets_the_fit_and_the_centre_finds_the_new_peak():
     trk = PeakTracker()
     lam = 0.2
@@ -456,13 +475,15 @@ def _recorded_bench_run(seed: int, wheel: int, seconds: float, coupling: str):
 @pytest.mark.parametrize("seed, wheel, seconds, coupling, without", [
     (16, 7, 1.5, "gauss-seidel", ("YOUNG_TOL", math.inf)),      # a 1.5 m patch, then a grippier surface
     (14, 19, 3.5, "jacobi", ("RUNAWAY_MEMORY", 0.0)),           # a loop lagging a centre that came down
-], ids=["young-restart", "recent-centre"])
+    (14, 8, 40.0, "gauss-seidel", ("HOLD_TAU", 1e-9)),          # the whole stop: the hold below min_speed
+], ids=["young-restart", "recent-centre", "low-speed-hold"])
 def test_a_replayed_foreign_plant_run_tracks_as_the_python_reference(version, seed, wheel, seconds, coupling, without,
                                                                      tmp_path, monkeypatch):
     """The inputs of a bench run replayed through the FMU and through its Python reference give the same output. Each
     run takes a path of the tracker that the sweep above does not (seed 16's wheel 7: the young-fit restart; seed
     14's wheel 19 under Jacobi: a slip at twice a centre that has just come down, no runaway), and without that
-    path the same inputs give another output."""
+    path the same inputs give another output. Seed 14's wheel 8 runs to the stop: the loop rings below about 6 m/s, its
+    centre climbs, and below min_speed the output holds the lower of the centre and its recent mean."""
     from test_slip_estimator_fmu import FmuDriver, unzip
 
     from optislip.cosim.export import ensure_estimator_fmu
