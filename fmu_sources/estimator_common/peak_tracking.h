@@ -34,7 +34,9 @@
  *     a maximum is refitted the centre only follows the network down (min(network, c)), TRACK_DOWN_FAST x as
  *     fast as it moves otherwise: following it up there restarts the limit cycle. The recent centre is the
  *     largest centre since the last backoff, forgotten by TRACK_RUNAWAY_MEMORY per point: a loop lags a centre
- *     that has just come down after a surface change, and that lag is no runaway.
+ *     that has just come down after a surface change, and that lag is no runaway;
+ *   - below min_speed (no sample; the model's hold) the output is min(c, c low-passed over TRACK_HOLD_TAU), unprobed:
+ *     as the speed falls the loop rings, and a centre fitted to a ringing loop drifts up the flat side of the peak.
  *
  * The model includes this after estimator_sampling.h; its ModelState needs the trk_* fields of tracker_reset, its
  * Variables peak_tracking, probe_amplitude, probe_frequency, tracking_tau, onset_slip, sample_period,
