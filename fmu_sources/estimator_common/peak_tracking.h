@@ -69,7 +69,7 @@
 #define TRACK_K0_MAXSLIP 0.03  /* ... among its blocks at slips up to this (the initial stiffness of the curve) */
 #define TRACK_BACKOFF 0.8       /* ... so the centre drops by this factor (once per runaway), the fit restarts */
 #define TRACK_RUNAWAY_MEMORY 0.95 /* per point: the centre a runaway is judged against forgets its recent maximum by this */
-#define TRACK_HOLD_TAU 0.5    /* s: below min_speed the output holds min(centre, the centre low-passed over this) */
+#define TRACK_HOLD_TAU 0.5      /* s: below min_speed the output holds min(centre, the centre low-passed over this) */
 #define TRACK_DOWN_FAST 4.0     /* after a runaway, until a maximum is refitted, the centre comes down this x faster */
 
 /* model.toml sizes the point buffers: they must hold TRACK_POINTS, the held-back points TRACK_RESET_N - 1 */
@@ -311,6 +311,11 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
         s->trk_c += d;
     }
     s->trk_c_slow = s->trk_c_slow > 0.0 ? s->trk_c_slow + (1.0 - exp(-v->sample_period * TRACK_BLOCK / TRACK_HOLD_TAU)) * (s->trk_c - s->trk_c_slow) : s->trk_c;
+}
+
+/* The output below min_speed (only while trk_have_c): the lower of the centre and its recent mean, unprobed. */
+static double tracker_held(const ModelState *s) {
+    return s->trk_c < s->trk_c_slow ? s->trk_c : s->trk_c_slow;
 }
 
 /* A valid pair (lam, mu) at sample time t with the network's estimate hat: the tracked output. */

@@ -137,8 +137,8 @@ static ModelStatus take_sample(ModelInstance *inst, double t) {
     case SAMPLE_INVALID:
         tracker_interrupt(s);
         return MODEL_WARNING;
-    case SAMPLE_HELD: /* tracking: the lower of the centre and its recent mean, unprobed (peak_tracking.h) */
-        if (v->peak_tracking && s->trk_have_c) v->slip_opt_hat = s->trk_c < s->trk_c_slow ? s->trk_c : s->trk_c_slow;
+    case SAMPLE_HELD: /* tracking: the centre's hold, unprobed (peak_tracking.h) */
+        if (v->peak_tracking && s->trk_have_c) v->slip_opt_hat = tracker_held(s);
         return MODEL_OK;
     case SAMPLE_FIRST: /* slip_opt_hat and valid held: they change with the next pair */
         return MODEL_OK;
