@@ -433,7 +433,7 @@ output is a centre c times (1 + <code>probe_amplitude</code> sin(2&pi; <code>pro
 slip sweeps a few per cent either side of c; the pairs are fitted locally by a cubic in the logarithm of the slip
 (forgetting time constant <code>tracking_tau</code>), and c moves (at most 2 per second) to the fitted maximum.
 Until a first maximum is found c is at least <code>onset_slip</code> (a low set-point builds the brake torque
-slowly), but at most 3 / k0 with k0 the initial stiffness of the curve (the steepest friction / slip seen below
+slowly), but neither that floor nor the network's estimate lies above 3 / k0, with k0 the initial stiffness of the curve (the steepest friction / slip seen below
 slip 0.03: a stiff tyre peaks early, and a set-point far above its peak winds the slip controller up); after a surface change (the friction leaves the fit, by a jump or a persistent small offset) the fit
 restarts and c follows the network until a new maximum is fitted; when the slip runs away beyond twice c, or the
 wheel locks, c drops at once to 0.8 c (the set-point was past the peak, where a slip loop rings) and then only

@@ -14,8 +14,9 @@ reads the peak off it (docs/contracts.md "Peak tracking"):
   costs < 0.01 % of friction and keeps a swinging PI loop off the falling side more often), clipped to the slips the
   data cover;
   without a maximum towards the rising side; before a first maximum to ``max(network, floor)``, the floor
-  ``onset_slip`` but at most :data:`ONSET_STIFFNESS` / k0, with k0 the steepest mu / lambda of the onset's blocks
-  up to :data:`K0_MAXSLIP` (a stiff curve peaks early, and a floor far above its peak winds the controller up);
+  ``onset_slip``, and neither above :data:`ONSET_STIFFNESS` / k0, with k0 the steepest mu / lambda of the onset's
+  blocks up to :data:`K0_MAXSLIP` (a stiff curve peaks early, and a set-point far above its peak, the floor's or
+  the network's partial-window guess, winds the controller up);
 * a surface change (:data:`RESET_N` points off the fit by :data:`RESET_TOL`, or a persistent offset of
   :data:`BIAS_TOL`) restarts the fit, with the first off points held back, and the centre follows the network
   until the refit finds a maximum; while the new fit is too young to test a point against, a point
@@ -229,6 +230,8 @@ class PeakTracker:
             if self.k0 > 0.0 and ONSET_STIFFNESS / self.k0 < floor:
                 floor = ONSET_STIFFNESS / self.k0
             target = hat if hat > floor else floor
+            if self.k0 > 0.0 and target > ONSET_STIFFNESS / self.k0:   # the network too: the curve peaks below
+                target = ONSET_STIFFNESS / self.k0
         elif self.after_reset and self.have_c and self.down_only:
             target = hat if hat < self.c else self.c
         else:

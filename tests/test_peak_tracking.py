@@ -118,6 +118,25 @@ def test_the_onset_floor_is_bounded_by_the_initial_stiffness_of_the_curve(peak, 
         assert trk.c == trk.onset_slip
 
 
+@pytest.mark.parametrize("peak, top, hat", [(0.063, 1.08, 0.3), (0.3, 0.9, 0.25)])
+def test_before_a_first_maximum_the_network_is_bounded_by_the_initial_stiffness_too(peak, top, hat):
+    """The network's partial-window guess in the onset can lie far above a stiff curve's peak (on the bench 0.22 at
+    lambda* 0.106, whose slip then overshot to 0.68 and cycled for 0.5 s, +1.0 %): before a first maximum the centre
+    is at most ONSET_STIFFNESS / k0 whatever the network says; on a soft curve that bound lies above the network's
+    guess, which is kept."""
+    trk = PeakTracker()
+    curve = magic_formula(peak, top)
+    lams = np.linspace(0.005, 0.02, 4 * pt.BLOCK)
+    feed(trk, curve, lams, hat=hat)
+    assert not trk.fitted
+    bound = pt.ONSET_STIFFNESS / trk.k0
+    assert trk.c == pytest.approx(min(hat, bound), abs=1e-12)
+    if peak < 0.07:
+        assert trk.c < 2.0 * peak < hat
+    else:
+        assert trk.c == hat < bound
+
+
 def test_a_runaway_backs_the_centre_off_once_and_restarts_the_fit():
     trk = PeakTracker()
     curve = parabola(0.2, k=2.0)                 # friction stays plausible far past the peak
@@ -476,14 +495,16 @@ def _recorded_bench_run(seed: int, wheel: int, seconds: float, coupling: str):
     (16, 7, 1.5, "gauss-seidel", ("YOUNG_TOL", math.inf)),      # a 1.5 m patch, then a grippier surface
     (14, 19, 3.5, "jacobi", ("RUNAWAY_MEMORY", 0.0)),           # a loop lagging a centre that came down
     (14, 8, 40.0, "gauss-seidel", ("HOLD_TAU", 1e-9)),          # the whole stop: the hold below min_speed
-], ids=["young-restart", "recent-centre", "low-speed-hold"])
+    (16, 9, 1.0, "gauss-seidel", ("ONSET_STIFFNESS", 1e9)),     # a stiff curve: the network above 3/k0 in the onset
+], ids=["young-restart", "recent-centre", "low-speed-hold", "onset-bound"])
 def test_a_replayed_foreign_plant_run_tracks_as_the_python_reference(version, seed, wheel, seconds, coupling, without,
                                                                      tmp_path, monkeypatch):
     """The inputs of a bench run replayed through the FMU and through its Python reference give the same output. Each
     run takes a path of the tracker that the sweep above does not (seed 16's wheel 7: the young-fit restart; seed
     14's wheel 19 under Jacobi: a slip at twice a centre that has just come down, no runaway), and without that
     path the same inputs give another output. Seed 14's wheel 8 runs to the stop: the loop rings below about 6 m/s, its
-    centre climbs, and below min_speed the output holds the lower of the centre and its recent mean."""
+    centre climbs, and below min_speed the output holds the lower of the centre and its recent mean. Seed 16's wheel 9
+    (lambda* 0.106, k0 19): in the onset the network says 0.18-0.22, above 3 / k0 = 0.157, which bounds it."""
     from test_slip_estimator_fmu import FmuDriver, unzip
 
     from optislip.cosim.export import ensure_estimator_fmu

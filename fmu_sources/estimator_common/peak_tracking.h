@@ -20,9 +20,9 @@
  *     swings either side of its set-point, off the falling side more often), clipped to the slips the data
  *     cover (mean +- TRACK_SPREAD_K sd, + TRACK_MARGIN); without a maximum, towards the rising side; until a
  *     first maximum is found, to max(network, floor) (the onset: a set-point below the peak builds the torque
- *     slowly), the floor onset_slip but at most TRACK_ONSET_STIFFNESS / k0, k0 the steepest mu / lambda of the
- *     onset's blocks up to TRACK_K0_MAXSLIP: a stiff curve peaks early, and a floor far above its peak winds the
- *     integrator's controller up until the wheel runs away;
+ *     slowly), the floor onset_slip, and neither above TRACK_ONSET_STIFFNESS / k0, k0 the steepest mu / lambda of
+ *     the onset's blocks up to TRACK_K0_MAXSLIP: a stiff curve peaks early, and a set-point far above its peak (the
+ *     floor, or the network's partial-window guess) winds the integrator's controller up until the wheel runs away;
  *   - a surface change (TRACK_RESET_N points in a row off the fit by TRACK_RESET_TOL, or a persistent offset of
  *     TRACK_BIAS_TOL) restarts the fit and the centre follows the network until the refit finds a maximum; the
  *     first off points are held back meanwhile, since one point of a new surface fitted into the old surface's
@@ -227,6 +227,7 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
         double onset_floor = v->onset_slip;
         if (s->trk_k0 > 0.0 && TRACK_ONSET_STIFFNESS / s->trk_k0 < onset_floor) onset_floor = TRACK_ONSET_STIFFNESS / s->trk_k0;
         target = hat > onset_floor ? hat : onset_floor;
+        if (s->trk_k0 > 0.0 && target > TRACK_ONSET_STIFFNESS / s->trk_k0) target = TRACK_ONSET_STIFFNESS / s->trk_k0;
     } else if (s->trk_after_reset && s->trk_have_c && s->trk_down_only) target = hat < s->trk_c ? hat : s->trk_c;
     else target = hat;
     ref = s->trk_have_c ? s->trk_c : target;
