@@ -225,12 +225,9 @@ class PeakTracker:
             self._push(l, m)
         if not self.fitted and MIN_SLIP <= l <= K0_MAXSLIP and m / l > self.k0:
             self.k0 = m / l
-        if not self.fitted:   # a stiff curve peaks early: a floor above its peak winds the controller up
-            floor = self.onset_slip
-            if self.k0 > 0.0 and ONSET_STIFFNESS / self.k0 < floor:
-                floor = ONSET_STIFFNESS / self.k0
-            target = hat if hat > floor else floor
-            if self.k0 > 0.0 and target > ONSET_STIFFNESS / self.k0:   # the network too: the curve peaks below
+        if not self.fitted:   # a stiff curve peaks early: a set-point above its peak winds the controller up
+            target = hat if hat > self.onset_slip else self.onset_slip
+            if self.k0 > 0.0 and target > ONSET_STIFFNESS / self.k0:
                 target = ONSET_STIFFNESS / self.k0
         elif self.after_reset and self.have_c and self.down_only:
             target = hat if hat < self.c else self.c

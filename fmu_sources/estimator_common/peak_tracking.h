@@ -223,10 +223,8 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
     }
     if (l >= TRACK_MIN_SLIP) tracker_push(s, l, m);
     if (!s->trk_fitted && l >= TRACK_MIN_SLIP && l <= TRACK_K0_MAXSLIP && m / l > s->trk_k0) s->trk_k0 = m / l;
-    if (!s->trk_fitted) { /* a stiff curve peaks early: a floor above its peak winds the controller up */
-        double onset_floor = v->onset_slip;
-        if (s->trk_k0 > 0.0 && TRACK_ONSET_STIFFNESS / s->trk_k0 < onset_floor) onset_floor = TRACK_ONSET_STIFFNESS / s->trk_k0;
-        target = hat > onset_floor ? hat : onset_floor;
+    if (!s->trk_fitted) { /* a stiff curve peaks early: a set-point above its peak winds the controller up */
+        target = hat > v->onset_slip ? hat : v->onset_slip;
         if (s->trk_k0 > 0.0 && target > TRACK_ONSET_STIFFNESS / s->trk_k0) target = TRACK_ONSET_STIFFNESS / s->trk_k0;
     } else if (s->trk_after_reset && s->trk_have_c && s->trk_down_only) target = hat < s->trk_c ? hat : s->trk_c;
     else target = hat;
