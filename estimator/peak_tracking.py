@@ -60,7 +60,7 @@ BACKOFF = 0.8         # ... so the centre drops by this factor, once per runaway
 RUNAWAY_MEMORY = 0.95  # per point: the centre a runaway is judged against forgets its recent maximum by this
 DOWN_FAST = 4.0       # after a runaway, until a maximum is refitted, the centre comes down this x faster
 HOLD_TAU = 0.5        # s: below min_speed the output holds min(centre, the centre low-passed over this)
-ONSET_STIFFNESS = 3.0  # the onset floor is at most this / k0, k0 the steepest mu / lambda of the onset's blocks ...
+ONSET_STIFFNESS = 3.0  # before a first maximum the centre is at most this / k0, k0 the steepest mu / lambda of the onset's blocks ...
 K0_MAXSLIP = 0.03     # ... at slips up to this (the curve's initial stiffness: a stiff curve peaks early)
 
 def _solve4(A: list[list[float]], y: list[float]) -> list[float] | None:

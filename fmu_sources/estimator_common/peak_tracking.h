@@ -65,7 +65,7 @@
 #define TRACK_MIN_CENTRE 0.01   /* the fit's reference slip is at least this large */
 #define TRACK_MU_LIMIT 1.3      /* a pair beyond this |mu| (a glitch; no tyre) or outside -0.05 < lambda < 1 is not fitted */
 #define TRACK_RUNAWAY 2.0       /* a point at more than this x the centre: the wheel runs away past the peak ... */
-#define TRACK_ONSET_STIFFNESS 3.0 /* the onset floor is at most this / k0, k0 the steepest mu / lambda of the onset ... */
+#define TRACK_ONSET_STIFFNESS 3.0 /* before a first maximum the centre is at most this / k0, k0 the steepest mu / lambda of the onset ... */
 #define TRACK_K0_MAXSLIP 0.03  /* ... among its blocks at slips up to this (the initial stiffness of the curve) */
 #define TRACK_BACKOFF 0.8       /* ... so the centre drops by this factor (once per runaway), the fit restarts */
 #define TRACK_RUNAWAY_MEMORY 0.95 /* per point: the centre a runaway is judged against forgets its recent maximum by this */
