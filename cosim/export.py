@@ -431,10 +431,13 @@ tracks the estimate holds the slip still, and a window of pairs at one slip cann
 unfamiliar curve lies: the network alone then settles at 0.6&ndash;0.9 of the optimal slip. With tracking, the
 output is a centre c times (1 + <code>probe_amplitude</code> sin(2&pi; <code>probe_frequency</code> t)), so the
 slip sweeps a few per cent either side of c; the pairs are fitted locally by a cubic in the logarithm of the slip
-(forgetting time constant <code>tracking_tau</code>), and c moves (at most 2 per second) to the fitted maximum.
+(forgetting time constant <code>tracking_tau</code>; while a maximum is tracked, a prior holds the fit's
+curvature near that of a tyre's peak, since the probe alone shows it below the friction's noise), and c moves
+(at most 2 per second) to the fitted maximum.
 Until a first maximum is found c is at least <code>onset_slip</code> (a low set-point builds the brake torque
 slowly), but neither that floor nor the network's estimate lies above 3 / k0, with k0 the initial stiffness of the curve (the steepest friction / slip seen below
-slip 0.03: a stiff tyre peaks early, and a set-point far above its peak winds the slip controller up); after a surface change (the friction leaves the fit, by a jump or a persistent small offset) the fit
+slip 0.03: a stiff tyre peaks early, and a set-point far above its peak winds the slip controller up), and a
+maximum fitted above the slips seen so far (an extrapolation of the rising side) does not end that onset; after a surface change (the friction leaves the fit, by a jump or a persistent small offset) the fit
 restarts and c follows the network until a new maximum is fitted; when the slip runs away beyond twice c, or the
 wheel locks, c drops at once to 0.8 c (the set-point was past the peak, where a slip loop rings) and then only
 follows the network down until a new maximum is fitted. Below <code>min_speed</code> the output holds the
@@ -442,7 +445,8 @@ lower of c and its mean over the last 0.5 s, without the probe (a slip loop ring
 drifts up the flat side of the peak just before the hold). Keep <code>probe_frequency</code> well below the frequency
 at which the slip loop rings (aircraft wheel loops: 4&ndash;7 Hz). On the foreign aircraft-plant bench of the
 project (<code>benchmarks/foreign_plant.py</code>, 24 wheels) it brings the stopping distance from +4.2 % behind
-the same loop with the true optimal slip to &minus;0.02 % on average (worst +0.86 %); on curves like the
+the same loop with the true optimal slip to &minus;0.17 % on average under Gauss-Seidel coupling
+(worst wheel +0.48 %; +0.59 % under Jacobi); on curves like the
 training ones it costs a little (probing), so it is off by default. The probing sinusoid is part of <code>slip_opt_hat</code> by design. Tracking needs
 <code>normal_force</code> connected: while it is 0 (not connected) the network's estimate is output untracked and
 one warning is logged, because a load that varies during the rollout, read as <code>mass</code> &middot;

@@ -8,15 +8,19 @@ reads the peak off it (docs/contracts.md "Peak tracking"):
 * a local fit: pairs are averaged over blocks of :data:`BLOCK` (slip at the middle of each pair's interval, which
   cancels the correlation between the slip's and the friction's wheel-speed noise); the latest :data:`POINTS`
   blocks are fitted by a cubic in the log-slip ``u = ln(lambda / c)`` with exponential forgetting
-  (``tracking_tau``) and a ridge on the cubic term (tyre curves are close to symmetric about their peak in
-  log-slip, skewed in slip);
+  (``tracking_tau``), a ridge on the cubic term (tyre curves are close to symmetric about their peak in
+  log-slip, skewed in slip) and, while a maximum is tracked and the newest point lies within half
+  :data:`RESET_TOL` of the fit, a prior on the curvature (:data:`CURVATURE`; the probe's own curvature is below
+  the friction's noise);
 * the centre moves (at most :data:`RATE` per second) to :data:`BELOW_PEAK` x the fitted maximum (1.5 % below the peak
   costs < 0.01 % of friction and keeps a swinging PI loop off the falling side more often), clipped to the slips the
   data cover;
   without a maximum towards the rising side; before a first maximum to ``max(network, floor)``, the floor
   ``onset_slip``, and neither above :data:`ONSET_STIFFNESS` / k0, with k0 the steepest mu / lambda of the onset's
   blocks up to :data:`K0_MAXSLIP` (a stiff curve peaks early, and a set-point far above its peak, the floor's or
-  the network's partial-window guess, winds the controller up);
+  the network's partial-window guess, winds the controller up); in the onset a maximum above the data (the points
+  of weight >= :data:`DATA_WEIGHT`) is the ramp's extrapolation, no maximum, and only points within them are
+  tested for a surface change;
 * a surface change (:data:`RESET_N` points off the fit by :data:`RESET_TOL`, or a persistent offset of
   :data:`BIAS_TOL`) restarts the fit, with the first off points held back, and the centre follows the network
   until the refit finds a maximum; while the new fit is too young to test a point against, a point
@@ -62,6 +66,9 @@ DOWN_FAST = 4.0       # after a runaway, until a maximum is refitted, the centre
 HOLD_TAU = 0.5        # s: below min_speed the output holds min(centre, the centre low-passed over this)
 ONSET_STIFFNESS = 3.0  # before a first maximum the centre is at most this / k0, k0 the steepest mu / lambda of the onset's blocks ...
 K0_MAXSLIP = 0.03     # ... at slips up to this (the curve's initial stiffness: a stiff curve peaks early)
+DATA_WEIGHT = 0.1     # the fitted points of at least this weight span the data (the onset's tests)
+CURVATURE = 0.2       # a prior on the fit's curvature in log-slip: -this x the mean friction ...
+CURVATURE_WEIGHT = 4e-5  # ... with this weight per unit weight of the points (the probe's u^4: ~5e-6)
 
 def _solve4(A: list[list[float]], y: list[float]) -> list[float] | None:
     """A x = y for 4x4 A (Gaussian elimination, partial pivoting; A and y are overwritten); None if singular."""
@@ -116,6 +123,7 @@ class PeakTracker:
         self.n = 0
         self.head = 0
         self.have_coef = False
+        self.lmin = self.lmax = 0.0
 
     def _restart(self) -> None:
         """A surface change or runaway: the fit starts anew, the centre follows the network until a maximum is refitted."""
@@ -190,6 +198,7 @@ class PeakTracker:
 
     def _block(self, l: float, m: float, hat: float) -> None:
         g = math.exp(-self.sample_period * BLOCK / self.tracking_tau)
+        r_now = 0.0
         # judged against the recent centre: a loop lags a centre that has just come down (after a surface change)
         self.c_hi = self.c if self.c > self.c_hi * RUNAWAY_MEMORY else self.c_hi * RUNAWAY_MEMORY
         if self.have_c and l > RUNAWAY * (self.c_hi if self.c_hi > MIN_CENTRE else MIN_CENTRE):
@@ -197,10 +206,13 @@ class PeakTracker:
             return
         if self.have_c and l < 0.5 * (1.0 + RUNAWAY) * self.c:
             self.runaway_flag = False
-        if self.have_coef and l >= MIN_SLIP:
+        # a surface change: the fit no longer predicts the friction (in the onset only where it saw data: its fit
+        # of the ramp is extrapolated beyond them)
+        if self.have_coef and l >= MIN_SLIP and (self.fitted or self.lmin <= math.log(l) <= self.lmax):
             pred = self._predict(math.log(l) - self.fit_logref)
             scale = abs(pred) if abs(pred) > 0.1 else 0.1
             r = (m - pred) / scale
+            r_now = r
             self.bias += BIAS_GAIN * ((RESET_TOL if r > RESET_TOL else -RESET_TOL if r < -RESET_TOL else r) - self.bias)
             if abs(self.bias) > BIAS_TOL:
                 self._restart()
@@ -241,6 +253,7 @@ class PeakTracker:
             y = [0.0] * 4
             wsum = m1 = m2 = 0.0
             age = 1.0
+            umin, umax = 1e300, -1e300
             for k in range(self.n):     # newest first
                 idx = (self.head - 1 - k + POINTS) % POINTS
                 u = self.pt_logl[idx] - logref
@@ -253,6 +266,9 @@ class PeakTracker:
                 wsum += w
                 m1 += w * u
                 m2 += w * u * u
+                if w >= DATA_WEIGHT:
+                    umin = u if u < umin else umin
+                    umax = u if u > umax else umax
                 age *= g
             if wsum >= MIN_WEIGHT:
                 mean = m1 / wsum
@@ -261,15 +277,25 @@ class PeakTracker:
                 margin = MARGIN / math.exp(logref)
                 lo = mean - SPREAD_K * sd - margin
                 hi = mean + SPREAD_K * sd + margin
+                if not self.fitted and hi > umax + margin:   # the onset: nothing above its data
+                    hi = umax + margin
                 for i in range(4):
                     A[i][i] += 1e-12 * wsum
                 A[3][3] += RIDGE * wsum
+                if self.fitted and not self.after_reset and abs(r_now) < 0.5 * RESET_TOL:
+                    # tracking a maximum, the points span little more than the probe, whose curvature is lost in
+                    # the friction's noise: without a prior the maximum wanders to the edges of the data. Not while
+                    # the newest point is off the fit (a new surface may be starting: the fit must be free to bend)
+                    A[2][2] += CURVATURE_WEIGHT * wsum
+                    y[2] -= CURVATURE_WEIGHT * CURVATURE * y[0]
                 x = _solve4(A, y)
                 if x is not None:
                     c1, c2, c3 = x[1], x[2], x[3]
                     self.coef = list(x)
                     self.fit_logref = logref
                     self.have_coef = True
+                    self.lmin = logref + umin - margin
+                    self.lmax = logref + umax + margin
                     best, have_max = 0.0, False
                     if abs(c3) > 1e-12:
                         disc = 4.0 * c2 * c2 - 12.0 * c3 * c1
@@ -280,6 +306,9 @@ class PeakTracker:
                                     best, have_max = r, True
                     elif c2 < -1e-12:
                         best, have_max = -c1 / (2.0 * c2), True
+                    # in the onset a maximum above the data is the ramp's extrapolation, not the curve's peak
+                    if have_max and not self.fitted and best > hi:
+                        have_max = False
                     if have_max:
                         best = lo if best < lo else best
                         best = hi if best > hi else best

@@ -137,6 +137,70 @@ def test_before_a_first_maximum_the_network_is_bounded_by_the_initial_stiffness_
         assert trk.c == hat < bound
 
 
+def test_in_the_onset_a_maximum_above_the_data_is_no_maximum():
+    """The onset's blocks lie on the rising side of the curve: a cubic through them curves over above them, and its
+    maximum there is an extrapolation (on the bench the centre climbed to 0.38 on a peak at 0.27 and the wheel ran
+    away). The onset lasts until the data show a maximum; then the centre settles below the peak."""
+    mf = magic_formula(0.3, top=0.8)
+    trk = PeakTracker()
+    centres = []
+    for k, lam in enumerate(np.linspace(0.0, 0.28, 120)):   # the slip rises to just below the peak
+        trk.pair(float(lam), mf(lam), 0.25, k * TS)
+        centres.append(trk.c)
+    assert trk.have_coef and not trk.fitted
+    assert max(centres) < 0.3 * pt.BELOW_PEAK
+    assert math.exp(trk.lmax) < 0.3           # the data's span (+ margin) the onset's tests use
+    lam = 0.28
+    for k in range(120, 3000):                  # the loop follows the output across the peak
+        lam = trk.pair(lam, mf(lam), 0.25, k * TS)
+    assert trk.fitted and trk.c == pytest.approx(pt.BELOW_PEAK * 0.3, rel=0.05)
+
+
+def test_in_the_onset_only_points_within_the_data_are_tested_for_a_surface_change():
+    """Beyond the onset's data the ramp's fit is extrapolated: a point there off its prediction is no evidence of a
+    new surface. Within the data the same offset restarts the fit."""
+    mf = magic_formula(0.3, top=0.8)
+
+    def after_the_ramp():
+        trk = PeakTracker()
+        feed(trk, mf, np.linspace(0.0, 0.28, 120), hat=0.25)
+        assert trk.have_coef and not trk.fitted and not trk.after_reset
+        return trk
+
+    beyond = after_the_ramp()
+    lam = math.exp(beyond.lmax) * 1.3
+    feed(beyond, lambda x: 0.7 * beyond._predict(math.log(x) - beyond.fit_logref), [lam] * (pt.RESET_N * pt.BLOCK),
+         t0=0.12, hat=0.25)
+    assert not beyond.after_reset
+    within = after_the_ramp()
+    lam = math.exp(within.lmax) * 0.9
+    feed(within, lambda x: 0.7 * within._predict(math.log(x) - within.fit_logref), [lam] * (pt.RESET_N * pt.BLOCK),
+         t0=0.12, hat=0.25)
+    assert within.after_reset
+
+
+def test_a_prior_on_the_curvature_keeps_a_noisy_fit_from_wandering(monkeypatch):
+    """Tracking a maximum, the points span about the probe, whose curvature (~0.1 % of the friction) is lost in the
+    friction's noise: a free cubic's maximum then wanders to the edges of the data. A prior on the curvature in
+    log-slip holds it: the worst excursion of the centre on a noisy curve is smaller with it, seed by seed."""
+    mf = magic_formula(0.3, top=0.8)
+
+    def worst_excursion(seed: int) -> float:
+        rng = np.random.default_rng(seed)
+        trk = PeakTracker()
+        lam, centres = 0.3, []
+        for k in range(6000):
+            lam = trk.pair(lam, mf(lam) + rng.normal(0.0, 0.03), 0.3, k * TS) + rng.normal(0.0, 0.002)
+            if k >= 2000:
+                centres.append(trk.c)
+        return float(np.abs(np.log(np.array(centres) / (pt.BELOW_PEAK * 0.3))).max())
+
+    with_prior = [worst_excursion(seed) for seed in range(4)]
+    monkeypatch.setattr(pt, "CURVATURE_WEIGHT", 0.0)
+    without = [worst_excursion(seed) for seed in range(4)]
+    assert sum(with_prior) < 0.9 * sum(without), (with_prior, without)
+
+
 def test_a_runaway_backs_the_centre_off_once_and_restarts_the_fit():
     trk = PeakTracker()
     curve = parabola(0.2, k=2.0)                 # friction stays plausible far past the peak
@@ -491,20 +555,22 @@ def _recorded_bench_run(seed: int, wheel: int, seconds: float, coupling: str):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("version", [2, 3])
-@pytest.mark.parametrize("seed, wheel, seconds, coupling, without", [
-    (16, 7, 1.5, "gauss-seidel", ("YOUNG_TOL", math.inf)),      # a 1.5 m patch, then a grippier surface
-    (14, 19, 3.5, "jacobi", ("RUNAWAY_MEMORY", 0.0)),           # a loop lagging a centre that came down
-    (14, 8, 40.0, "gauss-seidel", ("HOLD_TAU", 1e-9)),          # the whole stop: the hold below min_speed
-    (16, 9, 1.0, "gauss-seidel", ("ONSET_STIFFNESS", 1e9)),     # a stiff curve: the network above 3/k0 in the onset
+@pytest.mark.parametrize("seed, wheel, seconds, coupling, without, effect", [
+    (16, 7, 1.5, "gauss-seidel", ("YOUNG_TOL", math.inf), 0.01),    # a 1.5 m patch, then a grippier surface
+    (14, 19, 3.5, "jacobi", ("RUNAWAY_MEMORY", 0.0), 0.01),         # a loop lagging a centre that came down
+    (14, 8, 40.0, "gauss-seidel", ("HOLD_TAU", 1e-9), 0.002),       # the whole stop: the hold below min_speed
+    (16, 9, 1.0, "gauss-seidel", ("ONSET_STIFFNESS", 1e9), 0.01),   # a stiff curve: the network above 3/k0 in the onset
 ], ids=["young-restart", "recent-centre", "low-speed-hold", "onset-bound"])
 def test_a_replayed_foreign_plant_run_tracks_as_the_python_reference(version, seed, wheel, seconds, coupling, without,
-                                                                     tmp_path, monkeypatch):
+                                                                     effect, tmp_path, monkeypatch):
     """The inputs of a bench run replayed through the FMU and through its Python reference give the same output. Each
     run takes a path of the tracker that the sweep above does not (seed 16's wheel 7: the young-fit restart; seed
     14's wheel 19 under Jacobi: a slip at twice a centre that has just come down, no runaway), and without that
     path the same inputs give another output. Seed 14's wheel 8 runs to the stop: the loop rings below about 6 m/s, its
     centre climbs, and below min_speed the output holds the lower of the centre and its recent mean. Seed 16's wheel 9
-    (lambda* 0.106, k0 19): in the onset the network says 0.18-0.22, above 3 / k0 = 0.157, which bounds it."""
+    (lambda* 0.106, k0 19): in the onset the network says 0.18-0.22, above 3 / k0 = 0.157, which bounds it. ``effect``:
+    how far at least the output moves without the path (the hold's is small since the curvature prior keeps the
+    centre from drifting before it: 0.0025; C and Python agree to 1e-5)."""
     from test_slip_estimator_fmu import FmuDriver, unzip
 
     from optislip.cosim.export import ensure_estimator_fmu
@@ -527,4 +593,4 @@ def test_a_replayed_foreign_plant_run_tracks_as_the_python_reference(version, se
     np.testing.assert_array_equal(out["status"], py["status"])
     assert np.abs(out["slip_opt_hat"] - py["slip_opt_hat"]).max() <= 1e-5
     monkeypatch.setattr(pt, *without)
-    assert np.abs(reference()["slip_opt_hat"] - py["slip_opt_hat"]).max() > 0.01
+    assert np.abs(reference()["slip_opt_hat"] - py["slip_opt_hat"]).max() > effect

@@ -12,15 +12,16 @@
  *   - a local fit: pairs are averaged over blocks of TRACK_BLOCK (slip taken at the middle of each pair's
  *     interval, which cancels the correlation of the slip's and the friction's wheel-speed noise); the latest
  *     TRACK_POINTS blocks are fitted with a cubic in the log-slip u = ln(lambda / c) about the centre, with
- *     exponential forgetting (tracking_tau) and a small ridge on the cubic term. Tyre curves are close to
+ *     exponential forgetting (tracking_tau), a small ridge on the cubic term and, while a maximum is tracked, a prior
+ *     on the curvature (TRACK_CURVATURE; the probe's own curvature is below the friction's noise). Tyre curves are close to
  *     symmetric about their peak in log-slip and skewed in slip, where a fit's maximum drifts towards the flat
  *     side of the peak (on the bench the centre sat 5-9 % above lambda*; in log-slip 0-3 %);
  *   - the centre moves (at most TRACK_RATE per second) to TRACK_BELOW_PEAK x the fitted maximum (1.5 % below the
  *     peak costs < 0.01 % of friction on a Magic-Formula or Burckhardt curve and keeps a plain PI loop, which
  *     swings either side of its set-point, off the falling side more often), clipped to the slips the data
  *     cover (mean +- TRACK_SPREAD_K sd, + TRACK_MARGIN); without a maximum, towards the rising side; until a
- *     first maximum is found, to max(network, floor) (the onset: a set-point below the peak builds the torque
- *     slowly), the floor onset_slip, and neither above TRACK_ONSET_STIFFNESS / k0, k0 the steepest mu / lambda of
+ *     first maximum is found (one above the onset's data is the ramp's extrapolation, no maximum), to
+ *     max(network, floor) (the onset: a set-point below the peak builds the torque slowly), the floor onset_slip, and neither above TRACK_ONSET_STIFFNESS / k0, k0 the steepest mu / lambda of
  *     the onset's blocks up to TRACK_K0_MAXSLIP: a stiff curve peaks early, and a set-point far above its peak (the
  *     floor, or the network's partial-window guess) winds the integrator's controller up until the wheel runs away;
  *   - a surface change (TRACK_RESET_N points in a row off the fit by TRACK_RESET_TOL, or a persistent offset of
@@ -71,6 +72,9 @@
 #define TRACK_RUNAWAY_MEMORY 0.95 /* per point: the centre a runaway is judged against forgets its recent maximum by this */
 #define TRACK_HOLD_TAU 0.5      /* s: below min_speed the output holds min(centre, the centre low-passed over this) */
 #define TRACK_DOWN_FAST 4.0     /* after a runaway, until a maximum is refitted, the centre comes down this x faster */
+#define TRACK_DATA_WEIGHT 0.1   /* the fitted points of at least this weight span the data (the onset's tests below) */
+#define TRACK_CURVATURE 0.2     /* a prior on the fit's curvature in log-slip: -this x the mean friction ... */
+#define TRACK_CURVATURE_WEIGHT 4e-5 /* ... with this weight per unit weight of the points (the probe's u^4: ~5e-6) */
 
 /* model.toml sizes the point buffers: they must hold TRACK_POINTS, the held-back points TRACK_RESET_N - 1 */
 typedef char tracker_points_fit_the_state[sizeof(((ModelState *)0)->trk_pt_logl) == TRACK_POINTS * sizeof(double) ? 1 : -1];
@@ -83,6 +87,7 @@ static void tracker_clear_fit(ModelState *s) {
     s->trk_n = 0;
     s->trk_head = 0;
     s->trk_have_coef = false;
+    s->trk_lmin = s->trk_lmax = 0.0;
 }
 
 /* Forget the slip of the previous pair and the block being summed (after an invalid output); the fit stays. */
@@ -185,7 +190,7 @@ static double tracker_clip(const Variables *v, double lam) {
 /* One fitted point (block means l, m) with the network's estimate hat: moves the centre. */
 static void tracker_block(const Variables *v, ModelState *s, double l, double m, double hat) {
     const double g = exp(-v->sample_period * TRACK_BLOCK / v->tracking_tau);
-    double target, ref, logref;
+    double target, ref, logref, r_now = 0.0;
     int i, j, k;
     /* judged against the recent centre: a loop lags a centre that has just come down (after a surface change) */
     s->trk_c_hi = s->trk_c > s->trk_c_hi * TRACK_RUNAWAY_MEMORY ? s->trk_c : s->trk_c_hi * TRACK_RUNAWAY_MEMORY;
@@ -194,10 +199,13 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
         return; /* not fitted: one point far out on the falling side would bend the cubic */
     }
     if (s->trk_have_c && l < 0.5 * (1.0 + TRACK_RUNAWAY) * s->trk_c) s->trk_runaway = false;
-    if (s->trk_have_coef && l >= TRACK_MIN_SLIP) { /* a surface change: the fit no longer predicts the friction */
+    /* a surface change: the fit no longer predicts the friction (in the onset only where it saw data: its
+     * fit of the ramp is extrapolated beyond them) */
+    if (s->trk_have_coef && l >= TRACK_MIN_SLIP && (s->trk_fitted || (log(l) >= s->trk_lmin && log(l) <= s->trk_lmax))) {
         const double pred = tracker_predict(s, log(l) - s->trk_fit_logref);
         const double scale = fabs(pred) > 0.1 ? fabs(pred) : 0.1;
         const double r = (m - pred) / scale;
+        r_now = r;
         s->trk_bias += TRACK_BIAS_GAIN * ((r > TRACK_RESET_TOL ? TRACK_RESET_TOL : r < -TRACK_RESET_TOL ? -TRACK_RESET_TOL : r) - s->trk_bias);
         if (fabs(s->trk_bias) > TRACK_BIAS_TOL) { /* a new surface with about the old one's friction here */
             tracker_restart(s);
@@ -232,7 +240,7 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
     logref = log(ref < TRACK_MIN_CENTRE ? TRACK_MIN_CENTRE : ref);
     if (s->trk_n > 0) {
         /* the fit about the centre, newest point first, each weighted by its age */
-        double A[4][4], y[4], x[4], wsum = 0.0, m1 = 0.0, m2 = 0.0, age = 1.0;
+        double A[4][4], y[4], x[4], wsum = 0.0, m1 = 0.0, m2 = 0.0, age = 1.0, umin = 1e300, umax = -1e300;
         for (i = 0; i < 4; i++) {
             y[i] = 0.0;
             for (j = 0; j < 4; j++) A[i][j] = 0.0;
@@ -248,6 +256,10 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
             wsum += w;
             m1 += w * u;
             m2 += w * u * u;
+            if (w >= TRACK_DATA_WEIGHT) {
+                if (u < umin) umin = u;
+                if (u > umax) umax = u;
+            }
             age *= g;
         }
         if (wsum >= TRACK_MIN_WEIGHT) {
@@ -256,9 +268,17 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
             const double sd = var > 0.0 ? sqrt(var) : 0.0;
             const double margin = TRACK_MARGIN / exp(logref);
             const double lo = mean - TRACK_SPREAD_K * sd - margin;
-            const double hi = mean + TRACK_SPREAD_K * sd + margin;
+            double hi = mean + TRACK_SPREAD_K * sd + margin;
+            if (!s->trk_fitted && hi > umax + margin) hi = umax + margin; /* the onset: nothing above its data */
             for (i = 0; i < 4; i++) A[i][i] += 1e-12 * wsum;
             A[3][3] += TRACK_RIDGE * wsum;
+            if (s->trk_fitted && !s->trk_after_reset && fabs(r_now) < 0.5 * TRACK_RESET_TOL) {
+                /* tracking a maximum, the points span little more than the probe, whose curvature is lost in the
+                 * friction's noise: without a prior the maximum wanders to the edges of the data. Not while the
+                 * newest point is off the fit (a new surface may be starting: the fit must be free to bend) */
+                A[2][2] += TRACK_CURVATURE_WEIGHT * wsum;
+                y[2] -= TRACK_CURVATURE_WEIGHT * TRACK_CURVATURE * y[0];
+            }
             if (tracker_solve4(A, y, x)) {
                 const double c1 = x[1], c2 = x[2], c3 = x[3];
                 double best = 0.0;
@@ -266,6 +286,8 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
                 for (i = 0; i < 4; i++) s->trk_coef[i] = x[i];
                 s->trk_fit_logref = logref;
                 s->trk_have_coef = true;
+                s->trk_lmin = logref + umin - margin;
+                s->trk_lmax = logref + umax + margin;
                 /* the maxima among the stationary points of c0 + c1 u + c2 u^2 + c3 u^3, nearest the data's mean */
                 if (fabs(c3) > 1e-12) {
                     const double disc = 4.0 * c2 * c2 - 12.0 * c3 * c1;
@@ -282,6 +304,8 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
                     best = -c1 / (2.0 * c2);
                     have_max = true;
                 }
+                /* in the onset a maximum above the data is the ramp's extrapolation, not the curve's peak */
+                if (have_max && !s->trk_fitted && best > hi) have_max = false;
                 if (have_max) {
                     if (best < lo) best = lo;
                     if (best > hi) best = hi;
