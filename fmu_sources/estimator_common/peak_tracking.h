@@ -12,18 +12,19 @@
  *   - a local fit: pairs are averaged over blocks of TRACK_BLOCK (slip taken at the middle of each pair's
  *     interval, which cancels the correlation of the slip's and the friction's wheel-speed noise); the latest
  *     TRACK_POINTS blocks are fitted with a cubic in the log-slip u = ln(lambda / c) about the centre, with
- *     exponential forgetting (tracking_tau), a small ridge on the cubic term and, while a maximum is tracked, a prior
- *     on the curvature (TRACK_CURVATURE; the probe's own curvature is below the friction's noise). Tyre curves are close to
- *     symmetric about their peak in log-slip and skewed in slip, where a fit's maximum drifts towards the flat
- *     side of the peak (on the bench the centre sat 5-9 % above lambda*; in log-slip 0-3 %);
+ *     exponential forgetting (tracking_tau), a small ridge on the cubic term and, while a maximum is tracked, a
+ *     prior on the curvature (TRACK_CURVATURE; the probe's own curvature is below the friction's noise). Tyre
+ *     curves are close to symmetric about their peak in log-slip and skewed in slip, where a fit's maximum drifts
+ *     towards the flat side of the peak (on the bench the centre sat 5-9 % above lambda*; in log-slip 0-3 %);
  *   - the centre moves (at most TRACK_RATE per second) to TRACK_BELOW_PEAK x the fitted maximum (1.5 % below the
  *     peak costs < 0.01 % of friction on a Magic-Formula or Burckhardt curve and keeps a plain PI loop, which
  *     swings either side of its set-point, off the falling side more often), clipped to the slips the data
  *     cover (mean +- TRACK_SPREAD_K sd, + TRACK_MARGIN); without a maximum, towards the rising side; until a
  *     first maximum is found (one above the onset's data is the ramp's extrapolation, no maximum), to
- *     max(network, floor) (the onset: a set-point below the peak builds the torque slowly), the floor onset_slip, and neither above TRACK_ONSET_STIFFNESS / k0, k0 the steepest mu / lambda of
- *     the onset's blocks up to TRACK_K0_MAXSLIP: a stiff curve peaks early, and a set-point far above its peak (the
- *     floor, or the network's partial-window guess) winds the integrator's controller up until the wheel runs away;
+ *     max(network, floor) (the onset: a set-point below the peak builds the torque slowly), the floor onset_slip,
+ *     and neither above TRACK_ONSET_STIFFNESS / k0, k0 the steepest mu / lambda of the onset's blocks up to
+ *     TRACK_K0_MAXSLIP: a stiff curve peaks early, and a set-point far above its peak (the floor, or the network's
+ *     partial-window guess) winds the integrator's controller up until the wheel runs away;
  *   - a surface change (TRACK_RESET_N points in a row off the fit by TRACK_RESET_TOL, or a persistent offset of
  *     TRACK_BIAS_TOL) restarts the fit and the centre follows the network until the refit finds a maximum; the
  *     first off points are held back meanwhile, since one point of a new surface fitted into the old surface's
@@ -201,7 +202,8 @@ static void tracker_block(const Variables *v, ModelState *s, double l, double m,
     if (s->trk_have_c && l < 0.5 * (1.0 + TRACK_RUNAWAY) * s->trk_c) s->trk_runaway = false;
     /* a surface change: the fit no longer predicts the friction (in the onset only where it saw data: its
      * fit of the ramp is extrapolated beyond them) */
-    if (s->trk_have_coef && l >= TRACK_MIN_SLIP && (s->trk_fitted || (log(l) >= s->trk_lmin && log(l) <= s->trk_lmax))) {
+    if (s->trk_have_coef && l >= TRACK_MIN_SLIP
+        && (s->trk_fitted || (log(l) >= s->trk_lmin && log(l) <= s->trk_lmax))) {
         const double pred = tracker_predict(s, log(l) - s->trk_fit_logref);
         const double scale = fabs(pred) > 0.1 ? fabs(pred) : 0.1;
         const double r = (m - pred) / scale;
