@@ -11,11 +11,15 @@ true lambda* of the surface under the wheel (the oracle), and how often the esti
 
     OPTISLIP_CACHE=... nice -n 10 python benchmarks/foreign_plant.py [--cases N] [--seed S] [--fmu PATH]
         [--no-libcosim] [--held-torque] [--network-only] [--fixed-point] [--realisations R] [--jobs J]
+        [--set NAME=VALUE ...]
 
 The FMU is configured as its documentation tells an integrator with such tyres to (docs/contracts.md): the
 wheel's mass, inertia and radius, ``brake_torque_continuous`` (the torque given is the actuator's state) and
 ``peak_tracking`` (Magic-Formula tyres lie outside the network's training family); ``--network-only`` runs it
-without peak tracking (the network alone), ``--held-torque`` with the torque as a held one.
+without peak tracking (the network alone), ``--held-torque`` with the torque as a held one. ``--set NAME=VALUE``
+(repeatable) sets any other parameter of the FMU for every run with the estimate, as an integrator may (e.g.
+``--set tracking_tau=0.3``, the default before 0.4); names are checked against the FMU's parameters and values must be finite numbers (or
+true / false).
 
 ``--realisations R`` runs every case (the oracle too) with R draws of the wheel-speed noise, the first the case's
 own (:func:`noise_realisation`), and prints each gap as the mean over them with its range: a closed braking loop
@@ -423,17 +427,18 @@ def noise_realisation(case: GearCase, r: int) -> GearCase:
 def _bench_draw(job: tuple) -> tuple[float, list[float], float, dict[int, int]]:
     """One draw of one wheel for :func:`main`: the oracle's distance, each variant's gap (%), and the first
     variant's valid fraction and status counts. A module-level function, so that worker processes can run it."""
-    case, r, fmu, variants, held_torque, network_only = job
+    case, r, fmu, variants, held_torque, network_only, settings = job
     drawn = noise_realisation(case, r)
     ref = run_case(drawn, None)
     runs = [run_case(drawn, fmu, coupling=c, connect_normal_force=fn, torque_continuous=not held_torque,
-                     peak_tracking=not network_only) for _, c, fn in variants]
+                     peak_tracking=not network_only, estimator_params=settings or None) for _, c, fn in variants]
     return (ref.distance, [100 * (o.distance / ref.distance - 1) for o in runs], runs[0].valid_fraction,
             runs[0].status_counts)
 
 
 def fixed_point_map(case: GearCase, fmu: Path, factors: Sequence[float] = (0.6, 0.8, 0.9, 1.0, 1.1, 1.25), *,
-                    t_max: float = 1.8) -> list[tuple[float, float, float]]:
+                    t_max: float = 1.8, estimator_params: Optional[dict[str, float]] = None
+                    ) -> list[tuple[float, float, float]]:
     """The estimator's answer while the controller holds the slip at ``f`` lambda* of the first surface, for each
     ``f``: (f, mean estimate / lambda*, its standard deviation / lambda*) over the last second. A loop that feeds
     the estimate back settles where the estimate equals the set-point; an estimator that knows lambda* gives 1
@@ -441,7 +446,7 @@ def fixed_point_map(case: GearCase, fmu: Path, factors: Sequence[float] = (0.6, 
     lam_star = case.segments[0][1].lambda_star()
     out = []
     for f in factors:
-        o = run_case(case, fmu, held_ref=f * lam_star, t_max=t_max)
+        o = run_case(case, fmu, held_ref=f * lam_star, t_max=t_max, estimator_params=estimator_params)
         m = (o.t > t_max - 1.0) & (o.t < t_max)
         out.append((f, float(np.mean(o.slip_opt_hat[m])) / lam_star, float(np.std(o.slip_opt_hat[m])) / lam_star))
     return out
@@ -476,6 +481,40 @@ def _print_rows(cases: Sequence[GearCase], results, variants: list, realisations
               f"{100 * first_valid:5.1f}  status {first_status}", flush=True)
 
 
+def parse_settings(texts: Sequence[str], fmu: Path) -> tuple[dict[str, float], list[str]]:
+    """``NAME=VALUE`` texts as estimator parameters: (the settings, the problems). NAME must be a parameter of
+    ``fmu`` (causality parameter, not one this bench sets from the wheel: mass, inertia, radius); VALUE a finite
+    number, or true / false for a Boolean one."""
+    from fmpy import read_model_description
+
+    params = {v.name: v.type for v in read_model_description(str(fmu)).modelVariables if v.causality == "parameter"}
+    settings: dict[str, float] = {}
+    problems = []
+    for text in texts:
+        name, sep, value = text.partition("=")
+        if not sep:
+            problems.append(f"--set {text!r}: expected NAME=VALUE")
+        elif name in ("mass", "inertia", "radius") or name not in params:
+            allowed = ", ".join(sorted(n for n in params if n not in ("mass", "inertia", "radius")))
+            problems.append(f"--set {text!r}: {name!r} is not a parameter the bench leaves to you (expected one of "
+                            f"{allowed})")
+        elif params[name] == "Boolean":
+            if value.lower() not in ("true", "false"):
+                problems.append(f"--set {text!r}: {name} is a Boolean: expected true or false")
+            else:
+                settings[name] = value.lower() == "true"
+        else:
+            try:
+                number = float(value)
+            except ValueError:
+                number = math.nan
+            if not math.isfinite(number):
+                problems.append(f"--set {text!r}: expected a finite number for {name}")
+            else:
+                settings[name] = number
+    return settings, problems
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the bench and print the table."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -492,6 +531,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--realisations", type=int, default=1,
                     help="draws of the wheel-speed noise per case; gaps print as mean (min..max) (default 1)")
     ap.add_argument("--jobs", type=int, default=1, help="worker processes for the runs (default 1)")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="an estimator FMU parameter for every run with the estimate (repeatable), e.g. "
+                         "tracking_tau=0.3; the oracle's runs do not use the FMU")
     args = ap.parse_args(argv)
     if args.cases < 1 or args.cases > 1000:
         ap.error(f"--cases {args.cases}: expected 1 .. 1000")
@@ -506,18 +548,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         from optislip.cosim.export import ensure_estimator_fmu
 
         fmu = ensure_estimator_fmu()
+    settings, problems = parse_settings(args.set, fmu)
+    if problems:
+        ap.error("; ".join(problems))
     rng = np.random.default_rng(args.seed)
     variants = [("GS+Fn", "gauss-seidel", True), ("GS-noFn", "gauss-seidel", False), ("Jac+Fn", "jacobi", True),
                 ("Jac-noFn", "jacobi", False)]
     if not args.no_libcosim:
         variants.append(("libcosim+Fn", "libcosim", True))
     print(f"estimator FMU: {fmu}; peak_tracking {'off' if args.network_only else 'on'}, "
-          f"brake_torque_continuous {'off' if args.held_torque else 'on'}")
+          f"brake_torque_continuous {'off' if args.held_torque else 'on'}"
+          + "".join(f", {n} {v}" for n, v in settings.items()))
     if args.fixed_point:
         print("case   lam*   estimate / lam* (std) with the slip held at f lam*, f = 0.6 0.8 0.9 1.0 1.1 1.25")
         for k in range(args.cases):
             case = random_case(rng, k)
-            cells = " ".join(f"{f:.2f}->{m:.2f}({sd:.2f})" for f, m, sd in fixed_point_map(case, fmu))
+            cells = " ".join(f"{f:.2f}->{m:.2f}({sd:.2f})"
+                             for f, m, sd in fixed_point_map(case, fmu, estimator_params=settings or None))
             print(f"{case.name:6s} {case.segments[0][1].lambda_star():.3f}  {cells}", flush=True)
         return 0
     print("case   load_t  r_m   J     lam*(segments)        split  | d_true_m | "
@@ -525,7 +572,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     gaps: dict[str, list[float]] = {n: [] for n, _, _ in variants}        # the first draw: the bench as defined
     mean_gaps: dict[str, list[float]] = {n: [] for n, _, _ in variants}   # the mean over the draws
     cases = [random_case(rng, k) for k in range(args.cases)]
-    jobs = [(case, r, fmu, variants, args.held_torque, args.network_only)
+    jobs = [(case, r, fmu, variants, args.held_torque, args.network_only, settings)
             for case in cases for r in range(args.realisations)]
     pool = None
     if args.jobs > 1:

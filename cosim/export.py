@@ -445,8 +445,8 @@ lower of c and its mean over the last 0.5 s, without the probe (a slip loop ring
 drifts up the flat side of the peak just before the hold). Keep <code>probe_frequency</code> well below the frequency
 at which the slip loop rings (aircraft wheel loops: 4&ndash;7 Hz). On the foreign aircraft-plant bench of the
 project (<code>benchmarks/foreign_plant.py</code>, 24 wheels) it brings the stopping distance from +4.2 % behind
-the same loop with the true optimal slip to &minus;0.17 % on average under Gauss-Seidel coupling
-(worst wheel +0.48 %; +0.59 % under Jacobi); on curves like the
+the same loop with the true optimal slip to &minus;0.18 % on average under Gauss-Seidel coupling
+(worst wheel +0.42 %; +0.43 % under Jacobi); on curves like the
 training ones it costs a little (probing), so it is off by default. The probing sinusoid is part of <code>slip_opt_hat</code> by design. Tracking needs
 <code>normal_force</code> connected: while it is 0 (not connected) the network's estimate is output untracked and
 one warning is logged, because a load that varies during the rollout, read as <code>mass</code> &middot;

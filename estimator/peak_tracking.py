@@ -102,7 +102,7 @@ class PeakTracker:
     ``slip_opt_max``: the FMU parameters of the same names."""
 
     def __init__(self, *, sample_period: float = 1e-3, probe_amplitude: float = 0.05, probe_frequency: float = 2.0,
-                 tracking_tau: float = 0.3, onset_slip: float = 0.2, slip_opt_min: float = 0.02,
+                 tracking_tau: float = 0.4, onset_slip: float = 0.2, slip_opt_min: float = 0.02,
                  slip_opt_max: float = 0.4):
         checks = (("sample_period", sample_period, 0.0, math.inf, False), ("probe_amplitude", probe_amplitude, 0.0, 0.3, True),
                   ("probe_frequency", probe_frequency, 0.0, 100.0, True), ("tracking_tau", tracking_tau, 0.01, 1.0, True),

@@ -589,6 +589,36 @@ def test_bench_prints_the_mean_and_range_over_noise_realisations(shipped_fmus, c
     assert out.count("target (") == 2
 
 
+def test_bench_sets_estimator_parameters_and_refuses_bad_ones(shipped_fmus, capsys):
+    """``--set NAME=VALUE`` reaches the FMU of every run with the estimate (here: a lower output clamp shows in the
+    fixed-point map); a name that is no parameter, one the bench sets from the wheel, or a bad value is refused
+    before any run, naming the text and what was expected."""
+    fp = _foreign_plant()
+    fmu = shipped_fmus[2]
+    settings, problems = fp.parse_settings(["tracking_tau=0.4", "peak_tracking=true"], fmu)
+    assert settings == {"tracking_tau": 0.4, "peak_tracking": True} and problems == []
+    _, problems = fp.parse_settings(["tau=0.4", "mass=1600", "tracking_tau=fast", "peak_tracking=1", "x"], fmu)
+    assert len(problems) == 5
+    assert "'tau' is not a parameter" in problems[0] and "tracking_tau" in problems[0]
+    assert "'mass' is not a parameter the bench leaves to you" in problems[1]
+    assert "expected a finite number for tracking_tau" in problems[2]
+    assert "peak_tracking is a Boolean: expected true or false" in problems[3]
+    assert "expected NAME=VALUE" in problems[4]
+    with pytest.raises(SystemExit):
+        fp.main(["--fmu", str(fmu), "--set", "tracking_tau=nan"])
+    assert "--set 'tracking_tau=nan': expected a finite number" in capsys.readouterr().err
+    argv = ["--fixed-point", "--cases", "1", "--fmu", str(fmu)]
+    assert fp.main(argv) == 0
+    plain = capsys.readouterr().out
+    assert fp.main(argv + ["--set", "slip_opt_max=0.05"]) == 0
+    clamped = capsys.readouterr().out
+    assert "slip_opt_max 0.05" in clamped.splitlines()[0]
+    row = next(line for line in clamped.splitlines() if line.startswith("case0"))
+    lam_star = float(row.split()[1])
+    assert all(float(m) <= 0.05 / lam_star + 0.01 for m in re.findall(r"->(\d+\.\d+)", row)), row
+    assert row != next(line for line in plain.splitlines() if line.startswith("case0"))
+
+
 def test_bench_stops_its_workers_when_a_run_raises(tmp_path, capsys):
     import multiprocessing
 
