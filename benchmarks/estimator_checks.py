@@ -223,13 +223,14 @@ def main(argv: list[str] | None = None) -> int:
                        help="a start value for the model's estimator FMU (e.g. min_speed=5); repeatable")
     a = p.parse_args(argv)
     logf = lambda s: print(s, flush=True)  # noqa: E731
-    params = {}
-    for item in a.param:
-        name, _, value = item.partition("=")
-        try:
-            params[name] = float(value)
-        except ValueError:
-            p.error(f"--param {item!r}: expected NAME=VALUE with a number, e.g. min_speed=5")
+    from optislip.common.start_values import parse_start_values
+    from optislip.cosim import build
+
+    table = build.load_model(build.SOURCES_ROOT / "slip_estimator").variables  # each exported estimator FMU's
+    settable = {v["name"]: v["type"] for v in table if v["causality"] == "parameter"}
+    params, problems = parse_start_values(a.param, settable, option="--param")
+    if problems:
+        p.error("; ".join(problems))
     names = list(scen.PAPER_SCENARIOS) if a.scenarios == "paper" else a.scenarios.split(",")
     if a.cmd == "lock-check":
         text = lock_check(names, log=logf)

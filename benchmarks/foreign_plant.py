@@ -18,8 +18,8 @@ wheel's mass, inertia and radius, ``brake_torque_continuous`` (the torque given 
 ``peak_tracking`` (Magic-Formula tyres lie outside the network's training family); ``--network-only`` runs it
 without peak tracking (the network alone), ``--held-torque`` with the torque as a held one. ``--set NAME=VALUE``
 (repeatable) sets any other parameter of the FMU for every run with the estimate, as an integrator may (e.g.
-``--set tracking_tau=0.3``, the default before 0.4); names are checked against the FMU's parameters and values must be finite numbers (or
-true / false).
+``--set tracking_tau=0.3``, the default before 0.4); names are checked against the FMU's parameters and values
+must be finite numbers (or true / false).
 
 ``--realisations R`` runs every case (the oracle too) with R draws of the wheel-speed noise, the first the case's
 own (:func:`noise_realisation`), and prints each gap as the mean over them with its range: a closed braking loop
@@ -481,38 +481,19 @@ def _print_rows(cases: Sequence[GearCase], results, variants: list, realisations
               f"{100 * first_valid:5.1f}  status {first_status}", flush=True)
 
 
+#: The estimator parameters this bench sets from the wheel: ``--set`` may not override them.
+WHEEL_PARAMETERS = ("mass", "inertia", "radius")
+
+
 def parse_settings(texts: Sequence[str], fmu: Path) -> tuple[dict[str, float], list[str]]:
     """``NAME=VALUE`` texts as estimator parameters: (the settings, the problems). NAME must be a parameter of
-    ``fmu`` (causality parameter, not one this bench sets from the wheel: mass, inertia, radius); VALUE a finite
-    number, or true / false for a Boolean one."""
+    ``fmu`` other than :data:`WHEEL_PARAMETERS`; VALUE a finite number, or true / false for a Boolean one."""
     from fmpy import read_model_description
 
+    from optislip.common.start_values import parse_start_values
+
     params = {v.name: v.type for v in read_model_description(str(fmu)).modelVariables if v.causality == "parameter"}
-    settings: dict[str, float] = {}
-    problems = []
-    for text in texts:
-        name, sep, value = text.partition("=")
-        if not sep:
-            problems.append(f"--set {text!r}: expected NAME=VALUE")
-        elif name in ("mass", "inertia", "radius") or name not in params:
-            allowed = ", ".join(sorted(n for n in params if n not in ("mass", "inertia", "radius")))
-            problems.append(f"--set {text!r}: {name!r} is not a parameter the bench leaves to you (expected one of "
-                            f"{allowed})")
-        elif params[name] == "Boolean":
-            if value.lower() not in ("true", "false"):
-                problems.append(f"--set {text!r}: {name} is a Boolean: expected true or false")
-            else:
-                settings[name] = value.lower() == "true"
-        else:
-            try:
-                number = float(value)
-            except ValueError:
-                number = math.nan
-            if not math.isfinite(number):
-                problems.append(f"--set {text!r}: expected a finite number for {name}")
-            else:
-                settings[name] = number
-    return settings, problems
+    return parse_start_values(texts, params, option="--set", reserved=WHEEL_PARAMETERS)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
